@@ -1,0 +1,1 @@
+"""msg_adapters: ROS 2 messages <-> numpy arrays and gpv_pose_core types (no node logic)."""

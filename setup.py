@@ -1,0 +1,48 @@
+"""Setup for the gpv_pose ament_python package (colcon-buildable and pip-installable)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "gpv_pose"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Category-level 6D object pose and size estimation (GPV-Pose) with a ROS 2 node",
+    packages=find_packages(exclude=["test", "test.*"]),
+    package_data={"gpv_pose_core": ["models/*.safetensors", "models/*.json"]},
+    include_package_data=True,
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+    ],
+    python_requires=">=3.10",
+    install_requires=[
+        "setuptools",
+        "numpy>=1.24",
+        "torch==2.13.0",
+        "safetensors>=0.4",
+        "opencv-python-headless>=4.8",
+        "tqdm>=4.60",
+        "pyyaml>=6",
+        "scipy>=1.10",
+        "trimesh>=4",
+        "embreex>=2.17",
+        "matplotlib>=3.7",
+        "rosbags>=0.10",
+        "ros-jazzy-rclpy[fastrtps]",
+        "ros-jazzy-common-interfaces",
+    ],
+    extras_require={"test": ["pytest>=8", "pytest-timeout>=2", "ruff>=0.5", "mypy>=1.10"]},
+    zip_safe=True,
+    entry_points={
+        "console_scripts": [
+            "gpv-pose = gpv_pose_ros.cli:main",
+            "gpv-pose-node = gpv_pose_ros.node:main",
+            "gpv_pose_node = gpv_pose_ros.node:main",
+        ],
+    },
+)
