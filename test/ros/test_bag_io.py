@@ -1,0 +1,196 @@
+"""Bag round trips in both storage formats, and BagError for every failure we promise to name."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Pose, PoseArray
+from sensor_msgs.msg import CameraInfo, Image
+from visualization_msgs.msg import Marker, MarkerArray
+
+from gpv_pose_ros.bag_io import (
+    STORAGE_FORMATS,
+    BagError,
+    BagReader,
+    BagWriter,
+    cdr_to_message,
+    message_class,
+    message_to_cdr,
+    msgtype_of,
+    ns_to_stamp,
+    stamp_to_ns,
+)
+
+
+def _image(stamp_ns: int, values: np.ndarray) -> Image:
+    msg = Image()
+    msg.header.stamp = Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+    msg.header.frame_id = "camera_optical"
+    msg.height, msg.width = values.shape
+    msg.encoding = "16UC1"
+    msg.step = values.shape[1] * 2
+    msg.data = values.astype("<u2").tobytes()
+    return msg
+
+
+def _markers(n: int) -> MarkerArray:
+    out = MarkerArray()
+    out.markers.append(Marker(action=Marker.DELETEALL))
+    for i in range(n):
+        m = Marker(ns="mug", id=6000 + i, type=Marker.CUBE, action=Marker.ADD)
+        m.pose.position.x = 0.1 * i
+        m.scale.x, m.scale.y, m.scale.z = 0.1, 0.2, 0.3
+        out.markers.append(m)
+    return out
+
+
+@pytest.mark.parametrize("storage", STORAGE_FORMATS)
+def test_round_trip_preserves_messages_and_order(tmp_path, storage):
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 65535, size=(4, 5), dtype=np.uint16) for _ in range(3)]
+    stamps = [1_700_000_000_000_000_000 + i * 33_333_333 for i in range(3)]
+    path = tmp_path / "bag"
+    with BagWriter(path, storage=storage) as bag:
+        for stamp, values in zip(stamps, frames, strict=True):
+            bag.write("/camera/depth", _image(stamp, values))
+            info = CameraInfo(width=5, height=4, k=[500.0, 0, 2, 0, 500, 2, 0, 0, 1])
+            info.header.stamp = ns_to_stamp(stamp)
+            bag.write("/camera/info", info)
+            bag.write("/gt", _markers(2), timestamp_ns=stamp + 1)
+
+    with BagReader(path) as bag:
+        assert bag.storage == storage
+        assert bag.topics == {
+            "/camera/depth": "sensor_msgs/msg/Image",
+            "/camera/info": "sensor_msgs/msg/CameraInfo",
+            "/gt": "visualization_msgs/msg/MarkerArray",
+        }
+        assert bag.message_counts() == {"/camera/depth": 3, "/camera/info": 3, "/gt": 3}
+        assert bag.start_time_ns == stamps[0]
+        depth = list(bag.messages(["/camera/depth"]))
+        everything = list(bag.messages())
+    assert [m.timestamp_ns for m in depth] == stamps
+    for m, values, stamp in zip(depth, frames, stamps, strict=True):
+        img = m.to_message()
+        assert stamp_to_ns(img.header.stamp) == stamp
+        assert img.header.frame_id == "camera_optical"
+        got = np.frombuffer(bytes(img.data), dtype="<u2").reshape(img.height, img.width)
+        np.testing.assert_array_equal(got, values)
+    times = [m.timestamp_ns for m in everything]
+    assert times == sorted(times) and len(everything) == 9
+    gt = [m.to_message() for m in everything if m.topic == "/gt"]
+    assert gt[0].markers[0].action == Marker.DELETEALL
+    assert [mk.id for mk in gt[0].markers[1:]] == [6000, 6001]
+    assert gt[0].markers[2].pose.position.x == pytest.approx(0.1)
+    info = next(m for m in everything if m.topic == "/camera/info").to_message()
+    assert list(info.k) == [500.0, 0, 2, 0, 500, 2, 0, 0, 1]
+
+
+def test_cdr_is_shared_with_rosbags_typestore():
+    """rosbags' Jazzy typestore and rclpy agree on the CDR bytes (what a recorded bag holds)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msg = _image(123_456_789_000, np.arange(20, dtype=np.uint16).reshape(4, 5))
+    raw = message_to_cdr(msg)
+    decoded = store.deserialize_cdr(raw, "sensor_msgs/msg/Image")
+    assert decoded.header.frame_id == "camera_optical"
+    assert decoded.header.stamp.nanosec == 456_789_000
+    np.testing.assert_array_equal(decoded.data, np.frombuffer(bytes(msg.data), np.uint8))
+    back = cdr_to_message(store.serialize_cdr(decoded, "sensor_msgs/msg/Image"), msgtype_of(msg))
+    assert back == msg
+
+
+def test_bare_storage_file_and_directory_without_metadata(tmp_path):
+    path = tmp_path / "bag"
+    with BagWriter(path, storage="mcap") as bag:
+        bag.write("/a", PoseArray(poses=[Pose()]), timestamp_ns=5)
+    (path / "metadata.yaml").unlink()
+    with BagReader(path) as bag:  # falls back to the single .mcap inside
+        assert bag.topics == {"/a": "geometry_msgs/msg/PoseArray"}
+        assert [m.timestamp_ns for m in bag.messages()] == [5]
+
+
+def test_missing_bag_names_the_path(tmp_path):
+    with pytest.raises(BagError, match="does not exist") as info:
+        BagReader(tmp_path / "nope").open()
+    assert str(tmp_path / "nope") in str(info.value)
+
+
+def test_directory_that_is_not_a_bag(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BagError, match="not a rosbag2 bag"):
+        BagReader(tmp_path / "empty").open()
+
+
+def test_corrupt_metadata_names_the_bag(tmp_path):
+    path = tmp_path / "bag"
+    with BagWriter(path, storage="sqlite3") as bag:
+        bag.write("/a", PoseArray(), timestamp_ns=1)
+    (path / "metadata.yaml").write_text("rosbag2_bagfile_information: [this is: not valid")
+    with pytest.raises(BagError, match="could not open bag") as info:
+        BagReader(path).open()
+    assert str(path) in str(info.value)
+
+
+def test_unsupported_storage_identifier(tmp_path):
+    path = tmp_path / "bag"
+    with BagWriter(path, storage="sqlite3") as bag:
+        bag.write("/a", PoseArray(), timestamp_ns=1)
+    meta = path / "metadata.yaml"
+    text = meta.read_text().replace("storage_identifier: sqlite3", "storage_identifier: foo")
+    meta.write_text(text)
+    with pytest.raises(BagError, match="supported storage"):
+        BagReader(path).open()
+
+
+@pytest.mark.parametrize("storage", STORAGE_FORMATS)
+def test_truncated_storage_file_is_a_bag_error(tmp_path, storage):
+    path = tmp_path / "bag"
+    with BagWriter(path, storage=storage) as bag:
+        for i in range(20):
+            bag.write("/d", _image(i, np.full((8, 8), i, np.uint16)))
+    data_file = next(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+    data_file.write_bytes(data_file.read_bytes()[:300])
+    with pytest.raises(BagError, match=str(path.name)):
+        with BagReader(path) as bag:
+            list(bag.messages())
+
+
+def test_missing_topic_lists_what_the_bag_has(tmp_path):
+    path = tmp_path / "bag"
+    with BagWriter(path) as bag:
+        bag.write("/present", PoseArray(), timestamp_ns=1)
+    with BagReader(path) as bag, pytest.raises(BagError) as info:
+        list(bag.messages(["/absent"]))
+    text = str(info.value)
+    assert "/absent" in text and "/present [geometry_msgs/msg/PoseArray]" in text
+
+
+def test_writer_refuses_existing_path_and_unknown_storage(tmp_path):
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(BagError, match="exists already"):
+        BagWriter(tmp_path / "exists").open()
+    with pytest.raises(BagError, match="unsupported storage"):
+        BagWriter(tmp_path / "x", storage="rosbag1")
+    with BagWriter(tmp_path / "exists", overwrite=True) as bag:
+        bag.write("/a", PoseArray(), timestamp_ns=1)
+    with BagReader(tmp_path / "exists") as bag:
+        assert bag.message_counts() == {"/a": 1}
+
+
+def test_header_less_message_needs_timestamp(tmp_path):
+    with BagWriter(tmp_path / "b") as bag, pytest.raises(BagError, match="timestamp_ns"):
+        bag.write("/m", MarkerArray())
+
+
+def test_type_name_helpers():
+    assert msgtype_of(Image()) == "sensor_msgs/msg/Image"
+    assert message_class("visualization_msgs/msg/MarkerArray") is MarkerArray
+    assert message_class("sensor_msgs/Image") is Image
+    with pytest.raises(BagError, match="not available"):
+        message_class("no_such_pkg/msg/Thing")
+    with pytest.raises(BagError, match="malformed"):
+        message_class("Image")
+    assert stamp_to_ns(ns_to_stamp(12_000_000_007)) == 12_000_000_007
