@@ -1,0 +1,410 @@
+"""The GPV-Pose network (``GPVNet``): 3D-GCN encoder, pose heads, reconstruction and face voting.
+
+The module tree mirrors the authors' release so that their ``.pth`` state dicts load with
+``strict=True``: ``GPVNet.posenet`` holds ``rot_green``, ``rot_red``, ``face_recon`` and ``ts``
+(REFERENCE §3; keys in ``official-state-dict.txt``).
+
+Inputs are points ``(B, N, 3)`` in metres in the camera frame and the zero-based category index
+``(B,)`` (NOCS id - 1). Everything inside the encoder sees the points minus their mean.
+
+Two forward paths:
+
+- ``GPVNet.forward`` is the authors' full forward (all heads), returning ``GPVOutput``.
+- ``GPVNet.forward_pose`` computes only the pose outputs (``PoseOutput``) with a restructured,
+  inference-only computation (see ``_FastPose``). It draws the same two ``torch.randperm`` as
+  ``forward`` in the same order, so with the same random state and in fp32 its pose fields equal
+  ``forward``'s to float tolerance.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gpv_pose_core import gcn3d
+
+__all__ = [
+    "NUM_CATEGORIES",
+    "NUM_POINTS",
+    "MIN_POINTS",
+    "NetworkInputError",
+    "GPVOutput",
+    "PoseOutput",
+    "PoseHead",
+    "FaceRecon",
+    "PoseNet",
+    "GPVNet",
+]
+
+NUM_CATEGORIES = 6
+NUM_POINTS = 1028
+NEIGHBOR_NUM = 10
+SUPPORT_NUM = 7
+#: Smallest point count for which every level keeps at least one neighbour (N // 16 >= 8).
+MIN_POINTS = 128
+_FEATURE_CHANNELS = 128 + 128 + 256 + 256 + 512 + NUM_CATEGORIES  # 1286
+_ROT_EPS = 1e-6
+
+
+class NetworkInputError(ValueError):
+    """Points or category indices that the network cannot take."""
+
+
+class GPVOutput(NamedTuple):
+    """Everything the authors' forward predicts.
+
+    Attributes:
+        rot_y: ``(B, 3)`` unit vector, predicted object y axis in the camera frame (R[:, 1]).
+        rot_x: ``(B, 3)`` unit vector, predicted object x axis (R[:, 0]).
+        conf_y: ``(B,)`` confidence of ``rot_y`` in (0, 1).
+        conf_x: ``(B,)`` confidence of ``rot_x`` in (0, 1).
+        translation: ``(B, 3)`` metres, camera frame (head output + point mean).
+        size_residual: ``(B, 3)`` metres; size = residual + category mean size.
+        recon: ``(B, N, 3)`` metres, camera frame (point mean added back).
+        face_normal: ``(B, N, 6, 3)`` unit face directions per point.
+        face_distance: ``(B, N, 6)`` metres, point-to-face distances.
+        face_confidence: ``(B, N, 6)`` in (0, 1).
+    """
+
+    rot_y: Tensor
+    rot_x: Tensor
+    conf_y: Tensor
+    conf_x: Tensor
+    translation: Tensor
+    size_residual: Tensor
+    recon: Tensor
+    face_normal: Tensor
+    face_distance: Tensor
+    face_confidence: Tensor
+
+
+class PoseOutput(NamedTuple):
+    """The pose part of ``GPVOutput`` (same shapes and meanings)."""
+
+    rot_y: Tensor
+    rot_x: Tensor
+    conf_y: Tensor
+    conf_x: Tensor
+    translation: Tensor
+    size_residual: Tensor
+
+
+class PoseHead(nn.Module):
+    """Per-point MLP, max over points, MLP: ``(B, in_channels, N) -> (B, out_channels)``.
+
+    Conv1d->1024 BN ReLU, Conv1d->256 BN ReLU, max over points, Conv1d->256 BN ReLU,
+    Dropout(0.2), Conv1d->out_channels (the authors' ``Rot_green``/``Rot_red``/``Pose_Ts``).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv1d(in_channels, 1024, 1)
+        self.conv2 = nn.Conv1d(1024, 256, 1)
+        self.conv3 = nn.Conv1d(256, 256, 1)
+        self.conv4 = nn.Conv1d(256, out_channels, 1)
+        self.drop1 = nn.Dropout(0.2)
+        self.bn1 = nn.BatchNorm1d(1024)
+        self.bn2 = nn.BatchNorm1d(256)
+        self.bn3 = nn.BatchNorm1d(256)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Args: x ``(B, in_channels, N)``. Returns ``(B, out_channels)``."""
+        x = F.relu(self.bn1(self.conv1(x)))
+        x = F.relu(self.bn2(self.conv2(x)))
+        x = torch.max(x, 2, keepdim=True)[0]
+        x = F.relu(self.bn3(self.conv3(x)))
+        x = self.drop1(x)
+        return self.conv4(x).squeeze(2)
+
+
+def _one_hot(category_index: Tensor, dtype: torch.dtype) -> Tensor:
+    return F.one_hot(category_index.long(), NUM_CATEGORIES).to(dtype)
+
+
+class EncoderFeatures(NamedTuple):
+    """Intermediate encoder results of ``FaceRecon.encode`` (centred points)."""
+
+    f0: Tensor  # (B, N, 128)
+    f1: Tensor  # (B, N, 128)
+    f2: Tensor  # (B, N1, 256) at pooled level 1
+    f3: Tensor  # (B, N1, 256)
+    f4: Tensor  # (B, N2, 512) at pooled level 2
+    nearest_1: Tensor  # (B, N) index of each point's nearest level-1 vertex
+    nearest_2: Tensor  # (B, N) index of each point's nearest level-2 vertex
+
+
+class FaceRecon(nn.Module):
+    """3D-GCN encoder plus the reconstruction and face-voting heads (the authors' ``FaceRecon``).
+
+    The parameter names (``conv_0`` .. ``conv_4``, ``bn1`` .. ``bn3``, ``conv1d_block``,
+    ``recon_head``, ``face_head``) are those of the release.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.neighbor_num = NEIGHBOR_NUM
+        self.support_num = SUPPORT_NUM
+        self.conv_0 = gcn3d.SurfaceConv(128, SUPPORT_NUM)
+        self.conv_1 = gcn3d.GraphConv(128, 128, SUPPORT_NUM)
+        self.pool_1 = gcn3d.GraphPool()
+        self.conv_2 = gcn3d.GraphConv(128, 256, SUPPORT_NUM)
+        self.conv_3 = gcn3d.GraphConv(256, 256, SUPPORT_NUM)
+        self.pool_2 = gcn3d.GraphPool()
+        self.conv_4 = gcn3d.GraphConv(256, 512, SUPPORT_NUM)
+        self.bn1 = nn.BatchNorm1d(128)
+        self.bn2 = nn.BatchNorm1d(256)
+        self.bn3 = nn.BatchNorm1d(256)
+        self.conv1d_block = nn.Sequential(
+            nn.Conv1d(_FEATURE_CHANNELS, 512, 1),
+            nn.BatchNorm1d(512),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(512, 512, 1),
+            nn.BatchNorm1d(512),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(512, 256, 1),
+            nn.BatchNorm1d(256),
+            nn.ReLU(inplace=True),
+        )
+        self.recon_head = nn.Sequential(
+            nn.Conv1d(256, 128, 1),
+            nn.BatchNorm1d(128),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(128, 3, 1),
+        )
+        self.face_head = nn.Sequential(
+            nn.Conv1d(512 + 256 + 3, 512, 1),
+            nn.BatchNorm1d(512),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(512, 256, 1),
+            nn.BatchNorm1d(256),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(256, 128, 1),
+            nn.BatchNorm1d(128),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(128, 6 * 5, 1),
+        )
+
+    @staticmethod
+    def _bn(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
+        """BatchNorm over channels of a ``(B, N, C)`` tensor."""
+        return bn(x.transpose(1, 2)).transpose(1, 2)
+
+    def encode(self, points: Tensor) -> EncoderFeatures:
+        """Run the 3D-GCN encoder on centred points ``(B, N, 3)``; draws pool_1 then pool_2."""
+        index = gcn3d.neighbor_indices(points, self.neighbor_num)
+        f0 = F.relu(self.conv_0(index, points))
+        f1 = F.relu(self._bn(self.bn1, self.conv_1(index, points, f0)))
+        v1, p1 = self.pool_1(points, f1)
+        index = gcn3d.neighbor_indices(v1, min(self.neighbor_num, v1.shape[1] // 8))
+        f2 = F.relu(self._bn(self.bn2, self.conv_2(index, v1, p1)))
+        f3 = F.relu(self._bn(self.bn3, self.conv_3(index, v1, f2)))
+        v2, p2 = self.pool_2(v1, f3)
+        index = gcn3d.neighbor_indices(v2, min(self.neighbor_num, v2.shape[1] // 8))
+        f4 = self.conv_4(index, v2, p2)
+        return EncoderFeatures(
+            f0=f0,
+            f1=f1,
+            f2=f2,
+            f3=f3,
+            f4=f4,
+            nearest_1=gcn3d.nearest_indices(points, v1),
+            nearest_2=gcn3d.nearest_indices(points, v2),
+        )
+
+    @staticmethod
+    def point_features(enc: EncoderFeatures, category_index: Tensor) -> Tensor:
+        """Per-point feature ``(B, N, 1286)``: f0, f1, f2, f3, f4 (upsampled), one-hot."""
+        batch, count, _ = enc.f0.shape
+        one_hot = _one_hot(category_index, enc.f0.dtype).unsqueeze(1).expand(batch, count, -1)
+        return torch.cat(
+            [
+                enc.f0,
+                enc.f1,
+                gcn3d.gather_rows(enc.f2, enc.nearest_1),
+                gcn3d.gather_rows(enc.f3, enc.nearest_1),
+                gcn3d.gather_rows(enc.f4, enc.nearest_2),
+                one_hot,
+            ],
+            dim=2,
+        )
+
+    def forward(self, points: Tensor, category_index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Args: centred points ``(B, N, 3)``, category index ``(B,)``.
+
+        Returns recon ``(B, N, 3)`` (centred), raw face output ``(B, N, 30)`` and the per-point
+        feature ``(B, N, 1286)``.
+        """
+        enc = self.encode(points)
+        feat = self.point_features(enc, category_index)
+        global_feat = enc.f4.max(dim=1)[0]
+        h = self.conv1d_block(feat.transpose(1, 2))
+        recon = self.recon_head(h)
+        face_in = torch.cat(
+            [
+                global_feat.unsqueeze(2).expand(-1, -1, points.shape[1]),
+                h,
+                points.transpose(1, 2),
+            ],
+            dim=1,
+        )
+        face = self.face_head(face_in)
+        return recon.transpose(1, 2), face.transpose(1, 2), feat
+
+
+class PoseNet(nn.Module):
+    """The authors' ``PoseNet9D``: children ``rot_green``, ``rot_red``, ``face_recon``, ``ts``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rot_green = PoseHead(_FEATURE_CHANNELS, 4)
+        self.rot_red = PoseHead(_FEATURE_CHANNELS, 4)
+        self.face_recon = FaceRecon()
+        self.ts = PoseHead(_FEATURE_CHANNELS + 3, 6)
+
+    def forward(self, points: Tensor, category_index: Tensor) -> GPVOutput:
+        """Full forward; see ``GPVNet.forward``."""
+        batch, count, _ = points.shape
+        mean = points.mean(dim=1, keepdim=True)
+        centred = points - mean
+        recon, face, feat = self.face_recon(centred, category_index)
+        face_normal = face[:, :, :18].reshape(batch, count, 6, 3)
+        face_normal = face_normal / torch.norm(face_normal, dim=-1, keepdim=True)
+        feat_t = feat.transpose(1, 2)
+        green = self.rot_green(feat_t)
+        red = self.rot_red(feat_t)
+        ts = self.ts(torch.cat([feat, centred], dim=2).transpose(1, 2))
+        return GPVOutput(
+            *_pose_from_head_outputs(green, red, ts, mean[:, 0, :]),
+            recon=recon + mean,
+            face_normal=face_normal,
+            face_distance=face[:, :, 18:24],
+            face_confidence=torch.sigmoid(face[:, :, 24:]),
+        )
+
+
+def _pose_from_head_outputs(green: Tensor, red: Tensor, ts: Tensor, mean: Tensor) -> PoseOutput:
+    """Turn raw head outputs ``(B, 4), (B, 4), (B, 6)`` and point mean ``(B, 3)`` into poses."""
+    rot_y = green[:, 1:] / (torch.norm(green[:, 1:], dim=1, keepdim=True) + _ROT_EPS)
+    rot_x = red[:, 1:] / (torch.norm(red[:, 1:], dim=1, keepdim=True) + _ROT_EPS)
+    return PoseOutput(
+        rot_y=rot_y,
+        rot_x=rot_x,
+        conf_y=torch.sigmoid(green[:, 0]),
+        conf_x=torch.sigmoid(red[:, 0]),
+        translation=ts[:, 0:3] + mean,
+        size_residual=ts[:, 3:6],
+    )
+
+
+def validate_inputs(points: Tensor, category_index: Tensor) -> None:
+    """Raise ``NetworkInputError`` unless points ``(B, N, 3)`` float with ``N >= MIN_POINTS``
+    and category index ``(B,)`` integer in ``[0, 6)``."""
+    if not isinstance(points, Tensor) or not isinstance(category_index, Tensor):
+        raise NetworkInputError("points and category_index must be torch tensors")
+    if points.dim() != 3 or points.shape[2] != 3:
+        raise NetworkInputError(
+            f"points must have shape (B, N, 3), got {tuple(points.shape)}; "
+            "stack one (N, 3) cloud per object"
+        )
+    if not points.is_floating_point():
+        raise NetworkInputError(f"points must be a float tensor, got {points.dtype}")
+    if points.shape[0] < 1 or points.shape[1] < MIN_POINTS:
+        raise NetworkInputError(
+            f"need at least 1 object and {MIN_POINTS} points per object, got "
+            f"{tuple(points.shape)}; sample {NUM_POINTS} points per object"
+        )
+    if category_index.shape != (points.shape[0],):
+        raise NetworkInputError(
+            f"category_index must have shape ({points.shape[0]},), got "
+            f"{tuple(category_index.shape)}"
+        )
+    if category_index.is_floating_point() or category_index.is_complex():
+        raise NetworkInputError(f"category_index must be integer, got {category_index.dtype}")
+    if bool(((category_index < 0) | (category_index >= NUM_CATEGORIES)).any()):
+        raise NetworkInputError(
+            f"category_index must be in [0, {NUM_CATEGORIES}) (NOCS id - 1), got "
+            f"{category_index.tolist()}"
+        )
+
+
+class GPVNet(nn.Module):
+    """GPV-Pose: points ``(B, N, 3)`` m camera frame + category index ``(B,)`` -> pose and more.
+
+    The only child is ``posenet`` (``PoseNet``), so ``state_dict()`` keys are exactly the
+    ``posenet.*`` keys of the authors' checkpoints.
+
+    ``forward_pose`` keeps a cache of fused, BN-folded weights. It is built lazily on the first
+    ``forward_pose`` call in eval mode and dropped whenever ``train()``/``eval()`` is called,
+    ``load_state_dict`` runs, or any parameter/buffer changes version, device or dtype (checked
+    on every call), so it never goes stale.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.posenet = PoseNet()
+        self._fast_cache: object | None = None
+
+    def forward(self, points: Tensor, category_index: Tensor) -> GPVOutput:
+        """The authors' full forward.
+
+        Args:
+            points: ``(B, N, 3)`` float, metres, camera frame (N = 1028 in the release).
+            category_index: ``(B,)`` long, zero-based category (NOCS id - 1).
+
+        Returns:
+            ``GPVOutput``. Draws ``torch.randperm`` twice (pool_1, pool_2) on the default
+            CPU generator.
+
+        Raises:
+            NetworkInputError: wrong shapes, dtypes or category indices.
+        """
+        validate_inputs(points, category_index)
+        return self.posenet(points, category_index)
+
+    def forward_pose(
+        self, points: Tensor, category_index: Tensor, precision: str = "fp32"
+    ) -> PoseOutput:
+        """Pose outputs only, on the fast inference path (eval mode; no gradients needed).
+
+        Same arguments, random draws and pose meanings as ``forward``. ``precision`` is
+        ``"fp32"`` (compute in the input dtype) or ``"bf16"`` (the large products in bfloat16;
+        outputs in the input dtype). In training mode it falls back to the pose fields of the
+        straightforward computation.
+
+        Raises:
+            NetworkInputError: wrong shapes, dtypes, category indices or precision.
+        """
+        validate_inputs(points, category_index)
+        if precision not in ("fp32", "bf16"):
+            raise NetworkInputError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if precision == "bf16":
+            with torch.autocast(points.device.type, dtype=torch.bfloat16):
+                out = reference_pose(self, points, category_index)
+            return PoseOutput(*(t.to(points.dtype) for t in out))
+        return reference_pose(self, points, category_index)
+
+    def train(self, mode: bool = True) -> GPVNet:
+        """Switch mode; also drops the fast path's cached fused weights."""
+        self._fast_cache = None
+        return super().train(mode)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        self._fast_cache = None
+        super()._load_from_state_dict(*args, **kwargs)
+
+
+def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseOutput:
+    """Pose fields of the straightforward computation (no recon / face heads)."""
+    posenet = net.posenet
+    mean = points.mean(dim=1, keepdim=True)
+    centred = points - mean
+    enc = posenet.face_recon.encode(centred)
+    feat = FaceRecon.point_features(enc, category_index)
+    feat_t = feat.transpose(1, 2)
+    green = posenet.rot_green(feat_t)
+    red = posenet.rot_red(feat_t)
+    ts = posenet.ts(torch.cat([feat, centred], dim=2).transpose(1, 2))
+    return _pose_from_head_outputs(green, red, ts, mean[:, 0, :])

@@ -1,0 +1,122 @@
+"""3D-GCN blocks against naive per-vertex loops written independently here."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from gpv_pose_core import gcn3d
+
+
+def _naive_neighbors(points: torch.Tensor, k: int) -> list[list[list[int]]]:
+    """k nearest other vertices per vertex, by explicit distance sorting (no ties expected)."""
+    out = []
+    for cloud in points.double():
+        rows = []
+        for i in range(cloud.shape[0]):
+            dists = [(float(((cloud[j] - cloud[i]) ** 2).sum()), j) for j in range(cloud.shape[0])]
+            dists.sort()
+            rows.append([j for _, j in dists if j != i][:k])
+        out.append(rows)
+    return out
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm()
+
+
+@pytest.fixture()
+def cloud() -> torch.Tensor:
+    gen = torch.Generator().manual_seed(3)
+    return torch.rand(2, 24, 3, generator=gen, dtype=torch.float64)
+
+
+def test_neighbor_indices_match_sorted_distances(cloud: torch.Tensor) -> None:
+    got = gcn3d.neighbor_indices(cloud, 5)
+    assert got.shape == (2, 24, 5)
+    assert got.tolist() == _naive_neighbors(cloud, 5)
+
+
+def test_nearest_indices_match_argmin(cloud: torch.Tensor) -> None:
+    source = cloud[:, :7]
+    got = gcn3d.nearest_indices(cloud, source)
+    for b in range(2):
+        for i in range(24):
+            d = [float(((cloud[b, i] - source[b, j]) ** 2).sum()) for j in range(7)]
+            assert got[b, i].item() == min(range(7), key=d.__getitem__)
+
+
+def test_surface_conv_matches_loop(cloud: torch.Tensor) -> None:
+    torch.manual_seed(0)
+    conv = gcn3d.SurfaceConv(kernel_num=4, support_num=3).double()
+    index = gcn3d.neighbor_indices(cloud, 4)
+    got = conv(index, cloud)
+    dirs = conv.directions.detach()
+    expected = torch.zeros(2, 24, 4, dtype=torch.float64)
+    for b in range(2):
+        for i in range(24):
+            for c in range(4):
+                total = 0.0
+                for s in range(3):
+                    sup = _unit(dirs[:, s * 4 + c])
+                    best = -math.inf
+                    for j in index[b, i].tolist():
+                        d = _unit(cloud[b, j] - cloud[b, i])
+                        best = max(best, max(0.0, float(d @ sup)))
+                    total += best
+                expected[b, i, c] = total
+    torch.testing.assert_close(got.detach(), expected)
+
+
+def test_graph_conv_matches_loop(cloud: torch.Tensor) -> None:
+    torch.manual_seed(1)
+    cin, cout, sup_n = 5, 3, 2
+    conv = gcn3d.GraphConv(cin, cout, sup_n).double()
+    feats = torch.randn(2, 24, cin, dtype=torch.float64)
+    index = gcn3d.neighbor_indices(cloud, 4)
+    got = conv(index, cloud, feats).detach()
+    w, bias, dirs = (p.detach() for p in (conv.weights, conv.bias, conv.directions))
+    expected = torch.zeros(2, 24, cout, dtype=torch.float64)
+    for b in range(2):
+        for i in range(24):
+            for c in range(cout):
+                value = float(feats[b, i] @ w[:, c] + bias[c])
+                for s in range(sup_n):
+                    col = cout + s * cout + c
+                    sup = _unit(dirs[:, s * cout + c])
+                    best = -math.inf
+                    for j in index[b, i].tolist():
+                        theta = max(0.0, float(_unit(cloud[b, j] - cloud[b, i]) @ sup))
+                        support_value = float(feats[b, j] @ w[:, col] + bias[col])
+                        best = max(best, theta * support_value)
+                    value += best
+                expected[b, i, c] = value
+    torch.testing.assert_close(got, expected)
+
+
+def test_pool_matches_loop_and_draws_randperm(cloud: torch.Tensor) -> None:
+    feats = torch.randn(2, 24, 6, dtype=torch.float64)
+    torch.manual_seed(5)
+    v_pool, f_pool = gcn3d.GraphPool()(cloud, feats)
+    torch.manual_seed(5)
+    keep = torch.randperm(24)[: 24 // 4]
+    neighbors = _naive_neighbors(cloud, 4)
+    assert v_pool.shape == (2, 6, 3) and f_pool.shape == (2, 6, 6)
+    for b in range(2):
+        for out_i, i in enumerate(keep.tolist()):
+            assert torch.equal(v_pool[b, out_i], cloud[b, i])
+            expected = torch.stack([feats[b, j] for j in neighbors[b][i]]).max(dim=0)[0]
+            assert torch.equal(f_pool[b, out_i], expected)
+
+
+def test_gather_rows_matches_indexing() -> None:
+    table = torch.arange(2 * 5 * 3, dtype=torch.float32).reshape(2, 5, 3)
+    index = torch.tensor([[[0, 4], [1, 1]], [[3, 2], [0, 0]]])
+    got = gcn3d.gather_rows(table, index)
+    assert got.shape == (2, 2, 2, 3)
+    for b in range(2):
+        for i in range(2):
+            for j in range(2):
+                assert torch.equal(got[b, i, j], table[b, index[b, i, j]])

@@ -1,0 +1,262 @@
+"""GPVNet: state-dict compatibility, random-draw order, output meanings, fast path equality."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from gpv_pose_core import hardware
+from gpv_pose_core.network import (
+    GPVNet,
+    GPVOutput,
+    NetworkInputError,
+    PoseOutput,
+)
+
+KEY_LIST = Path(__file__).resolve().parents[1] / "data" / "official_state_dict.txt"
+POSE_FIELDS = PoseOutput._fields
+
+
+def _official_keys() -> list[tuple[str, tuple[int, ...]]]:
+    entries = []
+    for line in KEY_LIST.read_text().splitlines():
+        if not line.strip():
+            continue
+        name, shape_text = line.split(" ", 1)
+        dims = shape_text.strip().strip("()").replace(" ", "")
+        shape = tuple(int(d) for d in dims.split(",") if d)
+        entries.append((name, shape))
+    return entries
+
+
+def _randomise_batchnorm(net: nn.Module, seed: int = 0) -> None:
+    """Non-trivial eval-mode BN: random affine parameters and running statistics."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for module in net.modules():
+            if isinstance(module, nn.BatchNorm1d):
+                n = module.num_features
+                module.weight.copy_(torch.rand(n, generator=gen) + 0.5)
+                module.bias.copy_(torch.randn(n, generator=gen) * 0.1)
+                module.running_mean.copy_(torch.randn(n, generator=gen) * 0.05)
+                module.running_var.copy_(torch.rand(n, generator=gen) * 1.5 + 0.25)
+
+
+def _points(batch: int, count: int, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    centre = torch.tensor([0.05, -0.02, 0.7])
+    return torch.randn(batch, count, 3, generator=gen) * torch.tensor([0.05, 0.08, 0.04]) + centre
+
+
+@pytest.fixture(scope="module")
+def net() -> GPVNet:
+    torch.manual_seed(0)
+    model = GPVNet()
+    _randomise_batchnorm(model)
+    return model.eval()
+
+
+def test_state_dict_keys_and_shapes_match_release(net: GPVNet) -> None:
+    ours = [(k, tuple(v.shape)) for k, v in net.state_dict().items()]
+    assert sorted(ours) == sorted(_official_keys())
+    assert len(ours) == 150
+
+
+def test_strict_load_of_release_shaped_state_dict() -> None:
+    gen = torch.Generator().manual_seed(7)
+    state = {}
+    for name, shape in _official_keys():
+        if name.endswith("num_batches_tracked"):
+            state[name] = torch.tensor(123, dtype=torch.long)
+        elif name.endswith("running_var"):
+            state[name] = torch.rand(shape, generator=gen) + 0.5
+        else:
+            state[name] = torch.randn(shape, generator=gen)
+    model = GPVNet()
+    result = model.load_state_dict(state, strict=True)
+    assert not result.missing_keys and not result.unexpected_keys
+    loaded = model.state_dict()
+    for name, value in state.items():
+        assert torch.equal(loaded[name], value), name
+
+
+def test_seeded_forward_is_deterministic_and_uses_two_randperm_draws(net: GPVNet) -> None:
+    points, cats = _points(2, 256), torch.tensor([0, 5])
+    with torch.inference_mode():
+        torch.manual_seed(11)
+        first = net(points, cats)
+        after_forward = torch.rand(4)
+        torch.manual_seed(11)
+        second = net(points, cats)
+        torch.manual_seed(12)
+        other = net(points, cats)
+    for a, b in zip(first, second, strict=True):
+        assert torch.equal(a, b)
+    assert not torch.allclose(first.translation, other.translation)
+    # The random state after a forward is the one after randperm(256) then randperm(64).
+    torch.manual_seed(11)
+    torch.randperm(256)
+    torch.randperm(64)
+    assert torch.equal(after_forward, torch.rand(4))
+
+
+def test_output_shapes_and_units(net: GPVNet) -> None:
+    points, cats = _points(3, 200, seed=1), torch.tensor([1, 2, 3])
+    with torch.inference_mode():
+        out = net(points, cats)
+    assert isinstance(out, GPVOutput)
+    expected = {
+        "rot_y": (3, 3),
+        "rot_x": (3, 3),
+        "conf_y": (3,),
+        "conf_x": (3,),
+        "translation": (3, 3),
+        "size_residual": (3, 3),
+        "recon": (3, 200, 3),
+        "face_normal": (3, 200, 6, 3),
+        "face_distance": (3, 200, 6),
+        "face_confidence": (3, 200, 6),
+    }
+    for field, shape in expected.items():
+        assert tuple(getattr(out, field).shape) == shape, field
+    ones = torch.ones(3)
+    torch.testing.assert_close(out.rot_y.norm(dim=1), ones, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out.rot_x.norm(dim=1), ones, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out.face_normal.norm(dim=-1), torch.ones(3, 200, 6))
+    for conf in (out.conf_y, out.conf_x, out.face_confidence):
+        assert bool(((conf > 0) & (conf < 1)).all())
+
+
+def test_zeroed_heads_give_point_mean_and_zero_recon_offset() -> None:
+    torch.manual_seed(2)
+    model = GPVNet().eval()
+    with torch.no_grad():
+        model.posenet.ts.conv4.weight.zero_()
+        model.posenet.ts.conv4.bias.zero_()
+        last = model.posenet.face_recon.recon_head[3]
+        last.weight.zero_()
+        last.bias.zero_()
+    points, cats = _points(2, 180, seed=4), torch.tensor([4, 0])
+    with torch.inference_mode():
+        out = model(points, cats)
+    mean = points.mean(dim=1)
+    torch.testing.assert_close(out.translation, mean)
+    torch.testing.assert_close(out.size_residual, torch.zeros(2, 3))
+    torch.testing.assert_close(out.recon, mean.unsqueeze(1).expand(2, 180, 3))
+
+
+def test_translation_follows_a_shift_of_the_cloud(net: GPVNet) -> None:
+    points, cats = _points(1, 256, seed=5), torch.tensor([2])
+    shift = torch.tensor([0.3, -0.1, 0.25])
+    with torch.inference_mode():
+        torch.manual_seed(3)
+        base = net(points, cats)
+        torch.manual_seed(3)
+        moved = net(points + shift, cats)
+    # The encoder sees centred points, so only the mean term moves.
+    torch.testing.assert_close(moved.translation, base.translation + shift, atol=1e-5, rtol=0)
+    torch.testing.assert_close(moved.rot_y, base.rot_y, atol=1e-5, rtol=0)
+
+
+def test_category_one_hot_changes_output(net: GPVNet) -> None:
+    points = _points(1, 256, seed=6).expand(2, -1, -1)
+    with torch.inference_mode():
+        torch.manual_seed(0)
+        out = net(points, torch.tensor([0, 3]))
+    assert not torch.allclose(out.translation[0], out.translation[1])
+
+
+@pytest.mark.parametrize("batch,count", [(1, 1028), (3, 300)])
+def test_forward_pose_equals_forward(net: GPVNet, batch: int, count: int) -> None:
+    points = _points(batch, count, seed=batch)
+    cats = torch.arange(batch) % 6
+    with torch.inference_mode():
+        torch.manual_seed(21)
+        full = net(points, cats)
+        after_full = torch.rand(3)
+        torch.manual_seed(21)
+        fast = net.forward_pose(points, cats)
+        after_fast = torch.rand(3)
+    assert isinstance(fast, PoseOutput)
+    assert torch.equal(after_full, after_fast)
+    for field in POSE_FIELDS:
+        torch.testing.assert_close(
+            getattr(fast, field), getattr(full, field), atol=2e-5, rtol=1e-4, msg=field
+        )
+
+
+def test_forward_pose_cache_follows_weight_changes() -> None:
+    torch.manual_seed(4)
+    model = GPVNet().eval()
+    _randomise_batchnorm(model, seed=3)
+    points, cats = _points(1, 200, seed=8), torch.tensor([1])
+    with torch.inference_mode():
+        torch.manual_seed(0)
+        model.forward_pose(points, cats)
+    with torch.no_grad():
+        model.posenet.ts.conv4.bias.add_(0.5)
+        model.posenet.face_recon.bn2.running_mean.add_(0.1)
+    with torch.inference_mode():
+        torch.manual_seed(0)
+        fast = model.forward_pose(points, cats)
+        torch.manual_seed(0)
+        full = model(points, cats)
+    torch.testing.assert_close(fast.translation, full.translation, atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(fast.rot_x, full.rot_x, atol=2e-5, rtol=1e-4)
+
+
+def test_forward_pose_float64(net: GPVNet) -> None:
+    model64 = GPVNet().eval()
+    model64.load_state_dict(net.state_dict())
+    model64 = model64.double()
+    points, cats = _points(2, 256, seed=9).double(), torch.tensor([0, 1])
+    with torch.inference_mode():
+        torch.manual_seed(1)
+        full = model64(points, cats)
+        torch.manual_seed(1)
+        fast = model64.forward_pose(points, cats)
+    assert fast.translation.dtype == torch.float64
+    for field in POSE_FIELDS:
+        torch.testing.assert_close(getattr(fast, field), getattr(full, field), msg=field)
+
+
+@pytest.mark.skipif(not hardware.cpu_supports_amx_bf16(), reason="CPU lacks AMX-BF16")
+def test_forward_pose_bf16_close_to_fp32() -> None:
+    torch.manual_seed(0)
+    model = GPVNet().eval()
+    points, cats = _points(2, 1028, seed=10), torch.tensor([2, 4])
+    with torch.inference_mode():
+        torch.manual_seed(5)
+        ref = model.forward_pose(points, cats)
+        torch.manual_seed(5)
+        low = model.forward_pose(points, cats, precision="bf16")
+    cos_y = (ref.rot_y * low.rot_y.float()).sum(dim=1).clamp(-1, 1)
+    cos_x = (ref.rot_x * low.rot_x.float()).sum(dim=1).clamp(-1, 1)
+    assert float(torch.rad2deg(torch.arccos(cos_y)).max()) < 0.5
+    assert float(torch.rad2deg(torch.arccos(cos_x)).max()) < 0.5
+    assert float((ref.translation - low.translation.float()).abs().max()) < 2e-3
+
+
+@pytest.mark.parametrize(
+    "points,cats",
+    [
+        (torch.zeros(2, 300), torch.tensor([0, 0])),
+        (torch.zeros(1, 300, 2), torch.tensor([0])),
+        (torch.zeros(1, 50, 3), torch.tensor([0])),
+        (torch.zeros(1, 300, 3, dtype=torch.long), torch.tensor([0])),
+        (torch.zeros(2, 300, 3), torch.tensor([0])),
+        (torch.zeros(1, 300, 3), torch.tensor([6])),
+        (torch.zeros(1, 300, 3), torch.tensor([-1])),
+        (torch.zeros(1, 300, 3), torch.tensor([0.0])),
+    ],
+)
+def test_bad_inputs_raise_network_input_error(
+    net: GPVNet, points: torch.Tensor, cats: torch.Tensor
+) -> None:
+    with pytest.raises(NetworkInputError):
+        net(points, cats)
+    with pytest.raises(NetworkInputError):
+        net.forward_pose(points, cats)
