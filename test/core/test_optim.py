@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -92,7 +93,8 @@ def test_ranger_reduces_a_quadratic_and_resumes_exactly():
     run(opt_a, w_a, 9)
     w_b = torch.nn.Parameter(w_a.detach().clone())
     opt_b = Ranger([w_b], lr=0.05)
-    opt_b.load_state_dict(opt_a.state_dict())
+    # A deep copy, as a checkpoint file is: state_dict() returns references to live tensors.
+    opt_b.load_state_dict(copy.deepcopy(opt_a.state_dict()))
     run(opt_a, w_a, 9)
     run(opt_b, w_b, 9)
     torch.testing.assert_close(w_a, w_b, rtol=0, atol=0)
