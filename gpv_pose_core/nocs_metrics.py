@@ -230,8 +230,12 @@ def pose_errors(
 
 
 def descending_order(values: np.ndarray) -> np.ndarray:
-    """Indices sorting ``values`` high to low like the reference (ties: later index first)."""
-    return np.argsort(np.asarray(values), kind="stable")[::-1]
+    """Indices sorting ``values`` high to low exactly as the reference does.
+
+    ``np.argsort(values)[::-1]`` with numpy's default sort on the given dtype: the order of tied
+    values is then the reference's own (it matters for AP when scores tie).
+    """
+    return np.argsort(np.asarray(values))[::-1]
 
 
 def match_by_iou(
@@ -259,6 +263,8 @@ def match_by_iou(
     num_pred, num_gt = overlaps.shape
     gt_matches = -np.ones((len(thres), num_gt), dtype=np.int64)
     pred_matches = -np.ones((len(thres), num_pred), dtype=np.int64)
+    if num_pred == 0 or num_gt == 0:
+        return gt_matches, pred_matches
     same_class = np.asarray(pred_class_ids)[:, None] == np.asarray(gt_class_ids)[None, :]
     for i in range(num_pred):
         order = descending_order(overlaps[i])
@@ -303,7 +309,7 @@ def match_by_pose(
     same_class = np.asarray(pred_class_ids)[:, None] == np.asarray(gt_class_ids)[None, :]
     # "error > threshold" rejects; written as ~(>) so a nan error is accepted like the reference.
     for i in range(num_pred):
-        order = np.argsort(errors[i].sum(axis=-1), kind="stable")
+        order = np.argsort(errors[i].sum(axis=-1))
         err = errors[i, order]
         ok = (
             (gt_matches[..., order] < 0)
@@ -388,6 +394,16 @@ def _as_vector(value: Any, count: int, key: str, dtype: Any) -> np.ndarray:
     return arr
 
 
+def _as_scores(value: Any, count: int) -> np.ndarray:
+    # The float dtype is kept: the reference sorts the scores in the dtype of the file.
+    arr = np.asarray(value if value is not None else np.zeros(0)).reshape(-1)
+    if not np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float64)
+    if arr.shape != (count,):
+        raise ResultFormatError(f"pred_scores has {arr.size} values, expected {count}")
+    return arr
+
+
 def normalize_result_entry(entry: Mapping[str, Any]) -> dict[str, Any]:
     """Validate one NOCS result dict and return it with numpy arrays of fixed shapes.
 
@@ -431,7 +447,7 @@ def normalize_result_entry(entry: Mapping[str, Any]) -> dict[str, Any]:
         pred_class_ids=pred_ids,
         pred_RTs=_as_rts(entry["pred_RTs"], num_pred, "pred_RTs"),
         pred_scales=_as_rows(entry["pred_scales"], num_pred, 3, "pred_scales", np.float64),
-        pred_scores=_as_vector(entry["pred_scores"], num_pred, "pred_scores", np.float64),
+        pred_scores=_as_scores(entry["pred_scores"], num_pred),
         pred_bboxes=(
             np.zeros((num_pred, 4), dtype=np.int64)
             if entry.get("pred_bboxes") is None
@@ -605,7 +621,10 @@ def compute_nocs_aps(
             y_only = (category.id in _Y_SYMMETRIC_IDS) | ((category.id == _MUG_ID) & (handle == 0))
             y_only = np.broadcast_to(y_only, handle.shape)
 
-            overlaps = iou_3d(p_rts, p_scales, g_rts, g_scales, y_only, corrected=corrected_iou)
+            # The reference stores IoU as float32 before comparing it with the thresholds.
+            overlaps = iou_3d(
+                p_rts, p_scales, g_rts, g_scales, y_only, corrected=corrected_iou
+            ).astype(np.float32)
             _, p_match = match_by_iou(overlaps, p_cls, g_cls, iou_thres)
             iou_pred[index].append(p_match)
             iou_scores[index].append(p_scores)
