@@ -1,0 +1,525 @@
+"""``PoseEstimator``: depth image + panoptic label image + intrinsics -> 6D poses and sizes.
+
+Inputs of a frame:
+
+- ``depth``: ``(H, W)`` uint16 (or any integer type) in units of ``depth_scale`` metres, or a
+  float image in metres; 0 / NaN / inf mean "no measurement";
+- ``instances``: ``(H, W)`` integer label image, ``value = category_id * 1000 +
+  instance_number``, 0 = background, category ids 1..6 (REFERENCE §1: bottle, bowl, camera,
+  can, laptop, mug);
+- ``K``: ``(3, 3)`` pinhole camera matrix in pixels.
+
+Outputs are in the camera optical frame (x right, y down, z forward): ``rotation`` maps object
+coordinates to camera coordinates (column vectors), ``translation`` is the object centre in
+metres, ``size`` the full box extents along the object's x, y, z in metres.
+
+All valid objects of a frame go through ``network.forward_pose`` as one batch under
+``torch.inference_mode()``. Per-object problems (empty or tiny mask, no valid depth, unknown
+category) skip that object with a reason (``FrameResult.skipped``); frame-level problems raise
+:class:`EstimatorInputError`.
+
+Precision: ``"fp32"``; ``"bf16"`` (autocast to bfloat16; on a CPU without AMX it still works,
+only slower); ``"auto"`` = bf16 on CUDA devices that support it and on CPUs where
+``gpv_pose_core.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise. Importing this module
+changes no global torch setting; ``num_threads`` sets ``torch.set_num_threads`` only when given.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
+from gpv_pose_core.checkpoints import (
+    CheckpointError,
+    default_checkpoint_path,
+    load_network,
+    read_metadata,
+)
+from gpv_pose_core.geometry import recover_pose, symmetric_y_only
+from gpv_pose_core.sampling import (
+    DEFAULT_MAX_DEPTH_M,
+    DEFAULT_MIN_DEPTH_M,
+    DEFAULT_MIN_POINTS,
+    DEFAULT_NUM_POINTS,
+    DEFAULT_OUTLIER_MAD_FACTOR,
+    DEFAULT_OUTLIER_MIN_BAND_M,
+    SamplingError,
+    depth_to_metres,
+    label_pixel_groups,
+    sample_points_from_pixels,
+    validate_intrinsics,
+)
+
+if TYPE_CHECKING:
+    from torch import nn
+
+__all__ = [
+    "EstimatorInputError",
+    "ObjectPose",
+    "SkippedObject",
+    "FrameResult",
+    "PoseBatch",
+    "PoseEstimator",
+    "resolve_precision",
+    "LABEL_CATEGORY_FACTOR",
+]
+
+#: ``label = category_id * LABEL_CATEGORY_FACTOR + instance_number``.
+LABEL_CATEGORY_FACTOR = 1000
+Precision = Literal["fp32", "bf16", "auto"]
+_CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
+
+
+class EstimatorInputError(ValueError):
+    """Frame-level input the estimator cannot use (shapes, types, intrinsics)."""
+
+
+@dataclass(frozen=True)
+class ObjectPose:
+    """The pose and size of one object.
+
+    Attributes:
+        category: category name ("bottle", ...).
+        category_id: NOCS id 1..6.
+        instance_label: the object's value in the label image.
+        rotation: ``(3, 3)`` float64 object -> camera rotation (det +1).
+        translation: ``(3,)`` float64 metres, object centre in the camera frame.
+        size: ``(3,)`` float64 metres, full box extents along the object's x, y, z.
+        conf_y: network confidence of the object y axis, (0, 1).
+        conf_x: network confidence of the object x axis, (0, 1); for rotationally symmetric
+            categories it did not enter the rotation.
+        num_points: valid depth points of the object (after outlier removal) that the network's
+            input points were drawn from.
+    """
+
+    category: str
+    category_id: int
+    instance_label: int
+    rotation: np.ndarray
+    translation: np.ndarray
+    size: np.ndarray
+    conf_y: float
+    conf_x: float
+    num_points: int
+
+    def matrix(self) -> np.ndarray:
+        """``(4, 4)`` float64 homogeneous object -> camera transform (metres)."""
+        transform = np.eye(4)
+        transform[:3, :3] = self.rotation
+        transform[:3, 3] = self.translation
+        return transform
+
+
+@dataclass(frozen=True)
+class SkippedObject:
+    """An object of the label image that got no pose, and why (a sentence for a warning)."""
+
+    instance_label: int
+    category_id: int
+    reason: str
+
+
+@dataclass
+class FrameResult:
+    """Everything ``estimate_frame`` found.
+
+    Attributes:
+        poses: one :class:`ObjectPose` per estimated object, ascending ``instance_label``.
+        skipped: objects without a pose, ascending ``instance_label``.
+        timings_ms: ``"sampling"`` (labels -> points), ``"network"`` (network + pose
+            recovery), ``"total"`` (the whole call), milliseconds.
+    """
+
+    poses: list[ObjectPose]
+    skipped: list[SkippedObject]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class PoseBatch(NamedTuple):
+    """Poses of a batch of point sets, numpy arrays.
+
+    Attributes:
+        rotation: ``(B, 3, 3)`` float64 object -> camera rotations.
+        translation: ``(B, 3)`` float64 metres, camera frame.
+        size: ``(B, 3)`` float64 metres, full extents.
+        conf_y: ``(B,)`` float64 y-axis confidences.
+        conf_x: ``(B,)`` float64 x-axis confidences.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    size: np.ndarray
+    conf_y: np.ndarray
+    conf_x: np.ndarray
+
+
+class _FloatPose(NamedTuple):
+    rot_y: Tensor
+    rot_x: Tensor
+    conf_y: Tensor
+    conf_x: Tensor
+    translation: Tensor
+    size_residual: Tensor
+
+
+def _cpu_has_amx_bf16() -> bool:
+    try:
+        from gpv_pose_core.hardware import cpu_supports_amx_bf16
+    except ImportError:  # the hardware module is optional for this decision
+        return False
+    return bool(cpu_supports_amx_bf16())
+
+
+def resolve_precision(precision: str, device: torch.device) -> Literal["fp32", "bf16"]:
+    """Turn ``"fp32" | "bf16" | "auto"`` into the precision used on ``device`` (module doc)."""
+    if precision not in ("fp32", "bf16", "auto"):
+        raise EstimatorInputError(f"precision must be 'fp32', 'bf16' or 'auto', got {precision!r}")
+    if precision != "auto":
+        return precision  # type: ignore[return-value]
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    if device.type == "cpu":
+        return "bf16" if _cpu_has_amx_bf16() else "fp32"
+    return "fp32"
+
+
+class PoseEstimator:
+    """Category-level 6D pose and size of every labelled object of a depth frame.
+
+    Args:
+        network: a ``GPVNet`` (moved to ``device`` and put in eval mode).
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:1"`` or a ``torch.device``.
+        precision: ``"fp32"``, ``"bf16"`` or ``"auto"`` (module docstring).
+        num_points: points per object fed to the network (1028 as trained).
+        min_points: objects with fewer valid depth points are skipped.
+        max_objects: at most this many objects per frame (the largest masks); the others are
+            skipped with a reason. None: no limit.
+        seed: None: random sampling and the network's random pooling draw from fresh entropy
+            (and torch's global generator). An int: every call is deterministic, each object's
+            points are drawn from a generator seeded by ``(seed, instance_label)`` (so an object
+            gets the same points whatever else is in the frame) and the network runs under
+            ``torch.manual_seed(seed)`` inside ``torch.random.fork_rng`` (the global state is
+            restored afterwards).
+        min_depth_m, max_depth_m, outlier_mad_factor, outlier_min_band_m: sampling settings
+            (see :mod:`gpv_pose_core.sampling`).
+        num_threads: if given, ``torch.set_num_threads(num_threads)`` (a process-wide setting).
+    """
+
+    def __init__(
+        self,
+        network: nn.Module,
+        device: str | torch.device = "cpu",
+        precision: Precision = "auto",
+        num_points: int = DEFAULT_NUM_POINTS,
+        min_points: int = DEFAULT_MIN_POINTS,
+        max_objects: int | None = None,
+        seed: int | None = None,
+        min_depth_m: float = DEFAULT_MIN_DEPTH_M,
+        max_depth_m: float = DEFAULT_MAX_DEPTH_M,
+        outlier_mad_factor: float | None = DEFAULT_OUTLIER_MAD_FACTOR,
+        outlier_min_band_m: float = DEFAULT_OUTLIER_MIN_BAND_M,
+        num_threads: int | None = None,
+    ) -> None:
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError) as err:
+            raise EstimatorInputError(f"bad device {device!r}: {err}") from None
+        self.precision = resolve_precision(precision, self.device)
+        if num_points < 1:
+            raise EstimatorInputError(f"num_points must be >= 1, got {num_points}")
+        if min_points < 1:
+            raise EstimatorInputError(f"min_points must be >= 1, got {min_points}")
+        if max_objects is not None and max_objects < 1:
+            raise EstimatorInputError(f"max_objects must be >= 1 or None, got {max_objects}")
+        if seed is not None and (not isinstance(seed, int) or seed < 0):
+            raise EstimatorInputError(f"seed must be a non-negative int or None, got {seed!r}")
+        if num_threads is not None:
+            if num_threads < 1:
+                raise EstimatorInputError(f"num_threads must be >= 1, got {num_threads}")
+            torch.set_num_threads(num_threads)
+        if not callable(getattr(network, "forward_pose", None)):
+            raise EstimatorInputError(
+                f"network must be a GPVNet (with forward_pose), got {type(network).__name__}"
+            )
+        self.network = network.to(self.device).eval()
+        self.num_points = int(num_points)
+        self.min_points = int(min_points)
+        self.max_objects = max_objects
+        self.seed = seed
+        self.min_depth_m = float(min_depth_m)
+        self.max_depth_m = float(max_depth_m)
+        self.outlier_mad_factor = outlier_mad_factor
+        self.outlier_min_band_m = float(outlier_min_band_m)
+        self.checkpoint_metadata: dict[str, Any] = {}
+        self._rng = np.random.default_rng()
+        self._mean_sizes_m = torch.from_numpy(mean_sizes_m()).to(self.device)
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | os.PathLike[str] | None = None,
+        device: str | torch.device = "cpu",
+        precision: Precision = "auto",
+        **kwargs: Any,
+    ) -> PoseEstimator:
+        """Load a checkpoint (:func:`gpv_pose_core.checkpoints.load_network`) and wrap it.
+
+        Args:
+            path: ours (safetensors) or the authors' ``.pth``; None = the packaged default
+                model (``default_checkpoint_path()``).
+            device, precision, kwargs: as :class:`PoseEstimator`.
+
+        Raises:
+            CheckpointError: no packaged model (when ``path`` is None) or a bad file.
+        """
+        if path is None:
+            path = default_checkpoint_path()
+            if not path.is_file():
+                raise CheckpointError(
+                    f"no default model is packaged with this install (looked for {path}); "
+                    "pass a checkpoint path: one written by `gpv-pose train` or the authors' "
+                    "GPV-Pose .pth"
+                )
+        estimator = cls(load_network(path, device=device), device, precision, **kwargs)
+        estimator.checkpoint_metadata = read_metadata(path)
+        return estimator
+
+    # -- points -> poses -------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def _network_context(self) -> Iterator[None]:
+        with contextlib.ExitStack() as stack:
+            if self.seed is not None:
+                devices = [self.device] if self.device.type == "cuda" else []
+                stack.enter_context(torch.random.fork_rng(devices=devices))
+                torch.manual_seed(self.seed)
+            stack.enter_context(torch.inference_mode())
+            if self.precision == "bf16":
+                stack.enter_context(torch.autocast(self.device.type, dtype=torch.bfloat16))
+            yield
+
+    def _run(self, points: Tensor, category_index: Tensor) -> PoseBatch:
+        with self._network_context():
+            output = self.network.forward_pose(points, category_index)
+        with torch.inference_mode():
+            pose = _FloatPose(
+                output.rot_y.float(),
+                output.rot_x.float(),
+                output.conf_y.float(),
+                output.conf_x.float(),
+                output.translation.float(),
+                output.size_residual.float(),
+            )
+            recovered = recover_pose(
+                pose, category_index, self._mean_sizes_m, symmetric_y_only(category_index)
+            )
+            arrays = [
+                t.to("cpu", torch.float64).numpy()
+                for t in (
+                    recovered.rotation,
+                    recovered.translation,
+                    recovered.size,
+                    pose.conf_y,
+                    pose.conf_x,
+                )
+            ]
+        return PoseBatch(*arrays)
+
+    def estimate_points(
+        self, points: np.ndarray | Tensor, category_index: np.ndarray | Tensor
+    ) -> PoseBatch:
+        """Poses of point sets the caller already has.
+
+        Args:
+            points: ``(B, N, 3)`` metres, camera frame (N = ``num_points`` as trained).
+            category_index: ``(B,)`` 0-based category index (NOCS id - 1).
+
+        Returns:
+            :class:`PoseBatch` of numpy arrays.
+
+        Raises:
+            EstimatorInputError: bad shapes or category indices.
+        """
+        points_t = torch.as_tensor(points)
+        index_t = torch.as_tensor(category_index)
+        if points_t.ndim != 3 or points_t.shape[-1] != 3:
+            raise EstimatorInputError(f"points must be (B, N, 3), got {tuple(points_t.shape)}")
+        if not points_t.is_floating_point():
+            raise EstimatorInputError(f"points must be floating point, got {points_t.dtype}")
+        if index_t.shape != points_t.shape[:1] or index_t.is_floating_point():
+            raise EstimatorInputError(
+                f"category_index must be ({points_t.shape[0]},) integers to match points, got "
+                f"{tuple(index_t.shape)} {index_t.dtype}"
+            )
+        if index_t.numel() and (int(index_t.min()) < 0 or int(index_t.max()) >= len(CATEGORIES)):
+            raise EstimatorInputError(
+                f"category_index must lie in 0..{len(CATEGORIES) - 1} (NOCS id - 1), got "
+                f"{index_t.tolist()}"
+            )
+        if points_t.shape[0] == 0:
+            empty = np.zeros((0,))
+            return PoseBatch(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)), empty, empty)
+        points_t = points_t.to(self.device, torch.float32)
+        index_t = index_t.to(self.device, torch.long)
+        return self._run(points_t, index_t)
+
+    # -- frames ----------------------------------------------------------------------------
+
+    def _check_frame(
+        self, depth: np.ndarray, instances: np.ndarray, K: np.ndarray, depth_scale: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        depth = np.asarray(depth)
+        instances = np.asarray(instances)
+        if depth.ndim != 2:
+            raise EstimatorInputError(f"depth must be a 2-D (H, W) image, got shape {depth.shape}")
+        if instances.ndim != 2:
+            raise EstimatorInputError(
+                f"instances must be a 2-D (H, W) label image, got shape {instances.shape} (a "
+                "colour image? labels are category_id * 1000 + instance, one channel)"
+            )
+        if depth.shape != instances.shape:
+            raise EstimatorInputError(
+                f"depth is {depth.shape} but instances is {instances.shape}: both must come from "
+                "the same (registered) camera image"
+            )
+        if not np.issubdtype(instances.dtype, np.integer):
+            raise EstimatorInputError(
+                f"instances must be an integer label image, got dtype {instances.dtype}"
+            )
+        try:
+            depth_m = depth_to_metres(depth, depth_scale)
+            K_arr = validate_intrinsics(K)
+        except SamplingError as err:
+            raise EstimatorInputError(str(err)) from None
+        return depth_m, instances, K_arr
+
+    def _object_rng(self, label: int) -> np.random.Generator:
+        if self.seed is None:
+            return self._rng
+        return np.random.default_rng((self.seed, label))
+
+    def estimate_frame(
+        self,
+        depth: np.ndarray,
+        instances: np.ndarray,
+        K: np.ndarray,
+        depth_scale: float = 0.001,
+    ) -> FrameResult:
+        """Poses of all labelled objects of one frame, plus the skipped ones and timings.
+
+        Args:
+            depth: ``(H, W)`` integer depth in ``depth_scale`` metres, or float metres.
+            instances: ``(H, W)`` integer labels ``category_id * 1000 + instance``, 0 background.
+            K: ``(3, 3)`` camera matrix, pixels.
+            depth_scale: metres per integer depth unit (0.001: millimetres).
+
+        Returns:
+            :class:`FrameResult`.
+
+        Raises:
+            EstimatorInputError: not 2-D, shapes differ, non-integer labels, bad K or depth_scale.
+        """
+        start = time.perf_counter()
+        depth_m, labels, K_arr = self._check_frame(depth, instances, K, depth_scale)
+        depth_flat = depth_m.reshape(-1)
+        width = depth_m.shape[1]
+        skipped: list[SkippedObject] = []
+        candidates: list[tuple[int, int, np.ndarray]] = []
+        for label, pixel_index in label_pixel_groups(labels).items():
+            category_id = label // LABEL_CATEGORY_FACTOR
+            if label < 0 or category_id not in _CATEGORY_BY_ID:
+                skipped.append(
+                    SkippedObject(
+                        label,
+                        category_id,
+                        f"label {label} has category id {category_id} (label // 1000), not one "
+                        f"of 1..6; labels must be category_id * 1000 + instance_number",
+                    )
+                )
+                continue
+            candidates.append((label, category_id, pixel_index))
+        if self.max_objects is not None and len(candidates) > self.max_objects:
+            by_size = sorted(candidates, key=lambda c: -c[2].size)
+            kept = {c[0] for c in by_size[: self.max_objects]}
+            for label, category_id, pixel_index in candidates:
+                if label not in kept:
+                    skipped.append(
+                        SkippedObject(
+                            label,
+                            category_id,
+                            f"more than max_objects={self.max_objects} objects in the frame and "
+                            f"this mask ({pixel_index.size} pixels) is not among the largest",
+                        )
+                    )
+            candidates = [c for c in candidates if c[0] in kept]
+
+        points_list: list[np.ndarray] = []
+        accepted: list[tuple[int, int, int]] = []
+        for label, category_id, pixel_index in candidates:
+            try:
+                points, count = sample_points_from_pixels(
+                    depth_flat,
+                    pixel_index,
+                    width,
+                    K_arr,
+                    num_points=self.num_points,
+                    min_points=self.min_points,
+                    rng=self._object_rng(label),
+                    min_depth_m=self.min_depth_m,
+                    max_depth_m=self.max_depth_m,
+                    outlier_mad_factor=self.outlier_mad_factor,
+                    outlier_min_band_m=self.outlier_min_band_m,
+                )
+            except SamplingError as err:
+                skipped.append(SkippedObject(label, category_id, str(err)))
+                continue
+            points_list.append(points)
+            accepted.append((label, category_id, count))
+        sampled = time.perf_counter()
+
+        poses: list[ObjectPose] = []
+        if accepted:
+            points_t = torch.from_numpy(np.stack(points_list)).to(self.device)
+            index_t = torch.tensor([c - 1 for _, c, _ in accepted], device=self.device)
+            batch = self._run(points_t, index_t)
+            for i, (label, category_id, count) in enumerate(accepted):
+                poses.append(
+                    ObjectPose(
+                        category=_CATEGORY_BY_ID[category_id].name,
+                        category_id=category_id,
+                        instance_label=label,
+                        rotation=batch.rotation[i],
+                        translation=batch.translation[i],
+                        size=batch.size[i],
+                        conf_y=float(batch.conf_y[i]),
+                        conf_x=float(batch.conf_x[i]),
+                        num_points=count,
+                    )
+                )
+        done = time.perf_counter()
+        skipped.sort(key=lambda s: s.instance_label)
+        timings = {
+            "sampling": (sampled - start) * 1e3,
+            "network": (done - sampled) * 1e3,
+            "total": (done - start) * 1e3,
+        }
+        return FrameResult(poses=poses, skipped=skipped, timings_ms=timings)
+
+    def estimate(
+        self,
+        depth: np.ndarray,
+        instances: np.ndarray,
+        K: np.ndarray,
+        depth_scale: float = 0.001,
+    ) -> list[ObjectPose]:
+        """The poses of :meth:`estimate_frame` (skipped objects are dropped silently)."""
+        return self.estimate_frame(depth, instances, K, depth_scale).poses
