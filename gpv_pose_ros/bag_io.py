@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 import shutil
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -31,6 +32,7 @@ __all__ = [
     "BagMessage",
     "BagReader",
     "BagWriter",
+    "cdr_header",
     "cdr_to_message",
     "message_class",
     "message_to_cdr",
@@ -99,6 +101,26 @@ def cdr_to_message(raw: bytes | memoryview, msgtype: str) -> Any:
     from rclpy.serialization import deserialize_message
 
     return deserialize_message(bytes(raw), message_class(msgtype))
+
+
+def cdr_header(raw: bytes | memoryview) -> tuple[int, str]:
+    """(stamp ns, frame_id) of a serialized message whose first field is a ``std_msgs/Header``.
+
+    Reads only the first bytes of the CDR payload (no full deserialization), so large images can
+    be sorted and synchronised cheaply. Valid for Image, CameraInfo, PoseArray, PoseStamped, ...
+
+    Raises:
+        BagError: the payload is too short or not plain CDR.
+    """
+    data = memoryview(raw)
+    if len(data) < 16 or data[0] != 0 or data[1] not in (0, 1):
+        raise BagError("payload is not CDR starting with a std_msgs/Header")
+    order = "<" if data[1] == 1 else ">"
+    sec, nanosec, length = struct.unpack_from(order + "iII", data, 4)
+    if length < 1 or 16 + length > len(data):
+        raise BagError("payload is too short for its header frame_id")
+    frame_id = bytes(data[16 : 16 + length - 1]).decode("utf-8", errors="replace")
+    return int(sec) * 1_000_000_000 + int(nanosec), frame_id
 
 
 def stamp_to_ns(stamp: Any) -> int:

@@ -14,6 +14,7 @@ from gpv_pose_ros.bag_io import (
     BagError,
     BagReader,
     BagWriter,
+    cdr_header,
     cdr_to_message,
     message_class,
     message_to_cdr,
@@ -194,3 +195,16 @@ def test_type_name_helpers():
     with pytest.raises(BagError, match="malformed"):
         message_class("Image")
     assert stamp_to_ns(ns_to_stamp(12_000_000_007)) == 12_000_000_007
+
+
+def test_cdr_header_reads_stamp_and_frame_id_without_deserializing():
+    for frame_id in ("", "a", "camera_depth_optical_frame"):
+        msg = _image(1_700_000_123_456_789_012, np.zeros((2, 2), np.uint16))
+        msg.header.frame_id = frame_id
+        assert cdr_header(message_to_cdr(msg)) == (1_700_000_123_456_789_012, frame_id)
+        info = CameraInfo()
+        info.header.stamp = Time(sec=3, nanosec=4)
+        info.header.frame_id = frame_id
+        assert cdr_header(message_to_cdr(info)) == (3_000_000_004, frame_id)
+    with pytest.raises(BagError, match="not CDR"):
+        cdr_header(b"\x01\x02")
