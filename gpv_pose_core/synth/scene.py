@@ -60,7 +60,8 @@ class SceneConfig:
             mimics a segmenter: negative erodes, positive dilates (into background only).
             (0, 0) = exact masks.
         noise: the depth-sensor noise model.
-        model_points: number of surface points of each model stored in ``SceneObject``.
+        model_points: number of surface points of each model stored in ``SceneObject``
+            (0 = none).
     """
 
     split: str = "train"
@@ -95,6 +96,8 @@ class SceneConfig:
                 f"need 0 <= distractors_min <= distractors_max, got {self.distractors_min}, "
                 f"{self.distractors_max}"
             )
+        if self.objects_max > 254:
+            raise SynthError(f"objects_max {self.objects_max} > 254: NOCS masks are uint8")
         if not self.categories:
             raise SynthError("SceneConfig.categories is empty: give NOCS ids 1..6")
         for category_id in self.categories:
@@ -234,6 +237,21 @@ def _morph_masks(
     return out
 
 
+def _model_points(
+    mesh: trimesh.Trimesh, count: int, rng: np.random.Generator
+) -> np.ndarray | None:
+    """(count, 3) float32 surface samples (object frame, metres) including the 6 extreme
+    vertices along +-x, +-y, +-z, so the samples span the model's exact box; None if count < 7."""
+    if count < 7:
+        return None
+    vertices = np.asarray(mesh.vertices)
+    extremes = vertices[np.concatenate([vertices.argmin(0), vertices.argmax(0)])]
+    sampled, _ = trimesh.sample.sample_surface(
+        mesh, count - len(extremes), seed=int(rng.integers(0, 2**31))
+    )
+    return np.concatenate([np.asarray(sampled), extremes]).astype(np.float32)
+
+
 def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticScene:
     """Generate one random scene; a deterministic function of ``(seed, config)``.
 
@@ -352,12 +370,7 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
             if shape.category_id == 6
             else True
         )
-        points = None
-        if config.model_points > 0:
-            sampled, _ = trimesh.sample.sample_surface(
-                shape.mesh, config.model_points, seed=int(rng.integers(0, 2**31))
-            )
-            points = np.asarray(sampled, dtype=np.float32)
+        points = _model_points(shape.mesh, config.model_points, rng)
         objects.append(
             SceneObject(
                 category_id=shape.category_id,
@@ -376,6 +389,11 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
         instances = _morph_masks(
             instances, [o.instance_label for o in objects], rng, config.mask_morph_px
         )
+        present = set(np.unique(instances).tolist())
+        for obj in objects:
+            if obj.instance_label not in present:
+                obj.visible_pixels = 0
+        objects = [o for o in objects if o.instance_label in present]
     depth_mm = apply_sensor_noise(render.depth_m, render.cos_incidence, rng, config.noise)
     cam_pose = np.eye(4)
     cam_pose[:3, :3] = cam_to_world
