@@ -93,7 +93,7 @@ def fit_plane_lsq(
     points: Tensor,
     weights: Tensor,
     frame: Tensor | None = None,
-    ridge: float = 1e-6,
+    ridge: float = 1e-9,
 ) -> Planes:
     """Weighted least-squares plane through points (supp. Eq. 11-13).
 
@@ -103,8 +103,8 @@ def fit_plane_lsq(
     With ``frame=None`` this is Eq. 13 in the camera frame itself; passing a frame whose third
     axis is roughly the plane normal keeps the fit well conditioned for planes that contain the
     camera z direction (where Eq. 13 in camera coordinates has no solution). Centring does not
-    change the solution, only the conditioning. A small ridge (relative to the trace of
-    ``C^T W C``) keeps the solve finite for degenerate input (all weights zero, collinear
+    change the solution, only the conditioning. A small ridge (relative to the spread of the
+    points, plus 1e-12; it pulls the slopes towards the frame's third axis) keeps the solve finite for degenerate input (all weights zero, collinear
     points); then the plane's normal falls back to the frame's third axis.
 
     Args:
@@ -147,8 +147,8 @@ def fit_plane_lsq(
     normal_matrix = design.transpose(-1, -2) @ weighted  # C^T W C  (..., 3, 3)
     rhs = weighted.transpose(-1, -2) @ target  # C^T W b  (..., 3, 1)
     eye = torch.eye(3, dtype=points.dtype, device=points.device)
-    trace = normal_matrix.diagonal(dim1=-2, dim2=-1).sum(-1)
-    damping = (ridge * trace / 3.0 + 1e-12).unsqueeze(-1).unsqueeze(-1)
+    spread = normal_matrix[..., 0, 0] + normal_matrix[..., 1, 1]
+    damping = (ridge * spread + 1e-12).unsqueeze(-1).unsqueeze(-1)
     solution = torch.linalg.solve(normal_matrix + damping * eye, rhs).squeeze(-1)
     a_x, a_y, a_d = solution.unbind(-1)
     raw = torch.stack([-a_x, -a_y, torch.ones_like(a_x)], dim=-1)
@@ -191,7 +191,7 @@ def fit_box_planes(
     face_normal: Tensor,
     face_distance: Tensor,
     weights: Tensor,
-    ridge: float = 1e-6,
+    ridge: float = 1e-9,
 ) -> Planes:
     """Planes of all box faces from the point-wise votes (paper Sec. 3.3, supp. Sec. 2).
 
