@@ -1,0 +1,199 @@
+"""``gpv-pose replay``: offline over a small synthetic bag, error maths, JSON lines format."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gpv_pose_core.categories import category_by_name
+from gpv_pose_core.checkpoints import save_checkpoint
+from gpv_pose_core.network import GPVNet
+from gpv_pose_ros import replay, synth_bag
+from gpv_pose_ros.bag_io import BagReader, cdr_header
+
+# Known network outputs: zero last-layer weights, chosen biases (rotation = identity,
+# translation = point mean + T_BIAS_M, size = category mean size + SIZE_BIAS_M).
+T_BIAS_M = np.array([0.01, -0.02, 0.03])
+SIZE_BIAS_M = np.array([0.005, 0.010, -0.004])
+
+
+def known_output_checkpoint(path) -> None:
+    """A GPVNet checkpoint whose pose outputs do not depend on the points (see module top)."""
+    torch.manual_seed(0)
+    net = GPVNet().eval()
+    with torch.no_grad():
+        heads = net.posenet
+        for head, axis in ((heads.rot_green, [0.0, 1.0, 0.0]), (heads.rot_red, [1.0, 0.0, 0.0])):
+            head.conv4.weight.zero_()
+            head.conv4.bias.copy_(torch.tensor([3.0, *axis]))
+        heads.ts.conv4.weight.zero_()
+        heads.ts.conv4.bias.copy_(torch.tensor([*T_BIAS_M, *SIZE_BIAS_M], dtype=torch.float32))
+    save_checkpoint(path, net)
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    root = tmp_path_factory.mktemp("replay")
+    bag = root / "bag"
+    synth_bag.write_synth_bag(bag, frames=2, rate_hz=5.0, objects=2, seed=5)
+    checkpoint = root / "known.safetensors"
+    known_output_checkpoint(checkpoint)
+    return root, bag, checkpoint
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser()
+    replay.add_arguments(parser)
+    return parser.parse_args([str(a) for a in argv])
+
+
+def _bag_frames(bag):
+    """stamp -> (depth mm, labels, K) decoded independently of replay's code."""
+    out = {}
+    with BagReader(bag) as reader:
+        msgs = [m for m in reader.messages(["/depth/image", "/instances", "/depth/camera_info"])]
+    for m in msgs:
+        msg = m.to_message()
+        entry = out.setdefault(m.timestamp_ns, {})
+        if m.topic == "/depth/camera_info":
+            entry["K"] = np.array(msg.k).reshape(3, 3)
+        else:
+            arr = np.frombuffer(bytes(msg.data), "<u2").reshape(msg.height, msg.width)
+            entry["depth" if m.topic == "/depth/image" else "labels"] = arr
+    return out
+
+
+def test_offline_replay_json_and_output_bag(small_bag, capsys):
+    root, bag, checkpoint = small_bag
+    out_json, out_bag = root / "poses.jsonl", root / "out_bag"
+    args = _parse([bag, "--checkpoint", checkpoint, "--precision", "fp32",
+                   "--json", out_json, "--output", out_bag])
+    assert replay.run(args) == 0
+    printed = capsys.readouterr().out
+    assert "2 synchronised frames" in printed
+    assert "errors against ground truth" in printed and "NOCS AP" in printed
+
+    lines = out_json.read_text().splitlines()
+    frames = _bag_frames(bag)
+    assert len(lines) == len(frames) == 2
+    for line, (stamp_ns, data) in zip(lines, sorted(frames.items()), strict=True):
+        record = json.loads(line)
+        assert set(record) == {"stamp", "frame_id", "objects"}
+        assert record["stamp"] == pytest.approx(stamp_ns / 1e9, abs=1e-6)
+        assert record["frame_id"] == synth_bag.DEFAULT_FRAME_ID
+        labels = data["labels"]
+        present = [int(v) for v in np.unique(labels) if v]
+        assert sorted(o["instance_label"] for o in record["objects"]) == present
+        K, depth_m = data["K"], data["depth"].astype(np.float64) / 1000.0
+        for obj in record["objects"]:
+            assert set(obj) == {"category", "instance_label", "rotation", "translation", "size"}
+            category = category_by_name(obj["category"])
+            assert obj["instance_label"] // 1000 == category.id
+            np.testing.assert_allclose(obj["rotation"], np.eye(3), atol=1e-5)
+            np.testing.assert_allclose(
+                obj["size"], np.array(category.mean_size_m) + SIZE_BIAS_M, atol=1e-5
+            )
+            # translation = mean of the object's back-projected depth points + bias
+            v, u = np.nonzero((labels == obj["instance_label"]) & (depth_m > 0))
+            z = depth_m[v, u]
+            points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1)
+            np.testing.assert_allclose(
+                obj["translation"], points.mean(0) + T_BIAS_M, atol=0.01
+            )
+
+    with BagReader(out_bag) as reader:
+        assert set(reader.topics) == {"/gpv_pose/poses", "/gpv_pose/pose", "/gpv_pose/markers"}
+        poses = list(reader.messages(["/gpv_pose/poses"]))
+    assert [cdr_header(m.raw)[0] for m in poses] == sorted(frames)
+    first = poses[0].to_message()
+    assert len(first.poses) == len(json.loads(lines[0])["objects"])
+
+
+def test_offline_without_packaged_model_says_so(small_bag, capsys, monkeypatch, tmp_path):
+    _, bag, _ = small_bag
+    from gpv_pose_core import checkpoints
+
+    monkeypatch.setattr(checkpoints, "default_checkpoint_path", lambda: tmp_path / "none.st")
+    assert replay.run(_parse([bag])) == 2
+    assert "--checkpoint" in capsys.readouterr().err
+
+
+def test_missing_topic_is_reported(small_bag, capsys):
+    _, bag, checkpoint = small_bag
+    assert replay.run(_parse([bag, "--checkpoint", checkpoint, "--depth-topic", "/nope"])) == 1
+    err = capsys.readouterr().err
+    assert "/nope" in err and "/depth/image [sensor_msgs/msg/Image]" in err
+
+
+def test_synchronised_frames_pair_by_stamp(small_bag):
+    _, bag, _ = small_bag
+    frames = replay.synchronised_frames(bag, replay.InputTopics())
+    assert [f.stamp_ns for f in frames] == sorted(_bag_frames(bag))
+    for f in frames:
+        assert cdr_header(f.depth_raw)[0] == cdr_header(f.labels_raw)[0] == f.stamp_ns
+
+
+def _rot_y(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rot_x(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def test_rotation_error_symmetry_rule():
+    spin = _rot_y(math.radians(70))
+    tilt = _rot_x(math.radians(20))
+    for name in ("bottle", "bowl", "can"):
+        assert replay.rotation_error_deg(spin, np.eye(3), name) == pytest.approx(0.0, abs=1e-6)
+        assert replay.rotation_error_deg(tilt, np.eye(3), name) == pytest.approx(20.0)
+    assert replay.rotation_error_deg(spin, np.eye(3), "camera") == pytest.approx(70.0)
+    assert replay.rotation_error_deg(spin, np.eye(3), "mug", True) == pytest.approx(70.0)
+    assert replay.rotation_error_deg(spin, np.eye(3), "mug", None) == pytest.approx(70.0)
+    assert replay.rotation_error_deg(spin, np.eye(3), "mug", False) == pytest.approx(0.0, abs=1e-6)
+
+
+def _rec(category, label, t=(0, 0, 1), size=(0.1, 0.1, 0.1), rot=None, handle=None):
+    return replay.ObjectRecord(category, label, np.eye(3) if rot is None else rot,
+                               np.array(t, float), np.array(size, float), handle)
+
+
+def test_match_frame_and_summary():
+    truth = [_rec("mug", 6001, handle=False), _rec("camera", 3001), _rec("can", 4001)]
+    predicted = [
+        _rec("mug", 6001, t=(0.03, 0, 1), rot=_rot_y(1.0)),  # handle hidden: spin is free
+        _rec("camera", 3001, t=(0, 0.04, 1), size=(0.12, 0.1, 0.1), rot=_rot_x(0.1)),
+        _rec("bowl", 2001),  # no such ground truth
+    ]
+    errors, missed, extra = replay.match_frame(predicted, truth)
+    assert (missed, extra) == (1, 1)
+    by_cat = {e.category: e for e in errors}
+    assert by_cat["mug"].rotation_deg == pytest.approx(0.0, abs=1e-6)
+    assert by_cat["mug"].translation_cm == pytest.approx(3.0)
+    assert by_cat["camera"].rotation_deg == pytest.approx(math.degrees(0.1))
+    assert by_cat["camera"].size_cm == pytest.approx(2.0 / 3.0)
+    summary = replay.ErrorSummary()
+    summary.add(predicted, truth)
+    table = summary.per_category()
+    assert table["all"]["count"] == 2
+    assert table["all"]["translation_cm_mean"] == pytest.approx(3.5)
+    assert "matched 2" in summary.format_table()
+
+
+def test_json_line_format():
+    frame = replay.FrameRecord(1_700_000_000_250_000_000, "cam", [_rec("can", 4002, t=(1, 2, 3))])
+    record = json.loads(replay.frame_to_json_line(frame))
+    assert record == {
+        "stamp": pytest.approx(1_700_000_000.25),
+        "frame_id": "cam",
+        "objects": [{"category": "can", "instance_label": 4002,
+                     "rotation": np.eye(3).tolist(), "translation": [1.0, 2.0, 3.0],
+                     "size": [0.1, 0.1, 0.1]}],
+    }
