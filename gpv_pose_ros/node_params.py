@@ -1,0 +1,201 @@
+"""The node's parameters: names, defaults, descriptions, validation, and a frozen dataclass.
+
+Set them with ``--ros-args -p name:=value`` or a YAML file (``config/gpv_pose.yaml``, a
+``/**: ros__parameters:`` block, passed with ``--ros-args --params-file FILE``). They are read
+once at start-up and are read-only afterwards (restart the node to change them).
+
+``category_id_map`` is a list of ``"from:to"`` strings, e.g. ``["7:1", "9:6", "3:0"]``: the
+category part (``label // 1000``) of each incoming label ``from`` becomes ``to``; ``to = 0`` turns
+those pixels into background. Use it when a segmenter's class ids differ from NOCS ids
+(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+__all__ = [
+    "NodeParams",
+    "ParameterError",
+    "PARAMETER_DESCRIPTIONS",
+    "parse_category_id_map",
+    "declare_node_parameters",
+]
+
+
+class ParameterError(ValueError):
+    """A node parameter with an invalid value; the message names it and the allowed values."""
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """The node's configuration (see ``PARAMETER_DESCRIPTIONS`` for each field)."""
+
+    checkpoint: str = ""
+    device: str = "cpu"
+    precision: str = "auto"
+    num_points: int = 1028
+    min_valid_points: int = 50
+    max_objects: int = 0
+    category_id_map: tuple[str, ...] = ()
+    label_8bit_mode: str = "category"
+    sync_slop_s: float = 0.02
+    sync_queue_size: int = 5
+    qos_depth: int = 5
+    qos_reliability: str = "best_effort"
+    publish_overlay: bool = False
+    warning_throttle_s: float = 5.0
+    diagnostics_period_s: float = 1.0
+    seed: int = -1
+
+    @property
+    def category_map(self) -> dict[int, int]:
+        """``category_id_map`` parsed into ``{from_id: to_id}``."""
+        return parse_category_id_map(self.category_id_map)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> NodeParams:
+        """Build and validate from ``{name: value}`` (missing names keep their defaults).
+
+        Raises:
+            ParameterError: an unknown name or an invalid value.
+        """
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ParameterError(f"unknown parameters {unknown}: known are {sorted(known)}")
+        data = dict(values)
+        if data.get("category_id_map") is None:
+            data.pop("category_id_map", None)
+        else:
+            data["category_id_map"] = tuple(str(v) for v in data["category_id_map"])
+        defaults = cls()
+        for name, value in list(data.items()):
+            data[name] = _coerce(name, value, getattr(defaults, name))
+        params = cls(**data)
+        params.validate()
+        return params
+
+    def validate(self) -> None:
+        """Raise ParameterError naming the first invalid value."""
+        if self.precision not in ("auto", "fp32", "bf16", "fp16"):
+            raise ParameterError(
+                f"precision={self.precision!r}: use 'auto', 'fp32', 'bf16' or 'fp16'")
+        if self.qos_reliability not in ("best_effort", "reliable"):
+            raise ParameterError(
+                f"qos_reliability={self.qos_reliability!r}: use 'best_effort' or 'reliable'")
+        if self.label_8bit_mode not in ("category", "panoptic"):
+            raise ParameterError(
+                f"label_8bit_mode={self.label_8bit_mode!r}: use 'category' or 'panoptic'")
+        for name, low in (("num_points", 1), ("min_valid_points", 1), ("max_objects", 0),
+                          ("sync_queue_size", 1), ("qos_depth", 1)):
+            if int(getattr(self, name)) < low:
+                raise ParameterError(f"{name}={getattr(self, name)!r} must be >= {low}")
+        for name in ("sync_slop_s", "warning_throttle_s"):
+            if not float(getattr(self, name)) >= 0.0:
+                raise ParameterError(f"{name}={getattr(self, name)!r} must be >= 0 seconds")
+        if not self.diagnostics_period_s > 0.0:
+            raise ParameterError(
+                f"diagnostics_period_s={self.diagnostics_period_s!r} must be > 0 seconds")
+        parse_category_id_map(self.category_id_map)
+
+
+PARAMETER_DESCRIPTIONS: dict[str, str] = {
+    "checkpoint": "model file (.safetensors of ours or the authors' .pth); '' = packaged model",
+    "device": "torch device for inference, e.g. 'cpu' or 'cuda:0'",
+    "precision": "inference precision: auto | fp32 | bf16 | fp16 (auto: bf16 where the CPU has "
+                 "AMX, else fp32)",
+    "num_points": "points sampled per object mask (the network was trained with 1028)",
+    "min_valid_points": "objects whose mask has fewer valid depth pixels are skipped (warning)",
+    "max_objects": "largest number of objects per frame (largest masks first); 0 = no limit",
+    "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
+                       "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
+    "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "
+                       "category) or 'panoptic' (value = category_id*1000+instance)",
+    "sync_slop_s": "largest stamp difference between a depth and a label image of one frame (s)",
+    "sync_queue_size": "messages per input stream waiting for a partner",
+    "qos_depth": "subscription history depth",
+    "qos_reliability": "subscription reliability: best_effort (sensor data, default) | reliable",
+    "publish_overlay": "always publish ~/overlay (else only while it has subscribers)",
+    "warning_throttle_s": "the same kind of warning is logged at most once per this period (s)",
+    "diagnostics_period_s": "period of /diagnostics messages (s)",
+    "seed": "seed of the point sampling (reproducible results); -1 = unseeded",
+}
+
+
+def _coerce(name: str, value: Any, default: Any) -> Any:
+    """Convert ``value`` to the type of ``default`` (ints are accepted for float parameters)."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ParameterError(f"{name}={value!r} must be true or false")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParameterError(f"{name}={value!r} must be an integer")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParameterError(f"{name}={value!r} must be a number")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ParameterError(f"{name}={value!r} must be a string")
+        return value
+    return value
+
+
+def parse_category_id_map(entries: Any) -> dict[int, int]:
+    """Parse ``["from:to", ...]`` into ``{from: to}`` (ids are integers >= 0, from >= 1).
+
+    Raises:
+        ParameterError: an entry that is not ``"int:int"``, a negative id or a repeated ``from``.
+    """
+    out: dict[int, int] = {}
+    for entry in entries or ():
+        text = str(entry).strip()
+        parts = text.split(":")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            src, dst = int(parts[0]), int(parts[1])
+        except ValueError:
+            raise ParameterError(
+                f"category_id_map entry {entry!r} is not 'from:to' with integer ids, "
+                "e.g. '7:1'") from None
+        if src < 1 or dst < 0 or src > 65 or dst > 65:
+            raise ParameterError(
+                f"category_id_map entry {entry!r}: ids must be 1..65 (from) and 0..65 (to)")
+        if src in out:
+            raise ParameterError(f"category_id_map maps category {src} twice")
+        out[src] = dst
+    return out
+
+
+def declare_node_parameters(node: Any) -> NodeParams:
+    """Declare every parameter on ``node`` (an rclpy Node) read-only, and read them.
+
+    Raises:
+        ParameterError: an invalid value was given.
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.parameter import Parameter
+
+    defaults = NodeParams()
+    values: dict[str, Any] = {}
+    for f in fields(NodeParams):
+        default = getattr(defaults, f.name)
+        descriptor = ParameterDescriptor(
+            description=PARAMETER_DESCRIPTIONS[f.name],
+            read_only=True,
+            # float parameters also accept integers ("-p sync_slop_s:=1"); checked in _coerce
+            dynamic_typing=isinstance(default, float),
+        )
+        if f.name == "category_id_map":
+            # An empty list has no ROS type; declare the type and treat "unset" as empty.
+            declared = node.declare_parameter(f.name, Parameter.Type.STRING_ARRAY, descriptor)
+            values[f.name] = list(declared.value) if declared.value is not None else []
+        else:
+            values[f.name] = node.declare_parameter(f.name, default, descriptor).value
+    return NodeParams.from_mapping(values)
