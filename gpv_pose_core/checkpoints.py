@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import struct
 import tempfile
 import zipfile
@@ -274,13 +275,23 @@ def _read_safetensors(path: Path) -> dict[str, Tensor]:
         ) from None
 
 
+def _refusal_reason(err: Exception) -> str:
+    """The informative line of torch's weights_only refusal (it names the offending global)."""
+    lines = [re.sub(r"\x1b\[[0-9;]*m", "", line).strip() for line in str(err).splitlines()]
+    lines = [line for line in lines if line]
+    for line in lines:
+        if "Unsupported" in line or "GLOBAL" in line:
+            return line
+    return lines[0] if lines else type(err).__name__
+
+
 def _read_torch(path: Path) -> dict[str, Tensor]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         raise CheckpointError(
             f"checkpoint {path} holds more than tensors and plain containers, so it was not "
-            f"loaded (torch.load weights_only=True refused: {str(err).splitlines()[0]}); "
+            f"loaded (torch.load weights_only=True refused it: {_refusal_reason(err)}); "
             "re-save just the state dict: torch.save(model.state_dict(), path)"
         ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
