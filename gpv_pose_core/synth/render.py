@@ -63,22 +63,27 @@ def render_scene(
     """
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    mesh = trimesh.Trimesh(vertices_cam_m, faces, process=False, validate=False)
+    vertices = np.asarray(vertices_cam_m, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
     rays = camera_rays(K, width, height)
-    origins = np.zeros_like(rays)
     intersector = RayMeshIntersector(mesh, scale_to_box=False)
-    tri, ray, loc = intersector.intersects_id(
-        origins, rays, multiple_hits=False, return_locations=True
-    )
+    face_index = np.asarray(intersector.intersects_first(np.zeros_like(rays), rays), np.int64)
+    hit = np.nonzero(face_index >= 0)[0]
+    tri = face_index[hit]
+    # Exact depth from the hit triangle's plane (Embree works in float32): the ray is
+    # t * (x, y, 1) from the camera centre, so t is the z depth: t = n.v0 / n.ray.
+    v0 = vertices[faces[tri, 0]]
+    normals = np.cross(vertices[faces[tri, 1]] - v0, vertices[faces[tri, 2]] - v0)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    ray_hit = rays[hit]
+    n_dot_ray = np.einsum("ij,ij->i", normals, ray_hit)
+    safe = np.where(np.abs(n_dot_ray) > 1e-12, n_dot_ray, 1e-12)
     n = width * height
     depth = np.zeros(n)
-    face_index = np.full(n, -1, dtype=np.int64)
     cos_incidence = np.zeros(n)
-    depth[ray] = loc[:, 2]
-    face_index[ray] = tri
-    normals = mesh.face_normals[tri]
-    directions = rays[ray] / np.linalg.norm(rays[ray], axis=1, keepdims=True)
-    cos_incidence[ray] = np.abs(np.einsum("ij,ij->i", normals, directions))
+    depth[hit] = np.einsum("ij,ij->i", normals, v0) / safe
+    cos_incidence[hit] = np.abs(n_dot_ray) / np.linalg.norm(ray_hit, axis=1)
     shape = (height, width)
     return RenderResult(
         depth.reshape(shape), face_index.reshape(shape), cos_incidence.reshape(shape)

@@ -30,8 +30,10 @@ from gpv_pose_core.categories import category_by_id, mean_sizes_m
 
 __all__ = [
     "SPLITS",
+    "STYLE_RANGES",
     "ShapeModel",
     "SynthError",
+    "draw_style",
     "make_shape",
     "make_distractor",
     "split_uniform",
@@ -84,6 +86,61 @@ def split_uniform(rng: np.random.Generator, low: float, high: float, split: str)
     bin_index = offset + 2 * int(rng.integers(0, _PARTITION_BINS // 2))
     width = (high - low) / _PARTITION_BINS
     return float(low + width * (bin_index + rng.uniform(0.0, 1.0)))
+
+
+# Style-parameter ranges per category: name -> (low, high). Every value is drawn with
+# split_uniform, so train and test shapes never share one.
+STYLE_RANGES: dict[int, dict[str, tuple[float, float]]] = {
+    1: {  # bottle
+        "neck_radius": (0.22, 0.55),  # fraction of body radius
+        "neck_length": (0.08, 0.35),  # fraction of height
+        "shoulder_length": (0.06, 0.3),
+        "shoulder_power": (0.5, 2.5),  # <1 round, >1 conical
+        "waist": (-0.1, 0.08),  # body radius change at mid height
+        "base_bevel": (0.02, 0.1),
+    },
+    2: {  # bowl
+        "foot_radius": (0.3, 0.6),  # fraction of rim radius
+        "wall_power": (0.35, 1.2),  # rim-to-foot curvature
+        "thickness": (0.004, 0.01),  # metres
+        "foot_height": (0.0, 0.08),  # fraction of height
+    },
+    3: {  # camera
+        "body_depth": (0.3, 0.55),  # fraction of z
+        "hump_height": (0.08, 0.22),  # fraction of y
+        "lens_radius": (0.55, 0.9),  # fraction of the largest fit
+        "lens_steps": (0.0, 1.0),  # lens ring profile
+        "grip": (0.1, 0.25),  # fraction of x
+    },
+    4: {  # can
+        "top_taper": (0.02, 0.12),  # fraction of height
+        "top_inset": (0.06, 0.16),  # fraction of radius
+        "bottom_taper": (0.01, 0.06),
+        "rim_height": (0.002, 0.006),  # metres
+    },
+    5: {  # laptop
+        "lid_angle_deg": (100.0, 150.0),  # between base and lid
+        "depth_ratio": (0.58, 0.72),  # base depth / width
+        "base_thickness": (0.012, 0.028),
+        "lid_thickness": (0.004, 0.01),
+        "bezel": (0.006, 0.02),
+    },
+    6: {  # mug
+        "thickness": (0.003, 0.008),
+        "taper": (-0.12, 0.12),  # top radius change
+        "handle_span": (0.45, 0.8),  # fraction of height
+        "handle_shape": (0.6, 1.6),  # squareness of the loop
+        "tube_radius": (0.003, 0.007),
+    },
+}
+
+
+def draw_style(category_id: int, rng: np.random.Generator, split: str) -> dict[str, float]:
+    """Draw all style parameters of a category (see ``STYLE_RANGES``) for ``split``."""
+    return {
+        name: split_uniform(rng, low, high, split)
+        for name, (low, high) in STYLE_RANGES[category_id].items()
+    }
 
 
 def revolve_profile(profile_ry: np.ndarray, sections: int = _SECTIONS) -> trimesh.Trimesh:
@@ -165,14 +222,7 @@ def _jittered_size(category_id: int, rng: np.random.Generator, round_xz: bool) -
 def _bottle(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh], dict]:
     size = _jittered_size(1, rng, round_xz=True)
     radius, height = size[0] / 2.0, size[1]
-    p = {
-        "neck_radius": split_uniform(rng, 0.22, 0.55, split),  # fraction of body radius
-        "neck_length": split_uniform(rng, 0.08, 0.35, split),  # fraction of height
-        "shoulder_length": split_uniform(rng, 0.06, 0.3, split),
-        "shoulder_power": split_uniform(rng, 0.5, 2.5, split),  # <1 round, >1 conical
-        "waist": split_uniform(rng, -0.1, 0.08, split),  # body radius change at mid height
-        "base_bevel": split_uniform(rng, 0.02, 0.1, split),
-    }
+    p = draw_style(1, rng, split)
     y0, y1 = -height / 2.0, height / 2.0
     neck_r = radius * p["neck_radius"]
     lip_h = 0.012 * height / 0.22
@@ -196,12 +246,7 @@ def _bottle(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh]
 def _bowl(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh], dict]:
     size = _jittered_size(2, rng, round_xz=True)
     radius, height = size[0] / 2.0, size[1]
-    p = {
-        "foot_radius": split_uniform(rng, 0.3, 0.6, split),  # fraction of rim radius
-        "wall_power": split_uniform(rng, 0.35, 1.2, split),  # rim-to-foot curvature
-        "thickness": split_uniform(rng, 0.004, 0.01, split),  # metres
-        "foot_height": split_uniform(rng, 0.0, 0.08, split),  # fraction of height
-    }
+    p = draw_style(2, rng, split)
     y0, y1 = -height / 2.0, height / 2.0
     foot_r = radius * p["foot_radius"]
     foot_h = p["foot_height"] * height
@@ -221,12 +266,7 @@ def _bowl(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh], 
 def _can(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh], dict]:
     size = _jittered_size(4, rng, round_xz=True)
     radius, height = size[0] / 2.0, size[1]
-    p = {
-        "top_taper": split_uniform(rng, 0.02, 0.12, split),  # fraction of height
-        "top_inset": split_uniform(rng, 0.06, 0.16, split),  # fraction of radius
-        "bottom_taper": split_uniform(rng, 0.01, 0.06, split),
-        "rim_height": split_uniform(rng, 0.002, 0.006, split),  # metres
-    }
+    p = draw_style(4, rng, split)
     y0, y1 = -height / 2.0, height / 2.0
     top_r = radius * (1.0 - p["top_inset"])
     profile = [
@@ -275,13 +315,7 @@ def _handle_tube(
 def _mug(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh], dict]:
     size = _jittered_size(6, rng, round_xz=False)
     radius, height = size[2] / 2.0, size[1]
-    p = {
-        "thickness": split_uniform(rng, 0.003, 0.008, split),
-        "taper": split_uniform(rng, -0.12, 0.12, split),  # top radius change
-        "handle_span": split_uniform(rng, 0.45, 0.8, split),  # fraction of height
-        "handle_shape": split_uniform(rng, 0.6, 1.6, split),  # squareness of the loop
-        "tube_radius": split_uniform(rng, 0.003, 0.007, split),
-    }
+    p = draw_style(6, rng, split)
     tube = p["tube_radius"]
     reach = max(size[0] / 2.0, radius * (1.0 + max(p["taper"], 0.0)) + 2.0 * tube + 0.004)
     y0, y1 = -height / 2.0, height / 2.0
@@ -310,13 +344,7 @@ def _laptop(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh]
     mean = mean_sizes_m()[4].astype(np.float64)
     scale = float(np.clip(np.exp(rng.normal(0.0, 0.12)), 0.75, 1.3))
     width = mean[0] * scale * float(np.clip(np.exp(rng.normal(0.0, 0.06)), 0.85, 1.15))
-    p = {
-        "lid_angle_deg": split_uniform(rng, 100.0, 150.0, split),  # between base and lid
-        "depth_ratio": split_uniform(rng, 0.58, 0.72, split),  # base depth / width
-        "base_thickness": split_uniform(rng, 0.012, 0.028, split),
-        "lid_thickness": split_uniform(rng, 0.004, 0.01, split),
-        "bezel": split_uniform(rng, 0.006, 0.02, split),
-    }
+    p = draw_style(5, rng, split)
     depth = width * p["depth_ratio"]
     tb, tl = p["base_thickness"], p["lid_thickness"]
     base = _box((width, tb, depth), (0.0, tb / 2.0, 0.0))
@@ -339,13 +367,7 @@ def _laptop(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh]
 def _camera(rng: np.random.Generator, split: str) -> tuple[list[trimesh.Trimesh], dict]:
     size = _jittered_size(3, rng, round_xz=False)
     sx, sy, sz = size
-    p = {
-        "body_depth": split_uniform(rng, 0.3, 0.55, split),  # fraction of z
-        "hump_height": split_uniform(rng, 0.08, 0.22, split),  # fraction of y
-        "lens_radius": split_uniform(rng, 0.55, 0.9, split),  # fraction of the largest fit
-        "lens_steps": split_uniform(rng, 0.0, 1.0, split),  # lens ring profile
-        "grip": split_uniform(rng, 0.1, 0.25, split),  # fraction of x
-    }
+    p = draw_style(3, rng, split)
     body_d = sz * p["body_depth"]
     body_h = sy * (1.0 - p["hump_height"])
     z_back = -sz / 2.0
