@@ -188,3 +188,84 @@ class GraphPool(nn.Module):
         pooled = gather_rows(features, index).max(dim=2)[0]
         keep = pool_sample_indices(points.shape[1], points.device)
         return points[:, keep, :], pooled[:, keep, :]
+
+
+# --------------------------------------------------------------------------------------------
+# Inference kernels: the same operations restructured for speed (no autograd needed).
+#
+# The reference formulation materialises (B, N, K, S * C) tensors (hundreds of MB for a batch
+# of objects). These kernels flatten the batch into rows and walk over row chunks so that the
+# neighbour x support x channel intermediate of one chunk stays in cache. They use
+# max_j ReLU(x_j) == ReLU(max_j x_j) (exact in floating point) and compute the same products as
+# the reference, so results agree to float rounding of the final sums.
+
+_CHUNK_ELEMENTS = 1 << 18  # about 1 MiB of fp32 per chunk intermediate
+
+
+def _chunk_rows(per_row: int) -> int:
+    return max(1, _CHUNK_ELEMENTS // max(per_row, 1))
+
+
+def flat_neighbor_index(index: Tensor) -> Tensor:
+    """Turn per-cloud indices ``(B, V, K)`` into row indices ``(B * V, K)`` of ``(B * V, C)``.
+
+    The row offset of cloud b is ``b * V_source`` where ``V_source`` is taken equal to ``V``.
+    """
+    batch, count, k = index.shape
+    offsets = torch.arange(batch, device=index.device).view(batch, 1, 1) * count
+    return (index + offsets).reshape(batch * count, k)
+
+
+def surface_conv_rows(directions: Tensor, support_unit: Tensor, support_num: int) -> Tensor:
+    """Surface convolution on flattened rows (same result as ``SurfaceConv``).
+
+    Args:
+        directions: ``(R, K, 3)`` unit neighbour directions per row (vertex).
+        support_unit: ``(3, S * C)`` normalised support directions (support-major columns).
+        support_num: S.
+
+    Returns:
+        ``(R, C)`` = sum over supports of max over neighbours of ReLU(d . s).
+    """
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    out = directions.new_empty(rows, width)
+    step = _chunk_rows(k * width)
+    for start in range(0, rows, step):
+        theta = torch.matmul(directions[start : start + step], support_unit)
+        torch.amax(theta, dim=1, out=out[start : start + step])
+    out.clamp_(min=0)
+    return out.view(rows, support_num, width // support_num).sum(dim=1)
+
+
+def graph_conv_rows(
+    directions: Tensor,
+    row_index: Tensor,
+    support_features: Tensor,
+    support_unit: Tensor,
+    support_num: int,
+) -> Tensor:
+    """Support part of ``GraphConv`` on flattened rows.
+
+    Args:
+        directions: ``(R, K, 3)`` unit neighbour directions per row.
+        row_index: ``(R, K)`` long, rows of ``support_features`` that are each row's neighbours.
+        support_features: ``(R', S * C)`` the support columns of ``X @ weights + bias``.
+        support_unit: ``(3, S * C)`` normalised support directions.
+        support_num: S.
+
+    Returns:
+        ``(R, C)`` = sum over supports of max over neighbours of ReLU(d . s) * feature; add the
+        centre part to get the graph convolution.
+    """
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    out = directions.new_empty(rows, width)
+    step = _chunk_rows(k * width)
+    for start in range(0, rows, step):
+        stop = min(start + step, rows)
+        theta = torch.matmul(directions[start:stop], support_unit).clamp_(min=0)
+        gathered = support_features.index_select(0, row_index[start:stop].reshape(-1))
+        theta.mul_(gathered.view(stop - start, k, width))
+        torch.amax(theta, dim=1, out=out[start:stop])
+    return out.view(rows, support_num, width // support_num).sum(dim=1)

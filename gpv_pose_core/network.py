@@ -380,11 +380,10 @@ class GPVNet(nn.Module):
         validate_inputs(points, category_index)
         if precision not in ("fp32", "bf16"):
             raise NetworkInputError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
-        if precision == "bf16":
-            with torch.autocast(points.device.type, dtype=torch.bfloat16):
-                out = reference_pose(self, points, category_index)
-            return PoseOutput(*(t.to(points.dtype) for t in out))
-        return reference_pose(self, points, category_index)
+        with torch.no_grad():
+            if self.training:
+                return reference_pose(self, points, category_index)
+            return fast_pose(self, points, category_index, precision)
 
     def train(self, mode: bool = True) -> GPVNet:
         """Switch mode; also drops the fast path's cached fused weights."""
@@ -408,3 +407,251 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
     red = posenet.rot_red(feat_t)
     ts = posenet.ts(torch.cat([feat, centred], dim=2).transpose(1, 2))
     return _pose_from_head_outputs(green, red, ts, mean[:, 0, :])
+
+
+# --------------------------------------------------------------------------------------------
+# Fast inference path.
+#
+# What it changes against ``reference_pose`` (results equal to float rounding in fp32):
+# - no conv1d_block / recon_head / face_head (poses do not need them);
+# - both pooling draws are made up front (pool_1 then pool_2, nothing random in between in
+#   eval mode); the pooling's 4-neighbour max is computed only at the kept vertices, with the
+#   kNN distances of the level the pooling works on (the same values the reference recomputes);
+# - the graph convolutions run on row chunks (``gcn3d.*_rows``), never materialising the
+#   (B, N, K, S * C) tensors;
+# - eval-mode BatchNorm is folded into the 1x1 convolutions; the three heads' first layers are
+#   one product, split by input level: W F = W01 [f0 f1 p] + gather1(W23 [f2 f3]) at N / 4
+#   + gather2(W4 f4 + W_onehot + b) at N / 16 (every point takes exactly one level-2 row, so
+#   the one-hot column and bias ride along there), evaluated chunk by chunk together with the
+#   heads' second layers so that the (rows, 3072) activations stay in cache.
+# ``precision="bf16"`` runs the head products (first and second layers) in bfloat16; kNN,
+# directions and the graph convolutions stay in the input dtype.
+
+_HEAD_WIDTH = 1024
+_HEAD_ROWS_PER_CHUNK = 512
+
+
+class _FoldedHead(NamedTuple):
+    w2: Tensor  # (1024, 256) x @ w2 + b2, BN folded
+    b2: Tensor
+    w3: Tensor  # (256, 256)
+    b3: Tensor
+    w4: Tensor  # (256, k)
+    b4: Tensor
+
+
+class _FastWeights(NamedTuple):
+    key: tuple[object, ...]
+    units: tuple[Tensor, ...]  # normalised support directions of conv_0 .. conv_4
+    conv_w: tuple[Tensor, ...]  # weights of conv_1 .. conv_4, (Cin, (S + 1) * C)
+    conv_b: tuple[Tensor, ...]
+    bn_scale: tuple[Tensor, ...]  # face_recon bn1 .. bn3 as y = x * scale + shift
+    bn_shift: tuple[Tensor, ...]
+    w01p: Tensor  # (128 + 128 + 3, 3072) first layers on f0, f1, centred points
+    w23: Tensor  # (512, 3072) on f2, f3
+    w4: Tensor  # (512, 3072) on f4
+    onehot_bias: Tensor  # (6, 3072) one-hot column + folded bias, per category
+    heads: tuple[_FoldedHead, ...]  # rot_green, rot_red, ts
+    low: tuple[Tensor, ...] | None  # bf16 copies: w01p, w23, w4, w2 of each head
+
+
+def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
+    """Eval-mode BN as ``y = x * scale + shift``."""
+    if bn.running_var is None or bn.running_mean is None:
+        raise NetworkInputError("forward_pose needs BatchNorm running statistics")
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -bn.running_mean * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias
+    return scale, shift
+
+
+def _fold(conv: nn.Conv1d, bn: nn.BatchNorm1d | None) -> tuple[Tensor, Tensor]:
+    """A 1x1 Conv1d (+ eval BN) as ``x @ w + b`` with ``w (Cin, Cout)``."""
+    weight = conv.weight[:, :, 0]
+    bias = conv.bias if conv.bias is not None else weight.new_zeros(weight.shape[0])
+    if bn is not None:
+        scale, shift = _bn_affine(bn)
+        weight = weight * scale[:, None]
+        bias = bias * scale + shift
+    return weight.t().contiguous(), bias.contiguous()
+
+
+def _cache_key(net: nn.Module) -> tuple[object, ...]:
+    tensors = list(net.parameters()) + list(net.buffers())
+    return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+
+
+def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _FastWeights:
+    enc = net.posenet.face_recon
+    convs = (enc.conv_1, enc.conv_2, enc.conv_3, enc.conv_4)
+    units = tuple(F.normalize(c.directions, dim=0).contiguous() for c in (enc.conv_0, *convs))
+    bn = [_bn_affine(b) for b in (enc.bn1, enc.bn2, enc.bn3)]
+    heads_mod = (net.posenet.rot_green, net.posenet.rot_red, net.posenet.ts)
+    first = [_fold(h.conv1, h.bn1) for h in heads_mod]
+    # Stack the first layers: (1289, 3072); rot heads see no point coordinates.
+    w_rows = []
+    for w, _ in first:
+        if w.shape[0] == _FEATURE_CHANNELS:
+            w = torch.cat([w, w.new_zeros(3, w.shape[1])], dim=0)
+        w_rows.append(w)
+    w_all = torch.cat(w_rows, dim=1)  # (1289, 3072)
+    b_all = torch.cat([b for _, b in first])
+    w01p = torch.cat([w_all[0:256], w_all[_FEATURE_CHANNELS:]], dim=0).contiguous()
+    w23 = w_all[256:768].contiguous()
+    w4 = w_all[768:1280].contiguous()
+    onehot_bias = (w_all[1280:_FEATURE_CHANNELS] + b_all).contiguous()
+    heads = []
+    for h in heads_mod:
+        w2, b2 = _fold(h.conv2, h.bn2)
+        w3, b3 = _fold(h.conv3, h.bn3)
+        w4h, b4h = _fold(h.conv4, None)
+        heads.append(_FoldedHead(w2, b2, w3, b3, w4h, b4h))
+    low_copies = None
+    if low:
+        bf = torch.bfloat16
+        low_copies = (
+            w01p.to(bf),
+            w23.to(bf),
+            w4.to(bf),
+            *(hd.w2.to(bf) for hd in heads),
+        )
+    return _FastWeights(
+        key=key,
+        units=units,
+        conv_w=tuple(c.weights.contiguous() for c in convs),
+        conv_b=tuple(c.bias.contiguous() for c in convs),
+        bn_scale=tuple(s for s, _ in bn),
+        bn_shift=tuple(t for _, t in bn),
+        w01p=w01p,
+        w23=w23,
+        w4=w4,
+        onehot_bias=onehot_bias,
+        heads=tuple(heads),
+        low=low_copies,
+    )
+
+
+def _fast_weights(net: GPVNet, low: bool) -> _FastWeights:
+    key = (low, *_cache_key(net))
+    cached = net._fast_cache
+    if isinstance(cached, _FastWeights) and cached.key == key:
+        return cached
+    built = _build_fast_weights(net, key, low)
+    net._fast_cache = built
+    return built
+
+
+def _level_neighbors(points: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """Squared-distance matrix ``(B, V, V)`` and kNN ``(B, V, k)`` (same as the reference)."""
+    dist = gcn3d._pairwise_sq_dist_self(points)
+    return dist, torch.topk(dist, k=k + 1, dim=-1, largest=False)[1][:, :, 1:]
+
+
+def _graph_conv(
+    fw: _FastWeights, i: int, directions: Tensor, row_index: Tensor, features: Tensor
+) -> Tensor:
+    """conv_{i+1} on flattened rows ``(R, Cin) -> (R, C)``."""
+    weights, bias = fw.conv_w[i], fw.conv_b[i]
+    out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
+    y = torch.addmm(bias, features, weights)
+    support = y[:, out_c:].contiguous()
+    act = gcn3d.graph_conv_rows(directions, row_index, support, fw.units[i + 1], SUPPORT_NUM)
+    return act.add_(y[:, :out_c])
+
+
+def _pool_rows(dist: Tensor, keep: Tensor, features: Tensor) -> Tensor:
+    """Pooled features ``(B * V', C)`` at the kept vertices: max over their 4 neighbours.
+
+    ``dist (B, V, V)`` level distances, ``keep (V',)``, ``features (B * V, C)``.
+    """
+    batch, count, _ = dist.shape
+    nbr = torch.topk(dist[:, keep, :], k=gcn3d.GraphPool.neighbor_num + 1, dim=-1, largest=False)
+    idx = nbr[1][:, :, 1:] + torch.arange(batch, device=dist.device).view(batch, 1, 1) * count
+    gathered = features.index_select(0, idx.reshape(-1))
+    return gathered.view(batch * keep.shape[0], -1, features.shape[1]).amax(dim=1)
+
+
+def fast_pose(
+    net: GPVNet, points: Tensor, category_index: Tensor, precision: str = "fp32"
+) -> PoseOutput:
+    """The restructured inference computation behind ``GPVNet.forward_pose`` (eval mode)."""
+    low = precision == "bf16"
+    fw = _fast_weights(net, low)
+    batch, count, _ = points.shape
+    device = points.device
+    mean = points.mean(dim=1, keepdim=True)
+    centred = points - mean
+    keep1 = gcn3d.pool_sample_indices(count, device)
+    count1 = keep1.shape[0]
+    keep2 = gcn3d.pool_sample_indices(count1, device)
+    count2 = keep2.shape[0]
+
+    # Level 0: all points.
+    dist0, idx0 = _level_neighbors(centred, NEIGHBOR_NUM)
+    dirs0 = gcn3d.neighbor_directions(centred, idx0).reshape(batch * count, NEIGHBOR_NUM, 3)
+    rows0 = gcn3d.flat_neighbor_index(idx0)
+    f0 = gcn3d.surface_conv_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
+    f1 = _graph_conv(fw, 0, dirs0, rows0, f0)
+    f1 = torch.addcmul(fw.bn_shift[0], f1, fw.bn_scale[0]).clamp_(min=0)
+
+    # Level 1.
+    v1 = centred[:, keep1, :]
+    p1 = _pool_rows(dist0, keep1, f1)
+    k1 = min(NEIGHBOR_NUM, count1 // 8)
+    dist1, idx1 = _level_neighbors(v1, k1)
+    dirs1 = gcn3d.neighbor_directions(v1, idx1).reshape(batch * count1, k1, 3)
+    rows1 = gcn3d.flat_neighbor_index(idx1)
+    f2 = _graph_conv(fw, 1, dirs1, rows1, p1)
+    f2 = torch.addcmul(fw.bn_shift[1], f2, fw.bn_scale[1]).clamp_(min=0)
+    f3 = _graph_conv(fw, 2, dirs1, rows1, f2)
+    f3 = torch.addcmul(fw.bn_shift[2], f3, fw.bn_scale[2]).clamp_(min=0)
+
+    # Level 2.
+    v2 = v1[:, keep2, :]
+    p2 = _pool_rows(dist1, keep2, f3)
+    k2 = min(NEIGHBOR_NUM, count2 // 8)
+    _, idx2 = _level_neighbors(v2, k2)
+    dirs2 = gcn3d.neighbor_directions(v2, idx2).reshape(batch * count2, k2, 3)
+    f4 = _graph_conv(fw, 3, dirs2, gcn3d.flat_neighbor_index(idx2), p2)
+
+    # Back to all points: each point's nearest pooled vertex, as flat rows.
+    arange_b = torch.arange(batch, device=device).view(batch, 1)
+    up1 = (gcn3d.nearest_indices(centred, v1) + arange_b * count1).reshape(-1)
+    up2 = (gcn3d.nearest_indices(centred, v2) + arange_b * count2).reshape(-1)
+
+    x01p = torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
+    x23 = torch.cat([f2, f3], dim=1)
+    onehot_bias = fw.onehot_bias.index_select(0, category_index.long())  # (B, 3072)
+    if low and fw.low is not None:
+        bf = torch.bfloat16
+        w01p, w23, w4 = fw.low[0], fw.low[1], fw.low[2]
+        w2s = fw.low[3:]
+        x01p, x23, f4 = x01p.to(bf), x23.to(bf), f4.to(bf)
+    else:
+        w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
+        w2s = tuple(h.w2 for h in fw.heads)
+    a1 = x23 @ w23  # (B * N1, 3072)
+    a2 = (f4 @ w4).view(batch, count2, -1).add_(onehot_bias.to(a1.dtype).unsqueeze(1))
+    a2 = a2.view(batch * count2, -1)
+
+    rows_total = batch * count
+    second = [points.new_empty(rows_total, h.w2.shape[1]) for h in fw.heads]
+    for start in range(0, rows_total, _HEAD_ROWS_PER_CHUNK):
+        stop = min(start + _HEAD_ROWS_PER_CHUNK, rows_total)
+        h = x01p[start:stop] @ w01p
+        h.add_(a1.index_select(0, up1[start:stop]))
+        h.add_(a2.index_select(0, up2[start:stop]))
+        h.clamp_(min=0)
+        for j, w2 in enumerate(w2s):
+            second[j][start:stop] = h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH] @ w2
+    outs = []
+    for j, head in enumerate(fw.heads):
+        pooled = second[j].view(batch, count, -1).amax(dim=1)
+        # max_n ReLU(x_n + b) == ReLU(max_n x_n + b): add bias and ReLU after the max.
+        x = (pooled + head.b2).clamp_(min=0)
+        x = torch.addmm(head.b3, x, head.w3).clamp_(min=0)
+        outs.append(torch.addmm(head.b4, x, head.w4))
+    return _pose_from_head_outputs(outs[0], outs[1], outs[2], mean[:, 0, :])
