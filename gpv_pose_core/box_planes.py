@@ -104,8 +104,9 @@ def fit_plane_lsq(
     axis is roughly the plane normal keeps the fit well conditioned for planes that contain the
     camera z direction (where Eq. 13 in camera coordinates has no solution). Centring does not
     change the solution, only the conditioning. A small ridge (relative to the spread of the
-    points, plus 1e-12; it pulls the slopes towards the frame's third axis) keeps the solve finite for degenerate input (all weights zero, collinear
-    points); then the plane's normal falls back to the frame's third axis.
+    points, plus 1e-12; it pulls the slopes towards the frame's third axis) keeps the solve
+    finite for degenerate input (all weights zero, collinear points); then the plane's normal
+    falls back to the frame's third axis.
 
     Args:
         points: ``(..., N, 3)`` metres, camera frame.

@@ -113,7 +113,9 @@ class LossConfig:
     authors' release; False: ``exp(-|e| / k2)`` as Eq. 6 is printed), ``plane_weight_power``
     (least-squares weight = confidence ** power; 2 is Eq. 13's ``W^T W``, 1 the authors'
     release), ``detach_vote_confidence`` (no gradient from L_BB into the confidences, as the
-    release), ``detach_conf_targets`` (confidence targets are constants).
+    release), ``detach_conf_targets`` (confidence targets are constants),
+    ``pc_size_softness_m`` (metres; 0 = the paper's hard inside/outside step in L_PC(s), whose
+    gradient only ever shrinks the box; > 0 = our tanh relaxation, see ``point_size_score``).
     """
 
     lambda_1: float = 1.0 / 8.0
@@ -138,6 +140,7 @@ class LossConfig:
     k_s: float = 10.0
     k_n: float = 0.5
     k_p: float = 1.0
+    pc_size_softness_m: float = 0.002
     use_rot_conf: bool = True
     use_recon: bool = True
     use_sym_recon: bool = True
@@ -481,6 +484,7 @@ def point_size_score(
     k_s: float = 10.0,
     k_n: float = 0.5,
     k_p: float = 1.0,
+    softness_m: float = 0.002,
 ) -> Tensor:
     """Paper Eq. 9-11: how well a face position ``s`` bounds the points along an axis.
 
@@ -488,6 +492,12 @@ def point_size_score(
     sum (alpha + 1))``, ``f_d = sum alpha * exp(-k_s (s - p)^2)``, ``alpha = 1`` for ``p <= s``
     else -1, over the bin-sampled points ``P_s``. The paper prints ``min(0, .)``; the loss
     ``|1 - f|`` and the "probability" reading need the cap at 1, which is used here.
+
+    With the hard ``alpha`` of the paper (``softness_m = 0``) the only gradient comes from the
+    kernel ``exp(-k_s (s - p)^2)`` and it always says "shrink", also for a box that is too
+    small (the count of points inside changes in steps without a gradient). ``softness_m > 0``
+    replaces ``alpha`` by ``tanh((s - p) / softness_m)`` (our relaxation, not the paper's), which
+    gives the "take more points inside" gradient that the term is meant to provide.
 
     Args:
         coordinates: ``(B, N, A)`` point coordinates along each axis, metres.
@@ -500,7 +510,10 @@ def point_size_score(
     weight = keep.to(coordinates.dtype)
     count = weight.sum(1).clamp_min(1.0)  # (B, A)
     s = half_size.unsqueeze(1)
-    alpha = torch.where(coordinates <= s, 1.0, -1.0).to(coordinates.dtype).detach()
+    if softness_m > 0:
+        alpha = torch.tanh((s - coordinates) / softness_m)
+    else:
+        alpha = torch.where(coordinates <= s, 1.0, -1.0).to(coordinates.dtype).detach()
     f_p = torch.exp(k_n / count * (weight * (alpha + 1.0)).sum(1))
     f_d = (weight * alpha * torch.exp(-k_s * (s - coordinates) ** 2)).sum(1)
     return torch.clamp(k_p / count * f_p * f_d, max=1.0)
@@ -514,6 +527,7 @@ def point_size_loss(
     k_s: float = 10.0,
     k_n: float = 0.5,
     k_p: float = 1.0,
+    softness_m: float = 0.002,
 ) -> Tensor:
     """Paper Eq. 12: ``sum_{i in x+, y+, z+} |1 - f(s_i)|`` over faces visible from the camera.
 
@@ -522,7 +536,9 @@ def point_size_loss(
     are switched off. Divided by 3 (the number of positive faces), mean over the batch.
     """
     canonical = (targets.points_m - translation.unsqueeze(1)) @ rotation  # (B, N, 3)
-    score = point_size_score(canonical, size / 2.0, targets.pc_size_keep, k_s, k_n, k_p)
+    score = point_size_score(
+        canonical, size / 2.0, targets.pc_size_keep, k_s, k_n, k_p, softness_m
+    )
     visible = targets.face_visible[:, list(_POSITIVE_FACES)]  # (B, 3) in x, y, z order
     return _face_mean((1.0 - score).abs(), visible, summands=3)
 
@@ -672,7 +688,14 @@ def compute_losses(
             )
         if cfg.use_pc_size:
             value = point_size_loss(
-                match_rotation, output.translation, size, targets, cfg.k_s, cfg.k_n, cfg.k_p
+                match_rotation,
+                output.translation,
+                size,
+                targets,
+                cfg.k_s,
+                cfg.k_n,
+                cfg.k_p,
+                cfg.pc_size_softness_m,
             )
             terms["pc_size"] = (value, cfg.lambda_pc * cfg.lambda_5)
 
