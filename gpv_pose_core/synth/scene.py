@@ -96,6 +96,8 @@ class SceneConfig:
                 f"need 0 <= distractors_min <= distractors_max, got {self.distractors_min}, "
                 f"{self.distractors_max}"
             )
+        if self.min_visible_pixels < 1:
+            raise SynthError("min_visible_pixels must be >= 1 (a labelled object needs pixels)")
         if self.objects_max > 254:
             raise SynthError(f"objects_max {self.objects_max} > 254: NOCS masks are uint8")
         if not self.categories:
@@ -204,14 +206,18 @@ def _place(
     return None
 
 
-def _table_meshes(rng: np.random.Generator) -> list[trimesh.Trimesh]:
-    """Table top (top face at y = 0, 3 cm thick) with a random extent and offset, and a floor."""
-    width, depth = rng.uniform(0.9, 1.8), rng.uniform(0.7, 1.2)
-    table = trimesh.creation.box(extents=(width, 0.03, depth))
-    table.apply_translation((rng.uniform(-0.2, 0.2), -0.015, rng.uniform(-0.2, 0.2)))
-    table.apply_transform(
-        trimesh.transformations.rotation_matrix(rng.uniform(0, np.pi), (0, 1, 0))
-    )
+def _table_meshes(rng: np.random.Generator, reach_m: float) -> list[trimesh.Trimesh]:
+    """Table top (top face at y = 0, 3 cm thick) and a floor below it.
+
+    The top has a random extent, offset and rotation but always covers the disc of radius
+    ``reach_m`` around the origin where the objects stand.
+    """
+    offset = rng.uniform(-0.2, 0.2, size=2)
+    half = np.maximum(rng.uniform([0.45, 0.35], [0.9, 0.6]), reach_m + np.abs(offset).max() + 0.02)
+    table = trimesh.creation.box(extents=(2.0 * half[0], 0.03, 2.0 * half[1]))
+    table.apply_translation((offset[0], -0.015, offset[1]))
+    yaw = trimesh.transformations.rotation_matrix(rng.uniform(0, np.pi), (0, 1, 0))
+    table.apply_transform(yaw)
     floor = trimesh.creation.box(extents=(8.0, 0.01, 8.0))
     floor.apply_translation((0.0, -rng.uniform(0.7, 0.8), 0.0))
     return [table, floor]
@@ -306,7 +312,7 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
         if spot is None:
             continue
         centre = np.array([spot[0], shape.size_m[1] / 2.0, spot[1]])
-        if np.linalg.norm(centre - position) < footprint + 0.15:
+        if np.linalg.norm(centre - position) < footprint + 0.25:  # stay in sensor range
             continue
         placed.append((spot[0], spot[1], footprint))
         shapes.append(shape)
@@ -326,7 +332,8 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
         )
         mesh.apply_translation((spot[0], 0.0, spot[1]))
         meshes.append(mesh)
-    meshes += _table_meshes(rng)
+    reach = max((float(np.hypot(x, z)) + r for x, z, r in placed), default=0.0)
+    meshes += _table_meshes(rng, reach)
 
     # One triangle soup in the camera frame; per-face owner (object index or -1) and handle flag.
     world_to_cam = cam_to_world.T
