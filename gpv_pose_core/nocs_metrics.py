@@ -609,6 +609,8 @@ def compute_nocs_aps(
         for index, category in enumerate(CATEGORIES):
             g_sel = gt_ids == category.id
             p_sel = np.nonzero(pred_ids == category.id)[0]
+            if p_sel.size == 0 and not g_sel.any():
+                continue  # nothing of this category here: contributes nothing to its AP
             p_sel = p_sel[descending_order(entry["pred_scores"][p_sel])]
             g_rts, g_scales = entry["gt_RTs"][g_sel], entry["gt_scales"][g_sel]
             p_rts, p_scales = entry["pred_RTs"][p_sel], entry["pred_scales"][p_sel]
