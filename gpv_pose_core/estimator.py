@@ -18,15 +18,18 @@ All valid objects of a frame go through ``network.forward_pose`` as one batch un
 category) skip that object with a reason (``FrameResult.skipped``); frame-level problems raise
 :class:`EstimatorInputError`.
 
-Precision: ``"fp32"``; ``"bf16"`` (autocast to bfloat16; on a CPU without AMX it still works,
-only slower); ``"auto"`` = bf16 on CUDA devices that support it and on CPUs where
-``gpv_pose_core.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise. Importing this module
-changes no global torch setting; ``num_threads`` sets ``torch.set_num_threads`` only when given.
+Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
+products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
+without AMX it still works, only slower); ``"auto"`` = bf16 on CUDA devices that support it
+and on CPUs where ``gpv_pose_core.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise.
+Importing this module changes no global torch setting; ``num_threads`` sets
+``torch.set_num_threads`` only when given.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 import os
 import time
 from collections.abc import Iterator
@@ -45,7 +48,9 @@ from gpv_pose_core.checkpoints import (
     read_metadata,
 )
 from gpv_pose_core.geometry import recover_pose, symmetric_y_only
+from gpv_pose_core.hardware import cpu_supports_amx_bf16
 from gpv_pose_core.sampling import (
+    CATEGORY_BAND_FACTOR,
     DEFAULT_MAX_DEPTH_M,
     DEFAULT_MIN_DEPTH_M,
     DEFAULT_MIN_POINTS,
@@ -171,14 +176,6 @@ class _FloatPose(NamedTuple):
     size_residual: Tensor
 
 
-def _cpu_has_amx_bf16() -> bool:
-    try:
-        from gpv_pose_core.hardware import cpu_supports_amx_bf16
-    except ImportError:  # the hardware module is optional for this decision
-        return False
-    return bool(cpu_supports_amx_bf16())
-
-
 def resolve_precision(precision: str, device: torch.device) -> Literal["fp32", "bf16"]:
     """Turn ``"fp32" | "bf16" | "auto"`` into the precision used on ``device`` (module doc)."""
     if precision not in ("fp32", "bf16", "auto"):
@@ -188,7 +185,7 @@ def resolve_precision(precision: str, device: torch.device) -> Literal["fp32", "
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     if device.type == "cpu":
-        return "bf16" if _cpu_has_amx_bf16() else "fp32"
+        return "bf16" if cpu_supports_amx_bf16() else "fp32"
     return "fp32"
 
 
@@ -210,7 +207,8 @@ class PoseEstimator:
             ``torch.manual_seed(seed)`` inside ``torch.random.fork_rng`` (the global state is
             restored afterwards).
         min_depth_m, max_depth_m, outlier_mad_factor, outlier_min_band_m: sampling settings
-            (see :mod:`gpv_pose_core.sampling`).
+            (see :mod:`gpv_pose_core.sampling`); the outlier band of an object is at least
+            ``CATEGORY_BAND_FACTOR`` (1.25) x its category's mean box diagonal.
         num_threads: if given, ``torch.set_num_threads(num_threads)`` (a process-wide setting).
     """
 
@@ -251,6 +249,13 @@ class PoseEstimator:
                 f"network must be a GPVNet (with forward_pose), got {type(network).__name__}"
             )
         self.network = network.to(self.device).eval()
+        # A network whose forward_pose takes ``precision`` (GPVNet) runs its own bf16 path;
+        # any other runs under torch.autocast.
+        try:
+            parameters = inspect.signature(network.forward_pose).parameters
+        except (TypeError, ValueError):
+            parameters = {}
+        self._native_precision = "precision" in parameters
         self.num_points = int(num_points)
         self.min_points = int(min_points)
         self.max_objects = max_objects
@@ -259,6 +264,14 @@ class PoseEstimator:
         self.max_depth_m = float(max_depth_m)
         self.outlier_mad_factor = outlier_mad_factor
         self.outlier_min_band_m = float(outlier_min_band_m)
+        # Depth-outlier band per category: never tighter than the object can be deep.
+        self._band_m = {
+            c.id: max(
+                self.outlier_min_band_m,
+                CATEGORY_BAND_FACTOR * float(np.linalg.norm(c.mean_size_m)),
+            )
+            for c in CATEGORIES
+        }
         self.checkpoint_metadata: dict[str, Any] = {}
         self._rng = np.random.default_rng()
         self._mean_sizes_m = torch.from_numpy(mean_sizes_m()).to(self.device)
@@ -303,13 +316,18 @@ class PoseEstimator:
                 stack.enter_context(torch.random.fork_rng(devices=devices))
                 torch.manual_seed(self.seed)
             stack.enter_context(torch.inference_mode())
-            if self.precision == "bf16":
+            if self.precision == "bf16" and not self._native_precision:
                 stack.enter_context(torch.autocast(self.device.type, dtype=torch.bfloat16))
             yield
 
     def _run(self, points: Tensor, category_index: Tensor) -> PoseBatch:
         with self._network_context():
-            output = self.network.forward_pose(points, category_index)
+            if self._native_precision:
+                output = self.network.forward_pose(
+                    points, category_index, precision=self.precision
+                )
+            else:
+                output = self.network.forward_pose(points, category_index)
         with torch.inference_mode():
             pose = _FloatPose(
                 output.rot_y.float(),
@@ -477,7 +495,7 @@ class PoseEstimator:
                     min_depth_m=self.min_depth_m,
                     max_depth_m=self.max_depth_m,
                     outlier_mad_factor=self.outlier_mad_factor,
-                    outlier_min_band_m=self.outlier_min_band_m,
+                    outlier_min_band_m=self._band_m[category_id],
                 )
             except SamplingError as err:
                 skipped.append(SkippedObject(label, category_id, str(err)))

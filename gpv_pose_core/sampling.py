@@ -12,9 +12,12 @@ Pipeline of :func:`sample_object_points` (all vectorised, numpy only):
 1. keep the mask's pixels whose depth is finite and inside ``[min_depth_m, max_depth_m]``;
 2. gross-outlier removal on depth: with ``med`` the median depth of those pixels and ``MAD`` the
    median absolute deviation from it, keep ``|z - med| <= max(outlier_min_band_m,
-   outlier_mad_factor * 1.4826 * MAD)`` (1.4826 * MAD estimates a standard deviation; the floor
-   keeps objects whose visible surface is nearly flat in depth from losing their edges). This
-   drops background seen through a loose mask (table, wall) and flying pixels at object borders;
+   outlier_mad_factor * 1.4826 * MAD)`` (1.4826 * MAD estimates a standard deviation). The
+   floor must be at least the object's largest depth extent, or a legitimate far corner of an
+   object whose visible surface is mostly near would be cut: the estimator passes 1.25 x the
+   diagonal of the category's mean box (0.22 m for a can, 0.65 m for a laptop), never less than
+   ``DEFAULT_OUTLIER_MIN_BAND_M``. This drops background seen through a loose mask (a wall, the
+   floor far behind) and flying pixels; background closer than the band stays;
 3. refuse (:class:`SamplingError`) when fewer than ``min_points`` points remain;
 4. return exactly ``num_points`` points drawn uniformly: without replacement when enough points
    exist; otherwise every point once plus uniform draws with replacement for the remainder,
@@ -33,6 +36,7 @@ __all__ = [
     "DEFAULT_MAX_DEPTH_M",
     "DEFAULT_OUTLIER_MAD_FACTOR",
     "DEFAULT_OUTLIER_MIN_BAND_M",
+    "CATEGORY_BAND_FACTOR",
     "validate_intrinsics",
     "depth_to_metres",
     "backproject",
@@ -48,7 +52,9 @@ DEFAULT_MIN_POINTS = 50
 DEFAULT_MIN_DEPTH_M = 0.05
 DEFAULT_MAX_DEPTH_M = 10.0
 DEFAULT_OUTLIER_MAD_FACTOR = 3.0
-DEFAULT_OUTLIER_MIN_BAND_M = 0.10
+DEFAULT_OUTLIER_MIN_BAND_M = 0.15
+#: The estimator's band floor per object: this factor times the category's mean box diagonal.
+CATEGORY_BAND_FACTOR = 1.25
 _MAD_TO_SIGMA = 1.4826
 
 

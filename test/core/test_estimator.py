@@ -1,0 +1,316 @@
+"""PoseEstimator end to end on analytic scenes, bad inputs, batching and checkpoints."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from analytic_scene import AnalyticObject, render_scene, rotation_about  # noqa: E402
+
+from gpv_pose_core import estimator as estimator_module  # noqa: E402
+from gpv_pose_core.categories import category_by_id  # noqa: E402
+from gpv_pose_core.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
+from gpv_pose_core.estimator import (  # noqa: E402
+    EstimatorInputError,
+    FrameResult,
+    ObjectPose,
+    PoseEstimator,
+    resolve_precision,
+)
+from gpv_pose_core.network import GPVNet  # noqa: E402
+
+HEIGHT, WIDTH = 240, 320
+K = np.array([[295.5, 0.0, 161.3], [0.0, 295.1, 122.1], [0.0, 0.0, 1.0]])
+# Fixed head outputs: a known rotation (axes exactly perpendicular), confidences, offsets.
+R_FIXED = rotation_about([0.3, 1.0, -0.2], 0.7)
+CONF_LOGITS = (2.0, -1.0)  # conf_y = sigmoid(2), conf_x = sigmoid(-1)
+T_BIAS = np.array([0.01, -0.02, 0.03])
+S_RESIDUAL = np.array([0.004, -0.006, 0.008])
+
+
+def _fixed_network(rot_y: np.ndarray, rot_x: np.ndarray) -> GPVNet:
+    """A GPVNet whose last layers ignore their input: the pose heads output their biases."""
+    torch.manual_seed(0)
+    net = GPVNet()
+    heads = net.posenet
+    with torch.no_grad():
+        for head in (heads.rot_green, heads.rot_red, heads.ts):
+            head.conv4.weight.zero_()
+        heads.rot_green.conv4.bias.copy_(torch.tensor([CONF_LOGITS[0], *rot_y]))
+        heads.rot_red.conv4.bias.copy_(torch.tensor([CONF_LOGITS[1], *rot_x]))
+        heads.ts.conv4.bias.copy_(torch.tensor([*T_BIAS, *S_RESIDUAL]))
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def fixed_net() -> GPVNet:
+    return _fixed_network(R_FIXED[:, 1], R_FIXED[:, 0])
+
+
+@pytest.fixture(scope="module")
+def random_net() -> GPVNet:
+    torch.manual_seed(1)
+    return GPVNet().eval()
+
+
+def _scene_objects() -> list[AnalyticObject]:
+    return [
+        AnalyticObject(
+            "box",
+            3001,
+            rotation_about([0, 1, 0], 0.5),
+            np.array([-0.15, 0.0, 0.8]),
+            np.array([0.09, 0.13, 0.16]),
+        ),
+        AnalyticObject(
+            "cylinder",
+            4002,
+            rotation_about([1, 0, 0], -0.4),
+            np.array([0.12, 0.05, 0.9]),
+            np.array([0.07, 0.15, 0.07]),
+        ),
+        AnalyticObject(
+            "box",
+            5001,
+            rotation_about([1, 0, 0], 0.3),
+            np.array([0.0, -0.12, 1.2]),
+            np.array([0.3, 0.02, 0.25]),
+        ),
+    ]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return render_scene(_scene_objects(), K, HEIGHT, WIDTH)
+
+
+def _visible_points(depth_m: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    v, u = np.nonzero(mask & (depth_m > 0))
+    z = depth_m[v, u].astype(np.float64)
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+
+@pytest.mark.parametrize(("depth_kind", "num_points"), [("metres", 1028), ("millimetres", 256)])
+def test_end_to_end_recovers_the_fixed_pose(
+    fixed_net: GPVNet, scene, depth_kind: str, num_points: int
+) -> None:
+    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=num_points)
+    depth = scene.depth_m if depth_kind == "metres" else scene.depth_mm
+    result = est.estimate_frame(depth, scene.labels, K)
+    assert isinstance(result, FrameResult)
+    assert result.skipped == []
+    assert [p.instance_label for p in result.poses] == [3001, 4002, 5001]
+    for pose in result.poses:
+        assert isinstance(pose, ObjectPose)
+        mask = scene.labels == pose.instance_label
+        category = category_by_id(pose.instance_label // 1000)
+        assert pose.category == category.name and pose.category_id == category.id
+        assert pose.rotation.shape == (3, 3) and pose.rotation.dtype == np.float64
+        np.testing.assert_allclose(pose.rotation, R_FIXED, atol=1e-5)
+        visible = _visible_points(scene.depth_m, mask)
+        # The input is a uniform sample of the visible points: its mean lies within 5 standard
+        # errors of theirs (plus 1 mm for millimetre rounding).
+        tolerance = 5 * visible.std(axis=0) / np.sqrt(num_points) + 1e-3
+        error = np.abs(pose.translation - (visible.mean(axis=0) + T_BIAS))
+        assert np.all(error <= tolerance), (error, tolerance)
+        np.testing.assert_allclose(
+            pose.size, np.asarray(category.mean_size_m) + S_RESIDUAL, atol=1e-6
+        )
+        assert pose.conf_y == pytest.approx(1 / (1 + np.exp(-CONF_LOGITS[0])), abs=1e-6)
+        assert pose.conf_x == pytest.approx(1 / (1 + np.exp(-CONF_LOGITS[1])), abs=1e-6)
+        assert pose.num_points == int(mask.sum())
+        np.testing.assert_allclose(pose.matrix()[:3, 3], pose.translation)
+    assert set(result.timings_ms) == {"sampling", "network", "total"}
+    assert all(v >= 0 for v in result.timings_ms.values())
+    assert result.timings_ms["total"] >= result.timings_ms["network"]
+    if num_points == 1028:
+        return
+    # estimate() returns the same poses (deterministic with a seed).
+    again = est.estimate(depth, scene.labels, K)
+    for a, b in zip(again, result.poses, strict=True):
+        np.testing.assert_array_equal(a.translation, b.translation)
+
+
+def test_symmetric_category_keeps_predicted_y(scene) -> None:
+    # Axes 100 degrees apart: the can (symmetric) keeps r_y; the camera splits the correction.
+    y = R_FIXED[:, 1]
+    x = np.cos(np.radians(100)) * y + np.sin(np.radians(100)) * R_FIXED[:, 0]
+    est = PoseEstimator(_fixed_network(y, x), precision="fp32", seed=0, num_points=256)
+    poses = {p.instance_label: p for p in est.estimate(scene.depth_m, scene.labels, K)}
+    np.testing.assert_allclose(poses[4002].rotation[:, 1], y, atol=1e-5)
+    angle = np.degrees(np.arccos(np.clip(poses[3001].rotation[:, 1] @ y, -1, 1)))
+    c_y, c_x = 1 / (1 + np.exp(-2.0)), 1 / (1 + np.exp(1.0))
+    assert angle == pytest.approx(c_x / (c_x + c_y) * 10.0, abs=1e-3)
+
+
+def _labels_with(scene, *extra: tuple[slice, slice, int]) -> np.ndarray:
+    labels = scene.labels.copy()
+    for rows, cols, value in extra:
+        labels[rows, cols] = value
+    return labels
+
+
+def test_bad_objects_are_skipped_with_reasons(fixed_net: GPVNet, scene) -> None:
+    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=256)
+    labels = _labels_with(
+        scene,
+        (slice(0, 4), slice(0, 5), 2001),  # 20 pixels: too small
+        (slice(200, 230), slice(5, 35), 9001),  # unknown category 9
+        (slice(200, 230), slice(280, 310), 6001),  # mug label on pixels without depth
+    )
+    depth = scene.depth_m.copy()
+    depth[0:4, 0:5] = 0.7
+    depth[200:230, 280:310] = 0.0
+    nan_mask = labels == 5001
+    depth[nan_mask] = np.nan  # the laptop loses all its depth
+    result = est.estimate_frame(depth, labels, K)
+    assert [p.instance_label for p in result.poses] == [3001, 4002]
+    reasons = {s.instance_label: (s.category_id, s.reason) for s in result.skipped}
+    assert sorted(reasons) == [2001, 5001, 6001, 9001]
+    assert reasons[2001][0] == 2 and "only 20 of the mask's 20 pixels" in reasons[2001][1]
+    assert reasons[9001][0] == 9 and "category id 9" in reasons[9001][1]
+    assert "only 0 of" in reasons[6001][1]
+    assert "valid depth" in reasons[5001][1]
+
+
+def test_all_zero_depth_and_empty_frames(fixed_net: GPVNet, scene) -> None:
+    est = PoseEstimator(fixed_net, precision="fp32", num_points=256)
+    result = est.estimate_frame(np.zeros((HEIGHT, WIDTH), np.uint16), scene.labels, K)
+    assert result.poses == [] and len(result.skipped) == 3
+    assert all("valid depth" in s.reason for s in result.skipped)
+    empty = est.estimate_frame(scene.depth_m, np.zeros((HEIGHT, WIDTH), np.int32), K)
+    assert empty.poses == [] and empty.skipped == []
+    assert set(empty.timings_ms) == {"sampling", "network", "total"}
+
+
+def test_max_objects_keeps_the_largest(fixed_net: GPVNet, scene) -> None:
+    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=256, max_objects=2)
+    result = est.estimate_frame(scene.depth_m, scene.labels, K)
+    sizes = {label: int((scene.labels == label).sum()) for label in (3001, 4002, 5001)}
+    smallest = min(sizes, key=sizes.get)
+    assert sorted(p.instance_label for p in result.poses) == sorted(set(sizes) - {smallest})
+    assert [s.instance_label for s in result.skipped] == [smallest]
+    assert "max_objects=2" in result.skipped[0].reason
+
+
+@pytest.mark.parametrize(
+    ("depth", "instances", "K_bad", "match"),
+    [
+        (
+            (HEIGHT, WIDTH),
+            (120, 160),
+            None,
+            r"depth is \(240, 320\) but instances is \(120, 160\)",
+        ),
+        ((HEIGHT, WIDTH, 1), (HEIGHT, WIDTH), None, "depth must be a 2-D"),
+        ((HEIGHT, WIDTH), (HEIGHT, WIDTH, 3), None, "instances must be a 2-D"),
+        ((HEIGHT, WIDTH), "float", None, "integer label image"),
+        ((HEIGHT, WIDTH), (HEIGHT, WIDTH), np.zeros((3, 3)), "focal"),
+        ((HEIGHT, WIDTH), (HEIGHT, WIDTH), np.eye(2), "3x3"),
+    ],
+)
+def test_frame_level_errors(fixed_net: GPVNet, depth, instances, K_bad, match) -> None:
+    est = PoseEstimator(fixed_net, precision="fp32", num_points=256)
+    depth_img = np.ones(depth, dtype=np.float32)
+    if instances == "float":
+        labels = np.zeros((HEIGHT, WIDTH), dtype=np.float32)
+    else:
+        labels = np.zeros(instances, dtype=np.int32)
+    with pytest.raises(EstimatorInputError, match=match):
+        est.estimate_frame(depth_img, labels, K if K_bad is None else K_bad)
+
+
+def test_constructor_errors(fixed_net: GPVNet) -> None:
+    with pytest.raises(EstimatorInputError, match="precision"):
+        PoseEstimator(fixed_net, precision="fp8")  # type: ignore[arg-type]
+    with pytest.raises(EstimatorInputError, match="forward_pose"):
+        PoseEstimator(torch.nn.Linear(2, 2))
+    with pytest.raises(EstimatorInputError, match="seed"):
+        PoseEstimator(fixed_net, seed=-1)
+
+
+def test_batch_equals_one_by_one(random_net: GPVNet, scene) -> None:
+    est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=256)
+    together = est.estimate_frame(scene.depth_m, scene.labels, K).poses
+    assert len(together) == 3
+    for pose in together:
+        alone_labels = np.where(scene.labels == pose.instance_label, scene.labels, 0)
+        (alone,) = est.estimate(scene.depth_m, alone_labels, K)
+        np.testing.assert_allclose(alone.rotation, pose.rotation, atol=1e-4)
+        np.testing.assert_allclose(alone.translation, pose.translation, atol=1e-5)
+        np.testing.assert_allclose(alone.size, pose.size, atol=1e-5)
+        assert alone.conf_y == pytest.approx(pose.conf_y, abs=1e-5)
+
+
+def test_estimate_points_batch_equals_single(random_net: GPVNet) -> None:
+    est = PoseEstimator(random_net, precision="fp32", seed=3)
+    gen = torch.Generator().manual_seed(0)
+    points = torch.randn(3, 256, 3, generator=gen) * 0.05 + torch.tensor([0.0, 0.0, 0.9])
+    index = np.array([0, 2, 5])
+    batch = est.estimate_points(points.numpy(), index)
+    assert batch.rotation.shape == (3, 3, 3) and batch.translation.shape == (3, 3)
+    for i in range(3):
+        single = est.estimate_points(points[i : i + 1], index[i : i + 1])
+        np.testing.assert_allclose(single.rotation[0], batch.rotation[i], atol=1e-4)
+        np.testing.assert_allclose(single.translation[0], batch.translation[i], atol=1e-5)
+        np.testing.assert_allclose(single.size[0], batch.size[i], atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(batch.rotation), 1.0, atol=1e-5)
+    with pytest.raises(EstimatorInputError, match=r"\(B, N, 3\)"):
+        est.estimate_points(np.zeros((2, 10)), np.zeros(2, dtype=int))
+    with pytest.raises(EstimatorInputError, match="0..5"):
+        est.estimate_points(points, np.array([0, 1, 6]))
+    assert est.estimate_points(np.zeros((0, 256, 3), np.float32), np.zeros(0, int)).size.shape == (
+        0,
+        3,
+    )
+
+
+def test_seed_does_not_touch_the_global_generator(random_net: GPVNet) -> None:
+    est = PoseEstimator(random_net, precision="fp32", seed=3)
+    points = torch.randn(1, 256, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.9])
+    torch.manual_seed(123)
+    expected_next = torch.rand(1)
+    torch.manual_seed(123)
+    est.estimate_points(points, np.array([1]))
+    assert torch.equal(torch.rand(1), expected_next)
+
+
+def test_bf16_runs_and_stays_close_to_fp32(fixed_net: GPVNet, scene) -> None:
+    fp32 = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=256)
+    bf16 = PoseEstimator(fixed_net, precision="bf16", seed=0, num_points=256)
+    assert bf16.precision == "bf16"
+    for a, b in zip(
+        fp32.estimate(scene.depth_m, scene.labels, K),
+        bf16.estimate(scene.depth_m, scene.labels, K),
+        strict=True,
+    ):
+        np.testing.assert_allclose(b.rotation, a.rotation, atol=2e-2)
+        np.testing.assert_allclose(b.translation, a.translation, atol=2e-3)
+        np.testing.assert_allclose(np.linalg.det(b.rotation), 1.0, atol=1e-5)
+
+
+def test_precision_auto_follows_the_hardware() -> None:
+    from gpv_pose_core.hardware import cpu_supports_amx_bf16
+
+    want = "bf16" if cpu_supports_amx_bf16() else "fp32"
+    assert resolve_precision("auto", torch.device("cpu")) == want
+    assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
+    assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
+
+
+def test_from_checkpoint(tmp_path: Path, fixed_net: GPVNet, scene, monkeypatch) -> None:
+    path = save_checkpoint(tmp_path / "m.safetensors", fixed_net, {"trained_on": "nothing"})
+    est = PoseEstimator.from_checkpoint(path, precision="fp32", seed=0, num_points=256)
+    assert est.checkpoint_metadata["trained_on"] == "nothing"
+    (pose, *_) = est.estimate(scene.depth_m, scene.labels, K)
+    np.testing.assert_allclose(pose.rotation, R_FIXED, atol=1e-5)
+    missing = tmp_path / "models" / "gpv_pose_default.safetensors"
+    monkeypatch.setattr(estimator_module, "default_checkpoint_path", lambda: missing)
+    with pytest.raises(CheckpointError, match="no default model is packaged.*pass a checkpoint"):
+        PoseEstimator.from_checkpoint()
