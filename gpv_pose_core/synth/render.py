@@ -72,18 +72,19 @@ def render_scene(
     hit = np.nonzero(face_index >= 0)[0]
     tri = face_index[hit]
     # Exact depth from the hit triangle's plane (Embree works in float32): the ray is
-    # t * (x, y, 1) from the camera centre, so t is the z depth: t = n.v0 / n.ray.
-    v0 = vertices[faces[tri, 0]]
-    normals = np.cross(vertices[faces[tri, 1]] - v0, vertices[faces[tri, 2]] - v0)
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    # t * (x, y, 1) from the camera centre, so t is the z depth: t = (n . v0) / (n . ray).
+    v0 = vertices[faces[:, 0]]
+    face_normals = np.cross(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
+    face_normals /= np.maximum(np.linalg.norm(face_normals, axis=1, keepdims=True), 1e-300)
+    plane_offset = np.einsum("ij,ij->i", face_normals, v0)
     ray_hit = rays[hit]
-    n_dot_ray = np.einsum("ij,ij->i", normals, ray_hit)
+    n_dot_ray = np.einsum("ij,ij->i", face_normals[tri], ray_hit)
     safe = np.where(np.abs(n_dot_ray) > 1e-12, n_dot_ray, 1e-12)
     n = width * height
     depth = np.zeros(n)
     cos_incidence = np.zeros(n)
-    depth[hit] = np.einsum("ij,ij->i", normals, v0) / safe
-    cos_incidence[hit] = np.abs(n_dot_ray) / np.linalg.norm(ray_hit, axis=1)
+    depth[hit] = plane_offset[tri] / safe
+    cos_incidence[hit] = np.abs(n_dot_ray) / np.sqrt(np.einsum("ij,ij->i", ray_hit, ray_hit))
     shape = (height, width)
     return RenderResult(
         depth.reshape(shape), face_index.reshape(shape), cos_incidence.reshape(shape)
