@@ -689,6 +689,7 @@ def replay_live(
     from rclpy.signals import SignalHandlerOptions
 
     from gpv_pose_ros.bag_io import BagReader, cdr_header, message_class
+    from gpv_pose_ros.node_bench import use_large_message_dds_profile
 
     if not rate_factor > 0:
         raise LiveReplayError(f"--rate-factor must be > 0, got {rate_factor}")
@@ -698,6 +699,7 @@ def replay_live(
     outputs = node_output_topics(node_name, overlay=record_overlay)
     offer, accept = _qos_profiles()
 
+    use_large_message_dds_profile()  # 640x480 images over shared memory (see node_bench)
     context = rclpy.Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("gpv_pose_replay", context=context)
@@ -762,10 +764,10 @@ def replay_live(
         _settle(received, lock, set(published), settle_s, node_alive)
     finally:
         executor.shutdown(timeout_sec=1.0)
+        if spinner.is_alive():
+            spinner.join(timeout=5.0)
         node.destroy_node()
         context.try_shutdown()
-        if spinner.is_alive():
-            spinner.join(timeout=2.0)
     with lock:
         got = list(received)
     return LiveResult(published, publish_mono, got, publish_s, outputs)

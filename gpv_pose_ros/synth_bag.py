@@ -57,7 +57,8 @@ def _scene(seed: int, objects: int):
     from gpv_pose_core.synth import SceneConfig, generate_scene
 
     # Held-out ("test") shape parameters; occluded objects below the visibility limit are dropped.
-    return generate_scene(seed, SceneConfig(split="test", objects_min=objects, objects_max=objects))
+    config = SceneConfig(split="test", objects_min=objects, objects_max=objects)
+    return generate_scene(seed, config)
 
 
 def ground_truth_records(scene) -> list:
