@@ -131,3 +131,14 @@ def test_bad_files_raise_result_format_error(tmp_path):
         load_results(incomplete)
     with pytest.raises(ResultFormatError, match="entry 0"):
         save_results(tmp_path / "x.pkl", [{"gt_class_ids": [1]}])
+
+
+def test_numpy1_module_names_are_accepted(tmp_path):
+    # Files written by numpy 1.x (NOCS, SPD) name numpy.core.multiarray, not numpy._core.
+    entry = _entry(7)
+    data = pickle.dumps([entry], protocol=2)
+    assert b"numpy._core.multiarray" in data
+    old = data.replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+    path = tmp_path / "old.pkl"
+    path.write_bytes(old)
+    _assert_same(entry, load_results(path)[0])
