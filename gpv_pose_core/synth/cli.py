@@ -47,6 +47,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("MIN", "MAX"),
         help="signed per-instance mask erosion (<0) / dilation (>0) radius range in pixels",
     )
+    parser.add_argument(
+        "--categories",
+        type=int,
+        nargs="+",
+        default=[1, 2, 3, 4, 5, 6],
+        metavar="ID",
+        help="NOCS category ids to draw objects from (default: all six)",
+    )
+    parser.add_argument(
+        "--model-points",
+        type=int,
+        default=1024,
+        help="surface points per model in obj_models/{split}.pkl (0: write no model points; "
+        "about 12 kB per object at 1024)",
+    )
     parser.add_argument("--no-noise", action="store_true", help="clean depth (quantised only)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -62,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
         distractors_min=args.distractors_min,
         distractors_max=args.distractors_max,
         mask_morph_px=tuple(args.mask_morph),
+        categories=tuple(args.categories),
+        model_points=max(0, args.model_points),
         noise=SensorNoiseConfig(enabled=not args.no_noise),
     )
     train_seeds, test_seeds = split_seeds(args.seed, args.train, args.test)

@@ -61,7 +61,7 @@ class SceneConfig:
             (0, 0) = exact masks.
         noise: the depth-sensor noise model.
         model_points: number of surface points of each model stored in ``SceneObject``
-            (0 = none).
+            (0 = none, else >= 7: the 6 extreme vertices plus surface samples).
     """
 
     split: str = "train"
@@ -96,6 +96,8 @@ class SceneConfig:
                 f"need 0 <= distractors_min <= distractors_max, got {self.distractors_min}, "
                 f"{self.distractors_max}"
             )
+        if self.model_points != 0 and self.model_points < 7:
+            raise SynthError(f"model_points is {self.model_points}: use 0 (none) or >= 7")
         if self.min_visible_pixels < 1:
             raise SynthError("min_visible_pixels must be >= 1 (a labelled object needs pixels)")
         if self.objects_max > 254:

@@ -158,6 +158,8 @@ def test_noise_quantises_and_drops_pixels():
         SceneConfig(objects_min=4, objects_max=2),
         SceneConfig(categories=(7,)),
         SceneConfig(mask_morph_px=(2, 1)),
+        SceneConfig(model_points=3),
+        SceneConfig(min_visible_pixels=0),
     ],
 )
 def test_bad_config_raises(config: SceneConfig):
