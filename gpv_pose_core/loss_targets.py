@@ -108,7 +108,7 @@ def bin_sample_mask(
         coordinates: ``(M, N)`` one coordinate per point (e.g. metres along an axis).
         num_bins: number of bins per row (>= 1).
         capacity: points kept per bin (>= 1).
-        generator: optional torch generator (CPU) for reproducible draws.
+        generator: optional torch generator (any device) for reproducible draws.
 
     Returns:
         ``(M, N)`` bool, True for kept points.
@@ -126,7 +126,10 @@ def bin_sample_mask(
         low = values.min(dim=1, keepdim=True).values
         span = (values.max(dim=1, keepdim=True).values - low).clamp_min(1e-12)
         bins = ((values - low) / span * num_bins).floor().clamp(0, num_bins - 1)
-        noise = torch.rand(rows, count, generator=generator, dtype=torch.float64)
+        noise_device = generator.device if generator is not None else torch.device("cpu")
+        noise = torch.rand(
+            rows, count, generator=generator, dtype=torch.float64, device=noise_device
+        )
         keys = bins + noise.to(device) * 0.5
         sorted_keys, order = torch.sort(keys, dim=1)
         sorted_bins = sorted_keys.floor().contiguous()
@@ -188,7 +191,7 @@ def build_targets(
         handle_visible: ``(B,)`` bool (mug symmetry depends on it; ignored for the others).
         num_bins: bins of the L_PC(s) bin sampling.
         bin_capacity: points kept per bin.
-        generator: optional CPU generator for the bin sampling draws.
+        generator: optional generator (any device) for the bin sampling draws.
 
     Returns:
         ``LossTargets`` in ``points``' dtype and device.

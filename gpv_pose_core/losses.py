@@ -26,7 +26,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import torch
 from torch import Tensor
@@ -63,6 +63,7 @@ __all__ = [
     "rotation_confidence_loss",
     "rotation_loss",
     "size_loss",
+    "term_weights",
     "translation_loss",
 ]
 
@@ -208,16 +209,37 @@ class LossConfig:
 
 
 class _Prediction(Protocol):
-    rot_y: Tensor
-    rot_x: Tensor
-    conf_y: Tensor
-    conf_x: Tensor
-    translation: Tensor
-    size_residual: Tensor
-    recon: Tensor
-    face_normal: Tensor
-    face_distance: Tensor
-    face_confidence: Tensor
+    """What the losses read from a network output (``GPVOutput`` fields)."""
+
+    @property
+    def rot_y(self) -> Tensor: ...
+
+    @property
+    def rot_x(self) -> Tensor: ...
+
+    @property
+    def conf_y(self) -> Tensor: ...
+
+    @property
+    def conf_x(self) -> Tensor: ...
+
+    @property
+    def translation(self) -> Tensor: ...
+
+    @property
+    def size_residual(self) -> Tensor: ...
+
+    @property
+    def recon(self) -> Tensor: ...
+
+    @property
+    def face_normal(self) -> Tensor: ...
+
+    @property
+    def face_distance(self) -> Tensor: ...
+
+    @property
+    def face_confidence(self) -> Tensor: ...
 
 
 def _normalise(vectors: Tensor) -> Tensor:
@@ -548,6 +570,32 @@ def point_size_loss(
 # ---------------------------------------------------------------------------------------------
 
 
+def term_weights(config: LossConfig | None = None) -> dict[str, float]:
+    """The factor of every term in ``total`` (group weight times term weight).
+
+    Useful to log weighted contributions: ``total == sum(term_weights[k] * losses[k])`` over
+    the terms that ``compute_losses`` returned.
+    """
+    cfg = config if config is not None else LossConfig()
+    basic, bb, pc = cfg.lambda_basic, cfg.lambda_bb, cfg.lambda_pc
+    return {
+        "rot": basic * cfg.lambda_rot,
+        "rot_conf": basic * cfg.lambda_1,
+        "trans": basic * cfg.lambda_trans,
+        "size": basic * cfg.lambda_size,
+        "recon": basic * cfg.lambda_2,
+        "recon_consistency": basic * cfg.lambda_2 * cfg.lambda_s,
+        "face_dir": basic * cfg.lambda_face_dir,
+        "face_dis": basic * cfg.lambda_face_dis,
+        "face_conf": basic * cfg.lambda_3,
+        "bb_rot": bb * cfg.lambda_6,
+        "bb_trans": bb * cfg.lambda_7,
+        "bb_size": bb * cfg.lambda_8,
+        "pc_match": pc * cfg.lambda_4,
+        "pc_size": pc * cfg.lambda_5,
+    }
+
+
 def _check_output(output: _Prediction, targets: LossTargets) -> None:
     batch, count = targets.points_m.shape[:2]
     shapes = {
@@ -573,6 +621,24 @@ def _check_output(output: _Prediction, targets: LossTargets) -> None:
             )
 
 
+class _Fields(NamedTuple):
+    rot_y: Tensor
+    rot_x: Tensor
+    conf_y: Tensor
+    conf_x: Tensor
+    translation: Tensor
+    size_residual: Tensor
+    recon: Tensor
+    face_normal: Tensor
+    face_distance: Tensor
+    face_confidence: Tensor
+
+
+def _in_dtype(output: _Prediction, dtype: torch.dtype) -> _Fields:
+    """The output fields in the targets' dtype (e.g. bf16 autocast outputs -> fp32)."""
+    return _Fields(*(getattr(output, name).to(dtype) for name in _Fields._fields))
+
+
 def compute_losses(
     output: _Prediction, targets: LossTargets, config: LossConfig | None = None
 ) -> dict[str, Tensor]:
@@ -580,7 +646,8 @@ def compute_losses(
 
     Args:
         output: ``GPVOutput`` of ``GPVNet.forward`` (any object with its fields).
-        targets: ``build_targets`` of the same batch (same points, device and dtype).
+        targets: ``build_targets`` of the same batch (same points and device); the losses are
+            computed in the targets' dtype (lower-precision outputs are cast up).
         config: weights and switches; default ``LossConfig()``.
 
     Returns:
@@ -592,10 +659,10 @@ def compute_losses(
     """
     cfg = config if config is not None else LossConfig()
     _check_output(output, targets)
+    output = _in_dtype(output, targets.points_m.dtype)
     y_only = targets.y_only
     zero = targets.points_m.new_zeros(())
-    terms: dict[str, tuple[Tensor, float]] = {}
-    basic = cfg.lambda_basic
+    terms: dict[str, Tensor] = {}
 
     if cfg.use_rot_conf:
         conf_y, conf_x = output.conf_y, output.conf_x
@@ -607,9 +674,9 @@ def compute_losses(
     rotation = calibrated_rotation(output.rot_y, output.rot_x, conf_y, pose_conf_x)
     size = output.size_residual + targets.mean_size_m
 
-    terms["rot"] = (rotation_loss(output.rot_y, output.rot_x, targets), basic * cfg.lambda_rot)
+    terms["rot"] = rotation_loss(output.rot_y, output.rot_x, targets)
     if cfg.use_rot_conf:
-        value = rotation_confidence_loss(
+        terms["rot_conf"] = rotation_confidence_loss(
             output.rot_y,
             output.rot_x,
             output.conf_y,
@@ -618,36 +685,22 @@ def compute_losses(
             cfg.k1,
             cfg.detach_conf_targets,
         )
-        terms["rot_conf"] = (value, basic * cfg.lambda_1)
-    terms["trans"] = (translation_loss(output.translation, targets), basic * cfg.lambda_trans)
-    terms["size"] = (size_loss(output.size_residual, targets), basic * cfg.lambda_size)
+    terms["trans"] = translation_loss(output.translation, targets)
+    terms["size"] = size_loss(output.size_residual, targets)
 
     if cfg.use_recon:
         if cfg.use_sym_recon:
-            terms["recon"] = (
-                reconstruction_loss(output.recon, targets.recon_target_m),
-                basic * cfg.lambda_2,
-            )
-            value = reconstruction_consistency_loss(
+            terms["recon"] = reconstruction_loss(output.recon, targets.recon_target_m)
+            terms["recon_consistency"] = reconstruction_consistency_loss(
                 output.recon, rotation, output.translation, targets
             )
-            terms["recon_consistency"] = (value, basic * cfg.lambda_2 * cfg.lambda_s)
         else:
-            terms["recon"] = (
-                reconstruction_loss(output.recon, targets.points_m),
-                basic * cfg.lambda_2,
-            )
+            terms["recon"] = reconstruction_loss(output.recon, targets.points_m)
 
     if cfg.use_face:
-        terms["face_dir"] = (
-            face_direction_loss(output.face_normal, targets),
-            basic * cfg.lambda_face_dir,
-        )
-        terms["face_dis"] = (
-            face_distance_loss(output.face_distance, targets),
-            basic * cfg.lambda_face_dis,
-        )
-        value = face_confidence_loss(
+        terms["face_dir"] = face_direction_loss(output.face_normal, targets)
+        terms["face_dis"] = face_distance_loss(output.face_distance, targets)
+        terms["face_conf"] = face_confidence_loss(
             output.face_normal,
             output.face_distance,
             output.face_confidence,
@@ -656,7 +709,6 @@ def compute_losses(
             cfg.face_conf_squared,
             cfg.detach_conf_targets,
         )
-        terms["face_conf"] = (value, basic * cfg.lambda_3)
 
     if cfg.use_bb and (cfg.use_bb_rot or cfg.use_bb_trans or cfg.use_bb_size):
         vote_conf = output.face_confidence
@@ -670,11 +722,11 @@ def compute_losses(
             planes, rotation, output.translation, size, targets.face_valid
         )
         if cfg.use_bb_rot:
-            terms["bb_rot"] = (bb_rot, cfg.lambda_bb * cfg.lambda_6)
+            terms["bb_rot"] = bb_rot
         if cfg.use_bb_trans:
-            terms["bb_trans"] = (bb_trans, cfg.lambda_bb * cfg.lambda_7)
+            terms["bb_trans"] = bb_trans
         if cfg.use_bb_size:
-            terms["bb_size"] = (bb_size, cfg.lambda_bb * cfg.lambda_8)
+            terms["bb_size"] = bb_size
 
     if cfg.use_pc and (cfg.use_pc_match or cfg.use_pc_size):
         # Rotation about y is free for y_only samples: take x from the ground truth and keep the
@@ -682,12 +734,9 @@ def compute_losses(
         match_x = torch.where(y_only.unsqueeze(-1), targets.rotation[:, :, 0], output.rot_x)
         match_rotation = calibrated_rotation(output.rot_y, match_x, conf_y, pose_conf_x)
         if cfg.use_pc_match:
-            terms["pc_match"] = (
-                point_matching_loss(match_rotation, output.translation, targets),
-                cfg.lambda_pc * cfg.lambda_4,
-            )
+            terms["pc_match"] = point_matching_loss(match_rotation, output.translation, targets)
         if cfg.use_pc_size:
-            value = point_size_loss(
+            terms["pc_size"] = point_size_loss(
                 match_rotation,
                 output.translation,
                 size,
@@ -697,12 +746,9 @@ def compute_losses(
                 cfg.k_p,
                 cfg.pc_size_softness_m,
             )
-            terms["pc_size"] = (value, cfg.lambda_pc * cfg.lambda_5)
 
+    weights_by_term = term_weights(cfg)
     total = zero
-    result: dict[str, Tensor] = {}
-    for name, (value, weight) in terms.items():
-        result[name] = value
-        total = total + weight * value
-    result["total"] = total
-    return result
+    for name, value in terms.items():
+        total = total + weights_by_term[name] * value
+    return {**terms, "total": total}

@@ -5,6 +5,9 @@ Types (supp. Tab. 1): T1 no symmetry (camera), T2 rotational symmetry about the 
 xy-plane (laptop, mug with a visible handle). The type follows from the authors' symmetry vector
 ``(c0, S_xy, S_xz, S_yz)``: ``c0 = 1`` -> T2, else ``S_xy = 1`` -> T3, else T1.
 
+The mug without a visible handle is T2 as in supp. Tab. 1 (the authors' release skips its
+reconstruction consistency instead).
+
 Rotations act on column vectors and map object to camera coordinates: ``p_cam = R p_obj + t``
 (metres, camera frame).
 """

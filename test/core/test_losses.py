@@ -25,6 +25,7 @@ from gpv_pose_core.losses import (
     point_size_score,
     rotation_confidence_loss,
     rotation_loss,
+    term_weights,
 )
 
 
@@ -389,6 +390,7 @@ def test_total_is_the_weighted_sum_and_switches_remove_terms():
     }  # fmt: skip
     expected = sum(weights[k] * float(losses[k]) for k in weights)
     assert float(losses["total"]) == pytest.approx(expected)
+    assert term_weights(config) == pytest.approx(weights)
 
     switches = {
         "use_rot_conf": {"rot_conf"},
@@ -434,6 +436,21 @@ def test_loss_config_from_dict():
         LossConfig.from_dict({"k1": -1.0})
     with pytest.raises(LossConfigError, match="mapping"):
         LossConfig.from_dict([("k1", 1.0)])  # type: ignore[arg-type]
+
+
+def test_bfloat16_outputs_with_float32_targets_stay_finite():
+    targets = _float(_scene(ALL, count=32, seed=4))
+    output = _perfect(targets)
+    noisy = FakeOutput(
+        *(
+            (field + 0.01 * torch.randn_like(field)).bfloat16().requires_grad_()
+            for field in output
+        )
+    )
+    losses = compute_losses(noisy, targets)
+    assert all(torch.isfinite(v) for v in losses.values())
+    losses["total"].backward()
+    assert all(torch.isfinite(field.grad).all() for field in noisy if field.grad is not None)
 
 
 def test_output_shape_mismatch_raises():
