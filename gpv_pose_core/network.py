@@ -624,6 +624,7 @@ def fast_pose(
 
     x01p = torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
     x23 = torch.cat([f2, f3], dim=1)
+    dtype = points.dtype
     onehot_bias = fw.onehot_bias.index_select(0, category_index.long())  # (B, 3072)
     if low and fw.low is not None:
         bf = torch.bfloat16
@@ -633,20 +634,22 @@ def fast_pose(
     else:
         w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
         w2s = tuple(h.w2 for h in fw.heads)
-    a1 = x23 @ w23  # (B * N1, 3072)
-    a2 = (f4 @ w4).view(batch, count2, -1).add_(onehot_bias.to(a1.dtype).unsqueeze(1))
+    # Sums of the first layers stay in the input dtype (only the products run in bf16).
+    a1 = (x23 @ w23).to(dtype)  # (B * N1, 3072)
+    a2 = (f4 @ w4).to(dtype).view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
     a2 = a2.view(batch * count2, -1)
 
     rows_total = batch * count
     second = [points.new_empty(rows_total, h.w2.shape[1]) for h in fw.heads]
     for start in range(0, rows_total, _HEAD_ROWS_PER_CHUNK):
         stop = min(start + _HEAD_ROWS_PER_CHUNK, rows_total)
-        h = x01p[start:stop] @ w01p
+        h = (x01p[start:stop] @ w01p).to(dtype)
         h.add_(a1.index_select(0, up1[start:stop]))
         h.add_(a2.index_select(0, up2[start:stop]))
         h.clamp_(min=0)
+        hl = h.to(w2s[0].dtype)
         for j, w2 in enumerate(w2s):
-            second[j][start:stop] = h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH] @ w2
+            second[j][start:stop] = hl[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH] @ w2
     outs = []
     for j, head in enumerate(fw.heads):
         pooled = second[j].view(batch, count, -1).amax(dim=1)
