@@ -32,7 +32,7 @@ import contextlib
 import inspect
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
@@ -249,10 +249,12 @@ class PoseEstimator:
                 f"network must be a GPVNet (with forward_pose), got {type(network).__name__}"
             )
         self.network = network.to(self.device).eval()
+        self._forward_pose: Callable[..., Any] = getattr(self.network, "forward_pose")  # noqa: B009
         # A network whose forward_pose takes ``precision`` (GPVNet) runs its own bf16 path;
         # any other runs under torch.autocast.
+        parameters: Mapping[str, inspect.Parameter]
         try:
-            parameters = inspect.signature(network.forward_pose).parameters
+            parameters = inspect.signature(self._forward_pose).parameters
         except (TypeError, ValueError):
             parameters = {}
         self._native_precision = "precision" in parameters
@@ -323,11 +325,9 @@ class PoseEstimator:
     def _run(self, points: Tensor, category_index: Tensor) -> PoseBatch:
         with self._network_context():
             if self._native_precision:
-                output = self.network.forward_pose(
-                    points, category_index, precision=self.precision
-                )
+                output = self._forward_pose(points, category_index, precision=self.precision)
             else:
-                output = self.network.forward_pose(points, category_index)
+                output = self._forward_pose(points, category_index)
         with torch.inference_mode():
             pose = _FloatPose(
                 output.rot_y.float(),

@@ -58,12 +58,20 @@ class GeometryError(ValueError):
 
 
 class _PoseFields(Protocol):
-    rot_y: Tensor
-    rot_x: Tensor
-    conf_y: Tensor
-    conf_x: Tensor
-    translation: Tensor
-    size_residual: Tensor
+    """What recover_pose reads: the fields shared by PoseOutput and GPVOutput."""
+
+    @property
+    def rot_y(self) -> Tensor: ...
+    @property
+    def rot_x(self) -> Tensor: ...
+    @property
+    def conf_y(self) -> Tensor: ...
+    @property
+    def conf_x(self) -> Tensor: ...
+    @property
+    def translation(self) -> Tensor: ...
+    @property
+    def size_residual(self) -> Tensor: ...
 
 
 class RecoveredPose(NamedTuple):

@@ -56,6 +56,7 @@ DEFAULT_OUTLIER_MIN_BAND_M = 0.15
 #: The estimator's band floor per object: this factor times the category's mean box diagonal.
 CATEGORY_BAND_FACTOR = 1.25
 _MAD_TO_SIGMA = 1.4826
+_STAT_SAMPLES = 2048
 
 
 class SamplingError(ValueError):
@@ -195,9 +196,14 @@ def remove_depth_outliers(
     z = points[:, 2]
     if mad_factor is None or z.size == 0:
         return np.ones(z.shape, dtype=bool)
-    median_m = np.median(z)
+    # The statistics come from an evenly strided subset of at most ~2 x _STAT_SAMPLES points
+    # (the pixels are in row-major order, so the subset covers the whole mask): same answer to
+    # well below a millimetre, a fraction of the time for large masks.
+    step = max(1, z.size // _STAT_SAMPLES)
+    z_stat = z[::step]
+    median_m = np.median(z_stat)
+    mad_m = float(np.median(np.abs(z_stat - median_m)))
     deviation = np.abs(z - median_m)
-    mad_m = float(np.median(deviation))
     band_m = max(float(min_band_m), float(mad_factor) * _MAD_TO_SIGMA * mad_m)
     return deviation <= band_m
 

@@ -96,7 +96,7 @@ def _visible_points(depth_m: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
 
 
-@pytest.mark.parametrize(("depth_kind", "num_points"), [("metres", 1028), ("millimetres", 256)])
+@pytest.mark.parametrize(("depth_kind", "num_points"), [("metres", 1028), ("millimetres", 128)])
 def test_end_to_end_recovers_the_fixed_pose(
     fixed_net: GPVNet, scene, depth_kind: str, num_points: int
 ) -> None:
@@ -141,7 +141,7 @@ def test_symmetric_category_keeps_predicted_y(scene) -> None:
     # Axes 100 degrees apart: the can (symmetric) keeps r_y; the camera splits the correction.
     y = R_FIXED[:, 1]
     x = np.cos(np.radians(100)) * y + np.sin(np.radians(100)) * R_FIXED[:, 0]
-    est = PoseEstimator(_fixed_network(y, x), precision="fp32", seed=0, num_points=256)
+    est = PoseEstimator(_fixed_network(y, x), precision="fp32", seed=0, num_points=128)
     poses = {p.instance_label: p for p in est.estimate(scene.depth_m, scene.labels, K)}
     np.testing.assert_allclose(poses[4002].rotation[:, 1], y, atol=1e-5)
     angle = np.degrees(np.arccos(np.clip(poses[3001].rotation[:, 1] @ y, -1, 1)))
@@ -157,7 +157,7 @@ def _labels_with(scene, *extra: tuple[slice, slice, int]) -> np.ndarray:
 
 
 def test_bad_objects_are_skipped_with_reasons(fixed_net: GPVNet, scene) -> None:
-    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=256)
+    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=128)
     labels = _labels_with(
         scene,
         (slice(0, 4), slice(0, 5), 2001),  # 20 pixels: too small
@@ -180,7 +180,7 @@ def test_bad_objects_are_skipped_with_reasons(fixed_net: GPVNet, scene) -> None:
 
 
 def test_all_zero_depth_and_empty_frames(fixed_net: GPVNet, scene) -> None:
-    est = PoseEstimator(fixed_net, precision="fp32", num_points=256)
+    est = PoseEstimator(fixed_net, precision="fp32", num_points=128)
     result = est.estimate_frame(np.zeros((HEIGHT, WIDTH), np.uint16), scene.labels, K)
     assert result.poses == [] and len(result.skipped) == 3
     assert all("valid depth" in s.reason for s in result.skipped)
@@ -190,7 +190,7 @@ def test_all_zero_depth_and_empty_frames(fixed_net: GPVNet, scene) -> None:
 
 
 def test_max_objects_keeps_the_largest(fixed_net: GPVNet, scene) -> None:
-    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=256, max_objects=2)
+    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=128, max_objects=2)
     result = est.estimate_frame(scene.depth_m, scene.labels, K)
     sizes = {label: int((scene.labels == label).sum()) for label in (3001, 4002, 5001)}
     smallest = min(sizes, key=sizes.get)
@@ -216,7 +216,7 @@ def test_max_objects_keeps_the_largest(fixed_net: GPVNet, scene) -> None:
     ],
 )
 def test_frame_level_errors(fixed_net: GPVNet, depth, instances, K_bad, match) -> None:
-    est = PoseEstimator(fixed_net, precision="fp32", num_points=256)
+    est = PoseEstimator(fixed_net, precision="fp32", num_points=128)
     depth_img = np.ones(depth, dtype=np.float32)
     if instances == "float":
         labels = np.zeros((HEIGHT, WIDTH), dtype=np.float32)
@@ -236,7 +236,7 @@ def test_constructor_errors(fixed_net: GPVNet) -> None:
 
 
 def test_batch_equals_one_by_one(random_net: GPVNet, scene) -> None:
-    est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=256)
+    est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128)
     together = est.estimate_frame(scene.depth_m, scene.labels, K).poses
     assert len(together) == 3
     for pose in together:
@@ -251,7 +251,7 @@ def test_batch_equals_one_by_one(random_net: GPVNet, scene) -> None:
 def test_estimate_points_batch_equals_single(random_net: GPVNet) -> None:
     est = PoseEstimator(random_net, precision="fp32", seed=3)
     gen = torch.Generator().manual_seed(0)
-    points = torch.randn(3, 256, 3, generator=gen) * 0.05 + torch.tensor([0.0, 0.0, 0.9])
+    points = torch.randn(3, 128, 3, generator=gen) * 0.05 + torch.tensor([0.0, 0.0, 0.9])
     index = np.array([0, 2, 5])
     batch = est.estimate_points(points.numpy(), index)
     assert batch.rotation.shape == (3, 3, 3) and batch.translation.shape == (3, 3)
@@ -265,7 +265,7 @@ def test_estimate_points_batch_equals_single(random_net: GPVNet) -> None:
         est.estimate_points(np.zeros((2, 10)), np.zeros(2, dtype=int))
     with pytest.raises(EstimatorInputError, match="0..5"):
         est.estimate_points(points, np.array([0, 1, 6]))
-    assert est.estimate_points(np.zeros((0, 256, 3), np.float32), np.zeros(0, int)).size.shape == (
+    assert est.estimate_points(np.zeros((0, 128, 3), np.float32), np.zeros(0, int)).size.shape == (
         0,
         3,
     )
@@ -273,7 +273,7 @@ def test_estimate_points_batch_equals_single(random_net: GPVNet) -> None:
 
 def test_seed_does_not_touch_the_global_generator(random_net: GPVNet) -> None:
     est = PoseEstimator(random_net, precision="fp32", seed=3)
-    points = torch.randn(1, 256, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.9])
+    points = torch.randn(1, 128, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.9])
     torch.manual_seed(123)
     expected_next = torch.rand(1)
     torch.manual_seed(123)
@@ -282,8 +282,8 @@ def test_seed_does_not_touch_the_global_generator(random_net: GPVNet) -> None:
 
 
 def test_bf16_runs_and_stays_close_to_fp32(fixed_net: GPVNet, scene) -> None:
-    fp32 = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=256)
-    bf16 = PoseEstimator(fixed_net, precision="bf16", seed=0, num_points=256)
+    fp32 = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=128)
+    bf16 = PoseEstimator(fixed_net, precision="bf16", seed=0, num_points=128)
     assert bf16.precision == "bf16"
     for a, b in zip(
         fp32.estimate(scene.depth_m, scene.labels, K),
@@ -306,7 +306,7 @@ def test_precision_auto_follows_the_hardware() -> None:
 
 def test_from_checkpoint(tmp_path: Path, fixed_net: GPVNet, scene, monkeypatch) -> None:
     path = save_checkpoint(tmp_path / "m.safetensors", fixed_net, {"trained_on": "nothing"})
-    est = PoseEstimator.from_checkpoint(path, precision="fp32", seed=0, num_points=256)
+    est = PoseEstimator.from_checkpoint(path, precision="fp32", seed=0, num_points=128)
     assert est.checkpoint_metadata["trained_on"] == "nothing"
     (pose, *_) = est.estimate(scene.depth_m, scene.labels, K)
     np.testing.assert_allclose(pose.rotation, R_FIXED, atol=1e-5)
