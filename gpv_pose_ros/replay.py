@@ -742,7 +742,7 @@ def replay_live(
                 bar = tqdm(total=total, desc="replay --live", unit="frame")
             start_mono = time.monotonic()
             first_ns: int | None = None
-            for m in bag.messages(list(topics.as_tuple())):
+            for m in _info_first(bag.messages(list(topics.as_tuple())), topics.info):
                 if first_ns is None:
                     first_ns = m.timestamp_ns
                 due = start_mono + (m.timestamp_ns - first_ns) / 1e9 / rate_factor
@@ -771,6 +771,18 @@ def replay_live(
     with lock:
         got = list(received)
     return LiveResult(published, publish_mono, got, publish_s, outputs)
+
+
+def _info_first(messages: Iterable, info_topic: str):
+    """Yield bag messages in order, but camera info first among messages of one record time
+    (so the node's synchroniser has it when the depth/label pair completes)."""
+    group: list = []
+    for m in messages:
+        if group and m.timestamp_ns != group[0].timestamp_ns:
+            yield from sorted(group, key=lambda g: g.topic != info_topic)
+            group = []
+        group.append(m)
+    yield from sorted(group, key=lambda g: g.topic != info_topic)
 
 
 def _wait_for_node(node, publishers: dict, poses_topic: str, timeout_s: float, node_alive) -> None:

@@ -197,3 +197,66 @@ def test_json_line_format():
                      "rotation": np.eye(3).tolist(), "translation": [1.0, 2.0, 3.0],
                      "size": [0.1, 0.1, 0.1]}],
     }
+
+
+# --- live: the real node as its own process, fed over DDS --------------------------------------
+
+
+@pytest.fixture(scope="module")
+def live_node(small_bag):
+    from gpv_pose_ros.node_bench import NodeProcess
+
+    root, _, checkpoint = small_bag
+    node = NodeProcess({"checkpoint": str(checkpoint), "precision": "fp32"},
+                       log_path=root / "node.log").start()
+    yield node
+    code = node.stop()
+    assert code == 0, node.log_text(3000)
+
+
+def test_live_replay_matches_known_outputs(small_bag, live_node, capsys):
+    root, bag, _ = small_bag
+    out_json, out_bag = root / "live.jsonl", root / "live_bag"
+    args = _parse([bag, "--live", "--json", out_json, "--output", out_bag, "--timeout", "120"])
+    assert replay.run(args) == 0, live_node.log_text(3000)
+    printed = capsys.readouterr().out
+    assert "answered 2" in printed and "latency" in printed and "NOCS AP" in printed
+
+    frames = _bag_frames(bag)
+    records = [json.loads(line) for line in out_json.read_text().splitlines()]
+    assert [r["stamp"] for r in records] == pytest.approx([s / 1e9 for s in sorted(frames)])
+    for record, (_, data) in zip(records, sorted(frames.items()), strict=True):
+        labels, K = data["labels"], data["K"]
+        depth_m = data["depth"].astype(np.float64) / 1000.0
+        assert sorted(o["instance_label"] for o in record["objects"]) == [
+            int(v) for v in np.unique(labels) if v
+        ]
+        for obj in record["objects"]:
+            category = category_by_name(obj["category"])
+            np.testing.assert_allclose(obj["rotation"], np.eye(3), atol=1e-5)
+            np.testing.assert_allclose(
+                obj["size"], np.array(category.mean_size_m) + SIZE_BIAS_M, atol=1e-5
+            )
+            v, u = np.nonzero((labels == obj["instance_label"]) & (depth_m > 0))
+            z = depth_m[v, u]
+            points = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1)
+            np.testing.assert_allclose(obj["translation"], points.mean(0) + T_BIAS_M, atol=0.01)
+
+    with BagReader(out_bag) as reader:
+        topics = reader.topics
+        counts = reader.message_counts()
+        poses = list(reader.messages(["/gpv_pose/poses"]))
+    for topic in ("/gpv_pose/poses", "/gpv_pose/pose", "/gpv_pose/markers", "/gpv_pose/overlay",
+                  "/diagnostics"):
+        assert topic in topics, topics
+    assert counts["/gpv_pose/poses"] == 2
+    assert counts["/gpv_pose/pose"] == sum(len(r["objects"]) for r in records)
+    assert [cdr_header(m.raw)[0] for m in poses] == sorted(frames)
+
+
+def test_live_replay_without_node_fails_clearly(small_bag, capsys, monkeypatch):
+    _, bag, _ = small_bag
+    args = _parse([bag, "--live", "--node-name", "/nobody_here", "--timeout", "2"])
+    assert replay.run(args) == 1
+    err = capsys.readouterr().err
+    assert "no gpv_pose node answered" in err and "/nobody_here/poses" in err
