@@ -481,3 +481,43 @@ def _float(targets: LossTargets) -> LossTargets:
             for name, value in targets.__dict__.items()
         }
     )
+
+
+def test_gradient_descent_on_the_outputs_returns_to_ground_truth():
+    """All terms pull the same way: Adam on perturbed outputs reduces every term and the pose
+    error, so the objective has no conflicting terms at ground truth."""
+    torch.manual_seed(0)
+    targets = _scene(ALL + ["mug"], count=48, handle=[True] * 6 + [False])
+    truth = _perfect(targets)
+    params = {
+        name: (value + 0.05 * torch.randn_like(value)).detach().requires_grad_()
+        for name, value in truth._asdict().items()
+    }
+    optimiser = torch.optim.Adam(params.values(), lr=5e-3)
+
+    def current() -> FakeOutput:
+        p = dict(params)
+        for name in ("rot_y", "rot_x", "face_normal"):
+            p[name] = torch.nn.functional.normalize(p[name], dim=-1)
+        for name in ("conf_y", "conf_x", "face_confidence"):
+            p[name] = p[name].clamp(0.0, 1.0)
+        return FakeOutput(**p)
+
+    with torch.no_grad():
+        first = compute_losses(current(), targets)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: threads only contend on a shared machine
+    try:
+        for _ in range(120):
+            losses = compute_losses(current(), targets)
+            optimiser.zero_grad()
+            losses["total"].backward()
+            optimiser.step()
+    finally:
+        torch.set_num_threads(threads)
+    with torch.no_grad():
+        last = compute_losses(current(), targets)
+    for name in first:
+        assert float(last[name]) < 0.25 * float(first[name]) + 1e-6, name
+    error = (params["translation"] - truth.translation).detach().abs().max()
+    assert float(error) < 0.25 * 0.05 * 3  # well inside the initial perturbation
