@@ -208,8 +208,10 @@ def _place(
     return None
 
 
-def _table_meshes(rng: np.random.Generator, reach_m: float) -> list[trimesh.Trimesh]:
-    """Table top (top face at y = 0, 3 cm thick) and a floor below it.
+def _table_meshes(
+    rng: np.random.Generator, reach_m: float, camera_azimuth: float
+) -> list[trimesh.Trimesh]:
+    """Table top (top face at y = 0, 3 cm thick), a floor below it and, half the time, a wall.
 
     The top has a random extent, offset and rotation but always covers the disc of radius
     ``reach_m`` around the origin where the objects stand.
@@ -222,7 +224,18 @@ def _table_meshes(rng: np.random.Generator, reach_m: float) -> list[trimesh.Trim
     table.apply_transform(yaw)
     floor = trimesh.creation.box(extents=(8.0, 0.01, 8.0))
     floor.apply_translation((0.0, -rng.uniform(0.7, 0.8), 0.0))
-    return [table, floor]
+    meshes = [table, floor]
+    if rng.uniform() < 0.5:
+        # A wall 0.3-1.5 m beyond the objects' reach, on the side away from the camera.
+        wall = trimesh.creation.box(extents=(6.0, 3.0, 0.02))
+        wall.apply_translation((0.0, 0.5, -(reach_m + rng.uniform(0.3, 1.5))))
+        wall.apply_transform(
+            trimesh.transformations.rotation_matrix(
+                camera_azimuth + rng.uniform(-0.8, 0.8), (0, 1, 0)
+            )
+        )
+        meshes.append(wall)
+    return meshes
 
 
 def _morph_masks(
@@ -335,7 +348,7 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
         mesh.apply_translation((spot[0], 0.0, spot[1]))
         meshes.append(mesh)
     reach = max((float(np.hypot(x, z)) + r for x, z, r in placed), default=0.0)
-    meshes += _table_meshes(rng, reach)
+    meshes += _table_meshes(rng, reach, azimuth)
 
     # One triangle soup in the camera frame; per-face owner (object index or -1) and handle flag.
     world_to_cam = cam_to_world.T
