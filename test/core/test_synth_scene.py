@@ -170,3 +170,49 @@ def test_bad_config_raises(config: SceneConfig):
 def test_negative_seed_raises():
     with pytest.raises(SynthError, match="non-negative"):
         generate_scene(-1)
+
+
+def test_depth_edges_mark_the_far_side_of_a_step():
+    from gpv_pose_core.synth.sensor_noise import depth_edges
+
+    depth = np.full((6, 8), 1.0)
+    depth[:, 4:] = 1.5  # far half
+    edges = depth_edges(depth, 0.02)
+    expected = np.zeros_like(edges)
+    expected[1:-1, 4] = True  # far-side column next to the step (borders are not compared)
+    np.testing.assert_array_equal(edges, expected)
+
+
+def test_noise_sigma_follows_the_depth_model():
+    from gpv_pose_core.synth.sensor_noise import apply_sensor_noise
+
+    config = SensorNoiseConfig(
+        edge_drop_probability=0.0,
+        holes_per_megapixel=0.0,
+        grazing_start_deg=89.0,
+        grazing_full_deg=90.0,
+    )
+    rng = np.random.default_rng(0)
+    for z in (0.5, 1.5):
+        depth = np.full((200, 200), z)
+        noisy_mm = apply_sensor_noise(depth, np.ones_like(depth), rng, config)
+        assert (noisy_mm > 0).all()
+        expected = config.sigma_base_m + config.sigma_quadratic_m * (z - 0.4) ** 2
+        measured = (noisy_mm[2:-2, 2:-2].astype(np.float64) / 1000.0 - z).std()
+        assert measured == pytest.approx(np.hypot(expected, 0.001 / np.sqrt(12)), rel=0.1)
+
+
+def test_grazing_angles_and_range_drop_depth():
+    from gpv_pose_core.synth.sensor_noise import apply_sensor_noise
+
+    config = SensorNoiseConfig(holes_per_megapixel=0.0)
+    rng = np.random.default_rng(1)
+    depth = np.full((50, 50), 0.8)
+    head_on = apply_sensor_noise(depth, np.ones_like(depth), rng, config)
+    grazing = apply_sensor_noise(depth, np.full_like(depth, np.cos(np.deg2rad(87))), rng, config)
+    too_far = apply_sensor_noise(np.full((50, 50), 3.5), np.ones_like(depth), rng, config)
+    assert (head_on > 0).all()
+    assert (grazing == 0).all()
+    assert (too_far == 0).all()
+    clean = apply_sensor_noise(depth, np.ones_like(depth), rng, SensorNoiseConfig(enabled=False))
+    assert (clean == 800).all()
