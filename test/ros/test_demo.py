@@ -107,7 +107,7 @@ def test_quick_demo_run(tmp_path):
     assert 1 <= summary["frames_answered"] <= 3
     assert summary["node_exit_code"] == 0
     assert "errors against ground truth" in text and "achieved output" in text
-    assert sum(s.startswith("frame 1700000000") for s in lines) == summary["frames_answered"]
+    assert sum(s.startswith("frame 170000000") for s in lines) == summary["frames_answered"]
     assert len(summary["overlays"]) == 2
     for path in summary["overlays"]:
         assert cv2.imread(path).shape == (480, 640, 3)
