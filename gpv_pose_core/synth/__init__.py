@@ -7,6 +7,7 @@ writes many of them in the NOCS layout that :mod:`gpv_pose_core.nocs_data` reads
 
 from __future__ import annotations
 
+from gpv_pose_core.synth.nocs_writer import WriteSummary, write_nocs_dataset
 from gpv_pose_core.synth.scene import (
     REAL275_INTRINSICS,
     SceneConfig,
@@ -26,7 +27,9 @@ __all__ = [
     "ShapeModel",
     "SynthError",
     "SyntheticScene",
+    "WriteSummary",
     "generate_scene",
     "intrinsics_matrix",
     "make_shape",
+    "write_nocs_dataset",
 ]
