@@ -18,7 +18,16 @@ Conventions that change numbers and therefore follow the authors' release exactl
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import math
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -33,6 +42,10 @@ __all__ = [
     "SurfaceConv",
     "GraphConv",
     "GraphPool",
+    "surface_rows",
+    "graph_rows",
+    "native_kernels",
+    "native_kernels_status",
 ]
 
 
@@ -269,3 +282,242 @@ def graph_conv_rows(
         theta.mul_(gathered.view(stop - start, k, width))
         torch.amax(theta, dim=1, out=out[start:stop])
     return out.view(rows, support_num, width // support_num).sum(dim=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Optional native kernels: the two row kernels above as one fused C loop each, compiled at
+# first use with the system C compiler (``cc``/``gcc``, -O3 -march=native, OpenMP) and loaded
+# with ctypes. Per row they keep the (S * C) accumulator in L1 and never write the
+# neighbour x support x channel products to memory. Used for contiguous fp32 CPU tensors when
+# available; anything else (no compiler, other dtype or device, GPV_POSE_NATIVE_KERNELS=0) uses
+# the torch implementations above. Results equal those to float rounding (the 3-term dot
+# product may be contracted to FMAs).
+
+_NATIVE_SOURCE = r"""
+#include <math.h>
+#include <stdint.h>
+
+static inline void finish_row(const float *acc, float *out, int64_t c_num, int64_t s_num,
+                              int relu) {
+    for (int64_t c = 0; c < c_num; ++c) {
+        float total = 0.0f;
+        for (int64_t s = 0; s < s_num; ++s) {
+            float v = acc[s * c_num + c];
+            if (relu && v < 0.0f) v = 0.0f;
+            total += v;
+        }
+        out[c] = total;
+    }
+}
+
+void gpv_surface_rows(const float *dirs, const float *units, float *out, int64_t rows,
+                      int64_t k, int64_t width, int64_t s_num, int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        for (int64_t w = 0; w < width; ++w) acc[w] = -INFINITY;
+        for (int64_t j = 0; j < k; ++j) {
+            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+            #pragma omp simd
+            for (int64_t w = 0; w < width; ++w) {
+                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+                acc[w] = t > acc[w] ? t : acc[w];
+            }
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 1);
+    }
+}
+
+void gpv_graph_rows(const float *dirs, const int64_t *index, const float *support,
+                    int64_t ld_support, const float *units, float *out, int64_t rows,
+                    int64_t k, int64_t width, int64_t s_num, int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        for (int64_t w = 0; w < width; ++w) acc[w] = -INFINITY;
+        for (int64_t j = 0; j < k; ++j) {
+            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+            const float *row = support + index[r * k + j] * ld_support;
+            #pragma omp simd
+            for (int64_t w = 0; w < width; ++w) {
+                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+                t = t > 0.0f ? t : 0.0f;
+                float p = t * row[w];
+                acc[w] = p > acc[w] ? p : acc[w];
+            }
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 0);
+    }
+}
+"""
+
+_native_lock = threading.Lock()
+_native_lib: object | None = None
+_native_state = "untried"  # "untried" | "ready" | reason it is unavailable
+
+
+def _native_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "gpv_pose" / "kernels"
+
+
+def _build_native() -> ctypes.CDLL:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise OSError("no C compiler (cc/gcc) on PATH")
+    flags = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
+    tag = hashlib.sha256(
+        (_NATIVE_SOURCE + " ".join(flags) + compiler + platform.node()).encode()
+    ).hexdigest()[:16]
+    cache = _native_cache_dir()
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        cache = Path(tempfile.gettempdir()) / "gpv_pose_kernels"
+        cache.mkdir(parents=True, exist_ok=True)
+    lib_path = cache / f"gcn3d_{tag}.so"
+    if not lib_path.is_file():
+        with tempfile.TemporaryDirectory(dir=cache) as tmp:
+            src = os.path.join(tmp, "gcn3d.c")
+            out = os.path.join(tmp, "gcn3d.so")
+            with open(src, "w", encoding="utf-8") as fh:
+                fh.write(_NATIVE_SOURCE)
+            proc = subprocess.run(
+                [compiler, *flags, src, "-o", out, "-lm"],
+                capture_output=True,
+                text=True,
+                timeout=180,
+                check=False,
+            )
+            if proc.returncode != 0:
+                raise OSError(f"compiling the gcn3d kernels failed: {proc.stderr[-500:]}")
+            os.replace(out, lib_path)
+    lib = ctypes.CDLL(str(lib_path))
+    i64, ptr, c_int = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
+    lib.gpv_surface_rows.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, c_int]
+    lib.gpv_surface_rows.restype = None
+    lib.gpv_graph_rows.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
+    lib.gpv_graph_rows.restype = None
+    return lib
+
+
+def native_kernels_status() -> str:
+    """``"ready"``, ``"untried"`` or why the native kernels are unavailable."""
+    return _native_state
+
+
+def native_kernels(enable: bool = True) -> object | None:
+    """The loaded native kernel library, building it on first use; None when unavailable.
+
+    Disabled by ``enable=False`` or the environment variable ``GPV_POSE_NATIVE_KERNELS=0``.
+    """
+    global _native_lib, _native_state
+    if not enable or os.environ.get("GPV_POSE_NATIVE_KERNELS", "1") == "0":
+        return None
+    if _native_state == "ready":
+        return _native_lib
+    if _native_state != "untried":
+        return None
+    with _native_lock:
+        if _native_state == "untried":
+            try:
+                _native_lib = _build_native()
+                _native_state = "ready"
+            except (OSError, AttributeError, subprocess.SubprocessError) as err:
+                _native_state = f"unavailable: {err}"
+                _native_lib = None
+    return _native_lib
+
+
+def _native_ok(*tensors: Tensor) -> bool:
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+
+
+def surface_rows(directions: Tensor, support_unit: Tensor, support_num: int) -> Tensor:
+    """``surface_conv_rows``, on the native kernel when it applies (see above)."""
+    lib = native_kernels() if _native_ok(directions, support_unit) else None
+    if lib is None:
+        return surface_conv_rows(directions, support_unit, support_num)
+    return surface_conv_rows_native(
+        directions.contiguous(), support_unit.contiguous(), support_num, lib
+    )
+
+
+def graph_rows(
+    directions: Tensor,
+    row_index: Tensor,
+    support_features: Tensor,
+    support_unit: Tensor,
+    support_num: int,
+) -> Tensor:
+    """``graph_conv_rows``, on the native kernel when it applies (see above)."""
+    lib = native_kernels() if _native_ok(directions, support_features, support_unit) else None
+    if lib is None:
+        return graph_conv_rows(
+            directions, row_index, support_features.contiguous(), support_unit, support_num
+        )
+    if support_features.stride(1) != 1:
+        support_features = support_features.contiguous()
+    return graph_conv_rows_native(
+        directions.contiguous(),
+        row_index.to(torch.int64).contiguous(),
+        support_features,
+        support_unit.contiguous(),
+        support_num,
+        lib,
+    )
+
+
+def surface_conv_rows_native(
+    directions: Tensor, support_unit: Tensor, support_num: int, lib: object
+) -> Tensor:
+    """``surface_conv_rows`` with the native kernel (fp32 contiguous CPU tensors)."""
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    out = directions.new_empty(rows, width // support_num)
+    lib.gpv_surface_rows(  # type: ignore[attr-defined]
+        directions.data_ptr(),
+        support_unit.data_ptr(),
+        out.data_ptr(),
+        rows,
+        k,
+        width,
+        support_num,
+        torch.get_num_threads(),
+    )
+    return out
+
+
+def graph_conv_rows_native(
+    directions: Tensor,
+    row_index: Tensor,
+    support_features: Tensor,
+    support_unit: Tensor,
+    support_num: int,
+    lib: object,
+) -> Tensor:
+    """``graph_conv_rows`` with the native kernel; ``support_features`` may be a column slice
+    (rows contiguous, any row stride)."""
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    out = directions.new_empty(rows, width // support_num)
+    lib.gpv_graph_rows(  # type: ignore[attr-defined]
+        directions.data_ptr(),
+        row_index.data_ptr(),
+        support_features.data_ptr(),
+        support_features.stride(0),
+        support_unit.data_ptr(),
+        out.data_ptr(),
+        rows,
+        k,
+        width,
+        support_num,
+        torch.get_num_threads(),
+    )
+    return out

@@ -557,8 +557,7 @@ def _graph_conv(
     weights, bias = fw.conv_w[i], fw.conv_b[i]
     out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
     y = torch.addmm(bias, features, weights)
-    support = y[:, out_c:].contiguous()
-    act = gcn3d.graph_conv_rows(directions, row_index, support, fw.units[i + 1], SUPPORT_NUM)
+    act = gcn3d.graph_rows(directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM)
     return act.add_(y[:, :out_c])
 
 
@@ -593,7 +592,7 @@ def fast_pose(
     dist0, idx0 = _level_neighbors(centred, NEIGHBOR_NUM)
     dirs0 = gcn3d.neighbor_directions(centred, idx0).reshape(batch * count, NEIGHBOR_NUM, 3)
     rows0 = gcn3d.flat_neighbor_index(idx0)
-    f0 = gcn3d.surface_conv_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
+    f0 = gcn3d.surface_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
     f1 = _graph_conv(fw, 0, dirs0, rows0, f0)
     f1 = torch.addcmul(fw.bn_shift[0], f1, fw.bn_scale[0]).clamp_(min=0)
 

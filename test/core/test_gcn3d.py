@@ -120,3 +120,35 @@ def test_gather_rows_matches_indexing() -> None:
         for i in range(2):
             for j in range(2):
                 assert torch.equal(got[b, i, j], table[b, index[b, i, j]])
+
+
+def _rows_inputs(cloud: torch.Tensor, k: int, width: int):
+    pts = cloud.float()
+    index = gcn3d.neighbor_indices(pts, k)
+    dirs = gcn3d.neighbor_directions(pts, index)
+    rows = dirs.reshape(-1, k, 3)
+    return pts, index, rows, gcn3d.flat_neighbor_index(index)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_row_kernels_equal_modules(cloud: torch.Tensor, native: bool, monkeypatch) -> None:
+    if native and gcn3d.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if not native:
+        monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
+    torch.manual_seed(2)
+    surf = gcn3d.SurfaceConv(kernel_num=6, support_num=3)
+    conv = gcn3d.GraphConv(4, 6, 3)
+    pts, index, dirs, rows = _rows_inputs(cloud, 5, 18)
+    feats = torch.randn(2, 24, 4)
+    with torch.no_grad():
+        expected_surf = surf(index, pts).reshape(-1, 6)
+        expected_conv = conv(index, pts, feats).reshape(-1, 6)
+        unit_s = torch.nn.functional.normalize(surf.directions, dim=0)
+        unit_c = torch.nn.functional.normalize(conv.directions, dim=0)
+        y = feats.reshape(-1, 4) @ conv.weights + conv.bias
+        got_surf = gcn3d.surface_rows(dirs, unit_s, 3)
+        # The support part is passed as a strided column slice of y.
+        got_conv = gcn3d.graph_rows(dirs, rows, y[:, 6:], unit_c, 3) + y[:, :6]
+    torch.testing.assert_close(got_surf, expected_surf)
+    torch.testing.assert_close(got_conv, expected_conv)
