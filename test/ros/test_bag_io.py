@@ -208,3 +208,52 @@ def test_cdr_header_reads_stamp_and_frame_id_without_deserializing():
         assert cdr_header(message_to_cdr(info)) == (3_000_000_004, frame_id)
     with pytest.raises(BagError, match="not CDR"):
         cdr_header(b"\x01\x02")
+
+
+@pytest.mark.parametrize(
+    ("plugin", "mode"),
+    [("MCAP", "NONE"), ("SQLITE3", "MESSAGE"), ("SQLITE3", "FILE"), ("MCAP", "FILE")],
+)
+def test_reads_bags_written_like_ros2_bag_record(tmp_path, plugin, mode):
+    """A bag written by another rosbag2 writer (version 9, QoS profiles, zstd compression,
+    payloads serialized by rosbags, record time = receive time after the header stamp)."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    Img = store.types["sensor_msgs/msg/Image"]
+    Header = store.types["std_msgs/msg/Header"]
+    Stamp = store.types["builtin_interfaces/msg/Time"]
+    zero = QosTime(0, 0)
+    qos = Qos(QosHistory.KEEP_LAST, 5, QosReliability.BEST_EFFORT, QosDurability.VOLATILE,
+              zero, zero, QosLiveliness.AUTOMATIC, zero, False)
+    path = tmp_path / "recorded"
+    writer = Writer(path, version=9, storage_plugin=getattr(StoragePlugin, plugin))
+    writer.set_compression(getattr(CompressionMode, mode), CompressionFormat.ZSTD)
+    values = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    with writer:
+        conn = writer.add_connection("/camera/depth/image_rect_raw", "sensor_msgs/msg/Image",
+                                     typestore=store, offered_qos_profiles=[qos])
+        for i in range(3):
+            header = Header(stamp=Stamp(sec=100 + i, nanosec=5), frame_id="depth_optical")
+            msg = Img(header=header, height=3, width=4, encoding="16UC1", is_bigendian=0,
+                      step=8, data=(values + i).view(np.uint8).reshape(-1))
+            raw = store.serialize_cdr(msg, "sensor_msgs/msg/Image")
+            writer.write(conn, (100 + i) * 10**9 + 5 + 7_000_000, raw)
+    with BagReader(path) as bag:
+        assert bag.topics == {"/camera/depth/image_rect_raw": "sensor_msgs/msg/Image"}
+        msgs = list(bag.messages())
+    assert [m.timestamp_ns - cdr_header(m.raw)[0] for m in msgs] == [7_000_000] * 3
+    for i, m in enumerate(msgs):
+        img = m.to_message()
+        assert img.header.frame_id == "depth_optical"
+        got = np.frombuffer(bytes(img.data), "<u2").reshape(3, 4)
+        np.testing.assert_array_equal(got, values + i)

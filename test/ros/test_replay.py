@@ -260,3 +260,34 @@ def test_live_replay_without_node_fails_clearly(small_bag, capsys, monkeypatch):
     assert replay.run(args) == 1
     err = capsys.readouterr().err
     assert "no gpv_pose node answered" in err and "/nobody_here/poses" in err
+
+
+def test_sync_with_sparse_late_camera_info_and_jittered_labels(tmp_path):
+    """As a recording: one camera info, recorded after the first images; labels 5 ms late."""
+    from std_msgs.msg import Header
+
+    from gpv_pose_ros.bag_io import BagWriter, ns_to_stamp
+    from msg_adapters.camera_info import make_camera_info
+    from msg_adapters.image import numpy_to_image
+
+    path = tmp_path / "rec"
+    base = 50 * 10**9
+    with BagWriter(path) as bag:
+        for i in range(4):
+            stamp = base + i * 100_000_000
+            head = Header(stamp=ns_to_stamp(stamp), frame_id="cam")
+            late = Header(stamp=ns_to_stamp(stamp + 5_000_000), frame_id="cam")
+            bag.write("/depth/image", numpy_to_image(np.ones((4, 4), np.uint16), "16UC1", head),
+                      stamp + 1_000_000)
+            bag.write("/instances", numpy_to_image(np.zeros((4, 4), np.uint16), "16UC1", late),
+                      stamp + 9_000_000)
+            if i == 0:
+                bag.write("/depth/camera_info", make_camera_info(np.diag([5.0, 5.0, 1.0]), 4, 4,
+                                                                 head), stamp + 20_000_000)
+    problems: list[str] = []
+    frames = replay.synchronised_frames(path, replay.InputTopics(), 0.02, problems)
+    assert [f.stamp_ns for f in frames] == [base + i * 100_000_000 for i in range(4)]
+    assert problems == []
+    assert [cdr_header(f.labels_raw)[0] - f.stamp_ns for f in frames] == [5_000_000] * 4
+    # with a slop below the 5 ms offset nothing pairs
+    assert replay.synchronised_frames(path, replay.InputTopics(), 0.001) == []
