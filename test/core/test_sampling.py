@@ -170,3 +170,34 @@ def test_label_pixel_groups_matches_per_label_masks() -> None:
     for label, idx in groups.items():
         np.testing.assert_array_equal(idx, np.flatnonzero(labels == label))
     assert label_pixel_groups(np.zeros((4, 4), np.int32)) == {}
+
+
+def test_analytic_scene_renders_known_depths() -> None:
+    """The test helper itself: front faces of an axis-aligned box and a cylinder."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from analytic_scene import AnalyticObject, camera_matrix, render_scene
+
+    K = camera_matrix(200.0, 200.0, 80.0, 60.0)
+    box = AnalyticObject("box", 3001, np.eye(3), np.array([-0.1, 0.0, 1.0]), np.array([0.1] * 3))
+    can = AnalyticObject(
+        "cylinder", 4001, np.eye(3), np.array([0.1, 0.0, 1.2]), np.array([0.08, 0.2, 0.08])
+    )
+    scene = render_scene([box, can], K, 120, 160, background_depth_m=3.0)
+    u_box = int(round(80 + 200 * -0.1 / 0.95))
+    assert scene.labels[60, u_box] == 3001
+    assert scene.depth_m[60, u_box] == pytest.approx(0.95, abs=1e-6)
+    u_can = int(round(80 + 200 * 0.1 / 1.16))
+    assert scene.labels[60, u_can] == 4001
+    # The ray (a z, 0, z), a = (u - cx) / fx, meets (x - 0.1)^2 + (z - 1.2)^2 = 0.04^2 first at
+    # the smaller root of (a^2 + 1) z^2 - 2 (0.1 a + 1.2) z + (0.1^2 + 1.2^2 - 0.04^2) = 0.
+    a = (u_can - 80) / 200.0
+    z = min(np.roots([a * a + 1, -2 * (0.1 * a + 1.2), 0.1**2 + 1.2**2 - 0.04**2]).real)
+    assert scene.depth_m[60, u_can] == pytest.approx(z, abs=1e-6)
+    assert scene.labels[0, 0] == 0 and scene.depth_m[0, 0] == pytest.approx(3.0)
+    assert scene.depth_mm[60, u_box] == 950
+    # Box pixel count matches the front face's projected area (0.1 m square at 0.95 m).
+    side_px = 200 * 0.1 / 0.95
+    assert abs(int((scene.labels == 3001).sum()) - side_px**2) < 4 * side_px
