@@ -1,0 +1,212 @@
+"""Training data, config and loop: tiny fixtures made here, a short run, exact resume."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gpv_pose_core.train_config import TrainConfigError, load_train_config
+from gpv_pose_core.train_data import (
+    ObjectSamples,
+    StepBatchDataset,
+    TrainDataError,
+    extract_object_samples,
+    load_or_extract_samples,
+)
+
+FX = FY = 500.0
+CX, CY = 32.0, 24.0
+
+
+def _render_box_scene(root, prefix, boxes):
+    """Depth of axis-aligned boxes seen from the front (the visible face only), their masks and
+    NOCS labels; boxes: list of (class_id, centre (3,), size (3,))."""
+    height, width = 48, 64
+    depth = np.zeros((height, width), dtype=np.uint16)
+    mask = np.full((height, width), 255, dtype=np.uint8)
+    v, u = np.mgrid[0:height, 0:width]
+    for instance, (_, centre, size) in enumerate(boxes, start=1):
+        z_front = centre[2] - size[2] / 2
+        x = (u - CX) * z_front / FX
+        y = (v - CY) * z_front / FY
+        inside = (np.abs(x - centre[0]) <= size[0] / 2) & (np.abs(y - centre[1]) <= size[1] / 2)
+        depth[inside] = np.round(z_front * 1000).astype(np.uint16)
+        mask[inside] = instance
+    base = root / prefix
+    base.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(f"{base}_depth.png", depth)
+    cv2.imwrite(f"{base}_mask.png", mask)
+    n = len(boxes)
+    label = {
+        "instance_ids": list(range(1, n + 1)),
+        "class_ids": [c for c, _, _ in boxes],
+        "bboxes": np.zeros((n, 4), dtype=np.int32),
+        "scales": np.array([np.linalg.norm(s) for _, _, s in boxes], dtype=np.float32),
+        "rotations": np.stack([np.eye(3)] * n).astype(np.float32),
+        "translations": np.array([c for _, c, _ in boxes], dtype=np.float32),
+        "model_list": [f"m{i}" for i in range(n)],
+        "handle_visibility": np.ones(n, dtype=np.int64),
+        "sizes": np.array([s for _, _, s in boxes], dtype=np.float32),
+    }
+    with open(f"{base}_label.pkl", "wb") as f:
+        pickle.dump(label, f)
+
+
+def _dataset(root, frames=3):
+    import json
+
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "camera.json").write_text(json.dumps(
+        {"fx": FX, "fy": FY, "cx": CX, "cy": CY, "width": 64, "height": 48}))
+    prefixes = []
+    for i in range(frames):
+        prefix = f"train/scene_0000/{i:04d}"
+        boxes = [
+            (1 + i % 6, np.array([-0.05, 0.0, 0.6 + 0.02 * i]), np.array([0.06, 0.12, 0.06])),
+            (3, np.array([0.06, 0.01, 0.7]), np.array([0.08, 0.08, 0.1])),
+            (4, np.array([0.0, -0.2, 0.7]), np.array([0.001, 0.001, 0.05])),  # too small
+        ]
+        _render_box_scene(root, prefix, boxes)
+        prefixes.append(prefix)
+    (root / "train_list.txt").write_text("\n".join(prefixes) + "\n")
+    return prefixes
+
+
+def test_extracted_samples_match_the_rendered_geometry(tmp_path):
+    _dataset(tmp_path)
+    samples = extract_object_samples(tmp_path, "train", cache_points=200, min_points=20)
+    # Two objects per frame are big enough; the tiny one is skipped.
+    assert len(samples) == 6 and samples.skipped == 3
+    assert samples.points.shape == (6, 200, 3)
+    for i in range(len(samples)):
+        pts = samples.points[i]
+        centre, size = samples.translation[i], samples.size[i]
+        # Every point lies on the front face of its box (1 mm depth quantisation).
+        np.testing.assert_allclose(pts[:, 2], centre[2] - size[2] / 2, atol=1e-3)
+        assert np.all(np.abs(pts[:, 0] - centre[0]) <= size[0] / 2 + 2e-3)
+        assert np.all(np.abs(pts[:, 1] - centre[1]) <= size[1] / 2 + 2e-3)
+    np.testing.assert_array_equal(samples.category_index[::2], [0, 1, 2])
+    np.testing.assert_array_equal(samples.category_index[1::2], [2, 2, 2])
+
+
+def test_cache_round_trip_and_staleness(tmp_path):
+    _dataset(tmp_path / "data")
+    cache = tmp_path / "cache.npz"
+    first = load_or_extract_samples(tmp_path / "data", "train", cache, cache_points=128,
+                                    min_points=20)
+    assert cache.exists()
+    again = load_or_extract_samples(tmp_path / "data", "train", cache, cache_points=128,
+                                    min_points=20)
+    np.testing.assert_array_equal(first.points, again.points)
+    with pytest.raises(TrainDataError, match="other frames"):
+        ObjectSamples.load(cache, fingerprint="something else")
+    # Other settings rebuild instead of reusing the stale file.
+    other = load_or_extract_samples(tmp_path / "data", "train", cache, cache_points=64,
+                                    min_points=20)
+    assert other.points.shape[1] == 64
+
+
+def test_step_batches_are_deterministic_and_sharded(tmp_path):
+    _dataset(tmp_path, frames=4)
+    samples = extract_object_samples(tmp_path, "train", cache_points=150, min_points=20)
+    a = StepBatchDataset(samples, batch_size=2, num_points=100, seed=3)
+    b = StepBatchDataset(samples, batch_size=2, num_points=100, seed=3)
+    for key in ("points", "rotation", "size", "sample_index"):
+        torch.testing.assert_close(a[5][key], b[5][key], rtol=0, atol=0)
+    assert a[5]["points"].shape == (2, 100, 3)
+    # One epoch visits every sample once.
+    seen = np.concatenate([a.sample_indices(s) for s in range(a.steps_per_epoch)])
+    assert sorted(seen.tolist()) == list(range(len(samples)))
+    # Two ranks split each global batch without overlap.
+    r0 = StepBatchDataset(samples, 2, 100, seed=3, rank=0, world_size=2)
+    r1 = StepBatchDataset(samples, 2, 100, seed=3, rank=1, world_size=2)
+    assert not set(r0.sample_indices(1).tolist()) & set(r1.sample_indices(1).tolist())
+    with pytest.raises(TrainDataError, match="fewer than one global batch"):
+        StepBatchDataset(samples, batch_size=100, num_points=10)
+
+
+def test_config_file_overrides_and_errors(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("steps: 12\nbatch_size: 3\nloss:\n  use_pc: false\naugment:\n  noise_m: 0.001\n")
+    config = load_train_config(path, ["steps=7", "loss.lambda_bb=2", "augment.enabled=false"])
+    assert config.steps == 7 and config.batch_size == 3
+    assert config.loss.use_pc is False and config.loss.lambda_bb == 2.0
+    assert config.augment.noise_m == 0.001 and config.augment.enabled is False
+    with pytest.raises(TrainConfigError, match="unknown option"):
+        load_train_config(path, ["stepz=3"])
+    with pytest.raises(TrainConfigError, match="integer"):
+        load_train_config(path, ["steps=1.5"])
+    with pytest.raises(TrainConfigError, match="num_points"):
+        load_train_config(path, ["num_points=64"])
+
+
+def _tiny_config(data, out, steps, **extra):
+    extra.setdefault("batch_size", 2)
+    overrides = [f"data={data}", f"out={out}", f"steps={steps}",
+                 "num_points=128", "cache_points=128", "min_points=20", "threads=1",
+                 "log_every=1", "checkpoint_every=2", "seed=1"]
+    overrides += [f"{k}={v}" for k, v in extra.items()]
+    return load_train_config(None, overrides)
+
+
+def test_exact_resume(tmp_path):
+    from gpv_pose_core.checkpoints import load_network
+    from gpv_pose_core.train import train
+
+    _dataset(tmp_path / "data")
+    full = train(_tiny_config(tmp_path / "data", tmp_path / "full", 4), progress=False)
+    assert full.step == 4
+    half = train(_tiny_config(tmp_path / "data", tmp_path / "split", 4, checkpoint_every=2),
+                 progress=False, stop_after=2)
+    assert half.step == 2
+    resumed = train(_tiny_config(tmp_path / "data", tmp_path / "split", 4), resume=True,
+                    progress=False)
+    assert resumed.step == 4
+    a = load_network(tmp_path / "full" / "latest.safetensors").state_dict()
+    b = load_network(tmp_path / "split" / "latest.safetensors").state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    with open(tmp_path / "split" / "train_log.csv") as f:
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert steps == [1, 2, 3, 4]
+
+
+def test_short_run_reduces_the_loss(tmp_path):
+    from gpv_pose_core.train import train
+
+    # Four samples, all in every batch: the run fits them.
+    _dataset(tmp_path / "data", frames=2)
+    config = _tiny_config(tmp_path / "data", tmp_path / "run", 16, lr=5e-3, batch_size=4,
+                          **{"augment.enabled": "false", "checkpoint_every": 16,
+                             "log_every": 4})
+    result = train(config, progress=False)
+    with open(tmp_path / "run" / "train_log.csv") as f:
+        totals = [float(row["total"]) for row in csv.DictReader(f)]
+    assert len(totals) == 4
+    assert totals[-1] < 0.9 * totals[0], totals
+    assert result.last_loss == pytest.approx(totals[-1], rel=1e-4)
+
+
+def test_cli_runs_end_to_end(tmp_path):
+    from gpv_pose_core import train as train_cli
+
+    _dataset(tmp_path / "data")
+    parser = argparse.ArgumentParser()
+    train_cli.add_arguments(parser)
+    args = parser.parse_args([
+        "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--steps", "2",
+        "--batch-size", "2", "--num-points", "128", "--threads", "1", "--no-progress",
+        "--set", "cache_points=128", "--set", "min_points=20",
+    ])
+    assert train_cli.run(args) == 0
+    assert (tmp_path / "run" / "latest.safetensors").exists()
+    assert (tmp_path / "run" / "train_state.pt").exists()
+    # A second fresh start into the same folder is refused rather than overwriting it.
+    assert train_cli.run(args) == 1
