@@ -133,7 +133,9 @@ def test_step_batches_are_deterministic_and_sharded(tmp_path):
 
 def test_config_file_overrides_and_errors(tmp_path):
     path = tmp_path / "c.yaml"
-    path.write_text("steps: 12\nbatch_size: 3\nloss:\n  use_pc: false\naugment:\n  noise_m: 0.001\n")
+    path.write_text(
+        "steps: 12\nbatch_size: 3\nloss:\n  use_pc: false\naugment:\n  noise_m: 0.001\n"
+    )
     config = load_train_config(path, ["steps=7", "loss.lambda_bb=2", "augment.enabled=false"])
     assert config.steps == 7 and config.batch_size == 3
     assert config.loss.use_pc is False and config.loss.lambda_bb == 2.0
