@@ -264,7 +264,7 @@ def model_extents(points: np.ndarray, class_id: int) -> np.ndarray:
 def _as_array(label: dict[str, Any], key: str, file: Path, n: int, shape: tuple[int, ...],
               dtype: type) -> np.ndarray:
     try:
-        value = np.asarray(label[key], dtype=dtype)
+        value: np.ndarray = np.asarray(label[key], dtype=dtype)
         return value.reshape((n, *shape))
     except KeyError:
         raise NocsDataError(f"{file} has no {key!r} entry") from None

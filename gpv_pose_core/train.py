@@ -315,6 +315,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
     if not config.data or not config.out:
         raise TrainError("config.data and config.out must be set")
     out = Path(config.out)
+    data_root = Path(config.data)
     dist_info = _init_distributed(config.device)
     device = _select_device(config.device, dist_info)
     if config.threads > 0 and device.type == "cpu":
@@ -345,7 +346,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
 
     def _load_samples() -> Any:
         return load_or_extract_samples(
-            config.data, config.split, cache_path, config.cache_points, config.min_points,
+            data_root, config.split, cache_path, config.cache_points, config.min_points,
             config.seed, num_workers=config.num_workers, max_frames=config.max_frames,
             progress=progress and dist_info.is_main,
         )
@@ -359,7 +360,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
             samples = _load_samples()
     else:
         samples = _load_samples()
-    source = None if config.use_cache else FrameObjectSource(config.data, samples,
+    source = None if config.use_cache else FrameObjectSource(data_root, samples,
                                                              config.min_points)
     dataset = StepBatchDataset(samples, config.batch_size, config.num_points, config.seed,
                                config.augment, dist_info.rank, dist_info.world_size, source)
@@ -543,7 +544,7 @@ def _evaluate(config: TrainConfig, checkpoint: Path, step: int, log: _CsvLog,
     except ImportError as err:
         print(f"gpv-pose train: evaluation skipped ({err})", file=sys.stderr)
         return
-    summary = evaluate_dataset(config.data, checkpoint, split=config.eval_split,
+    summary = evaluate_dataset(str(config.data), checkpoint, split=config.eval_split,
                                max_frames=config.eval_max_frames, progress=False,
                                device=str(device))
     row: dict[str, Any] = {"step": step}
