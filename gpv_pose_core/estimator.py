@@ -314,7 +314,10 @@ class PoseEstimator:
     def _network_context(self) -> Iterator[None]:
         with contextlib.ExitStack() as stack:
             if self.seed is not None:
-                devices = [self.device] if self.device.type == "cuda" else []
+                devices: list[int] = []
+                if self.device.type == "cuda":
+                    index = self.device.index
+                    devices = [torch.cuda.current_device() if index is None else index]
                 stack.enter_context(torch.random.fork_rng(devices=devices))
                 torch.manual_seed(self.seed)
             stack.enter_context(torch.inference_mode())

@@ -66,7 +66,7 @@ def test_fp32_round_trip_and_metadata(tmp_path: Path, net: GPVNet, reference) ->
     assert meta["categories"] == [{"id": c.id, "name": c.name} for c in CATEGORIES]
     np.testing.assert_allclose(meta["mean_sizes_m"], mean_sizes_m(), atol=1e-6)
     # Same weights -> same outputs (seeded, so the random pooling draws agree).
-    points = torch.randn(1, 1028, 3, generator=torch.Generator().manual_seed(1)) * 0.05
+    points = torch.randn(1, 128, 3, generator=torch.Generator().manual_seed(1)) * 0.05
     points[..., 2] += 0.8
     index = torch.tensor([2])
     with torch.inference_mode():
