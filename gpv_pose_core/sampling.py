@@ -16,8 +16,10 @@ Pipeline of :func:`sample_object_points` (all vectorised, numpy only):
    floor must be at least the object's largest depth extent, or a legitimate far corner of an
    object whose visible surface is mostly near would be cut: the estimator passes 1.25 x the
    diagonal of the category's mean box (0.22 m for a can, 0.65 m for a laptop), never less than
-   ``DEFAULT_OUTLIER_MIN_BAND_M``. This drops background seen through a loose mask (a wall, the
-   floor far behind) and flying pixels; background closer than the band stays;
+   ``DEFAULT_OUTLIER_MIN_BAND_M`` (0.15 m, the standalone default: pass a larger floor for
+   deeper objects). Median and MAD come from an evenly strided subset of at most about 4096
+   points (for speed on big masks). This drops background seen through a loose mask (a wall,
+   the floor far behind) and flying pixels; background closer than the band stays;
 3. refuse (:class:`SamplingError`) when fewer than ``min_points`` points remain;
 4. return exactly ``num_points`` points drawn uniformly: without replacement when enough points
    exist; otherwise every point once plus uniform draws with replacement for the remainder,
