@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 __all__ = [
     "STORAGE_FORMATS",
@@ -45,7 +45,7 @@ __all__ = [
 STORAGE_FORMATS: tuple[str, ...] = ("mcap", "sqlite3")
 
 #: rosbag2 metadata version we write: 8 is read by Jazzy's rosbag2 and by rosbags.
-_BAG_VERSION = 8
+_BAG_VERSION: Literal[8] = 8
 
 
 class BagError(RuntimeError):

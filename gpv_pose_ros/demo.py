@@ -21,8 +21,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -86,7 +87,7 @@ def format_frame(frame: FrameRecord, truth: Sequence[ObjectRecord] | None) -> st
     return "\n".join(lines)
 
 
-def save_overlays(received: Sequence, out_dir: Path, count: int) -> list[Path]:
+def save_overlays(received: Sequence[Any], out_dir: Path, count: int) -> list[Path]:
     """Write up to ``count`` evenly spaced ``~/overlay`` images as PNGs; returns the paths."""
     import cv2
 
@@ -110,7 +111,7 @@ def save_overlays(received: Sequence, out_dir: Path, count: int) -> list[Path]:
     return paths
 
 
-def diagnostics_text(diag) -> str:
+def diagnostics_text(diag: Any) -> str:
     """One line of the node's last ``/diagnostics`` status (rates, drops, its own latency)."""
     if diag is None or not diag.status:
         return "node diagnostics: none received"
@@ -130,10 +131,10 @@ def run_demo(
     checkpoint: Path | None = None,
     rate_factor: float = 1.0,
     overlays: int = 3,
-    node_params: dict | None = None,
+    node_params: dict[str, Any] | None = None,
     progress: bool = False,
-    echo=print,
-) -> dict:
+    echo: Callable[[str], Any] = print,
+) -> dict[str, Any]:
     """Run the demo (module docstring); returns a summary dict (also the figures printed).
 
     Raises:

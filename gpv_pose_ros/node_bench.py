@@ -366,6 +366,23 @@ def run_node_bench(
     Raises:
         NodeProcessError: the node did not start, died, or never answered.
     """
+    with tempfile.TemporaryDirectory(prefix="gpv_pose_node_bench_") as tmp:
+        return _run_node_bench(Path(tmp), duration_s, rate_hz, objects, checkpoint, warmup_s,
+                               scenes, log_path, node_params, progress)
+
+
+def _run_node_bench(
+    workdir: Path,
+    duration_s: float,
+    rate_hz: float,
+    objects: int,
+    checkpoint: str | os.PathLike[str] | None,
+    warmup_s: float,
+    scenes: int,
+    log_path: str | os.PathLike[str] | None,
+    node_params: Mapping[str, Any] | None,
+    progress: bool,
+) -> NodeBenchResult:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray
@@ -378,7 +395,6 @@ def run_node_bench(
 
     if not (duration_s > 0 and rate_hz > 0 and objects >= 1):
         raise ValueError("--node-duration and --node-rate must be > 0, --node-objects >= 1")
-    workdir = Path(tempfile.mkdtemp(prefix="gpv_pose_node_bench_"))
     ckpt, model = ensure_checkpoint(checkpoint, workdir)
     frames = make_frames(scenes, objects)
     params = {"checkpoint": str(ckpt), **(node_params or {})}

@@ -27,11 +27,14 @@ y-axis angle for bottle, bowl, can and a mug without a visible handle), translat
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -114,7 +117,7 @@ def frame_to_json_line(frame: FrameRecord) -> str:
     )
 
 
-def records_from_object_poses(poses: Iterable) -> list[ObjectRecord]:
+def records_from_object_poses(poses: Iterable[Any]) -> list[ObjectRecord]:
     """Estimator ``ObjectPose`` objects (contract 5) -> records (score = min(conf_y, conf_x))."""
     out = []
     for p in poses:
@@ -309,7 +312,7 @@ def nocs_metrics_text(entries: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def records_from_markers(markers_msg) -> list[ObjectRecord]:
+def records_from_markers(markers_msg: Any) -> list[ObjectRecord]:
     """A MarkerArray in the project's marker convention -> records of its known categories.
 
     Objects are read with :func:`msg_adapters.markers.marker_array_to_objects` (CUBE markers:
@@ -343,7 +346,7 @@ def records_from_markers(markers_msg) -> list[ObjectRecord]:
     return out
 
 
-def markers_stamp_ns(markers_msg, fallback_ns: int) -> int:
+def markers_stamp_ns(markers_msg: Any, fallback_ns: int) -> int:
     """Header stamp (ns) of a MarkerArray: that of its first marker, else ``fallback_ns``."""
     from gpv_pose_ros.bag_io import stamp_to_ns
 
@@ -369,7 +372,9 @@ class InputTopics:
         return (self.depth, self.info, self.instances)
 
 
-def read_ground_truth(bag_path, topic: str = GROUND_TRUTH_TOPIC) -> dict[int, list[ObjectRecord]]:
+def read_ground_truth(
+    bag_path: str | Path, topic: str = GROUND_TRUTH_TOPIC
+) -> dict[int, list[ObjectRecord]]:
     """Ground truth per header stamp (ns) from a bag's MarkerArray topic ({} if it is absent)."""
     from gpv_pose_ros.bag_io import BagReader
 
@@ -393,7 +398,7 @@ class SyncedBagFrame:
     info_raw: bytes
     labels_raw: bytes
 
-    def decode(self):
+    def decode(self) -> tuple[Any, Any, Any]:
         """-> (depth Image, CameraInfo, labels Image) rclpy messages."""
         from gpv_pose_ros.bag_io import cdr_to_message
 
@@ -405,7 +410,10 @@ class SyncedBagFrame:
 
 
 def synchronised_frames(
-    bag_path, topics: InputTopics, slop_s: float = 0.02, problems: list[str] | None = None
+    bag_path: str | Path,
+    topics: InputTopics,
+    slop_s: float = 0.02,
+    problems: list[str] | None = None,
 ) -> list[SyncedBagFrame]:
     """Pair depth, labels and camera info of a bag with the node's synchroniser.
 
@@ -466,11 +474,11 @@ class OfflineResult:
 
 
 def replay_offline(
-    bag_path,
-    estimator,
+    bag_path: str | Path,
+    estimator: Any,
     topics: InputTopics | None = None,
     slop_s: float = 0.02,
-    output_bag=None,
+    output_bag: Any = None,
     node_name: str = "/gpv_pose",
     progress: bool = True,
 ) -> OfflineResult:
@@ -621,20 +629,20 @@ class LiveResult:
             return float("nan")
         return (len(times) - 1) / (times[-1] - times[0])
 
-    def last_diagnostics(self):
+    def last_diagnostics(self) -> Any:
         """The last ``DiagnosticArray`` received (rclpy message) or None."""
         from gpv_pose_ros.bag_io import cdr_to_message
 
         diags = [r for r in self.received if r.topic == DIAGNOSTICS_TOPIC]
         return cdr_to_message(diags[-1].raw, DIAGNOSTICS_TYPE) if diags else None
 
-    def write_bag(self, writer) -> None:
+    def write_bag(self, writer: Any) -> None:
         """Write the received messages into an open BagWriter at their receipt (wall) times."""
         for r in self.received:
             writer.write_raw(r.topic, r.msgtype, r.raw, r.wall_ns)
 
 
-def _qos_profiles():
+def _qos_profiles() -> tuple[Any, Any]:
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     # Reliable + transient local offers every subscriber QoS (best effort or reliable,
@@ -651,7 +659,7 @@ def _qos_profiles():
 
 
 def replay_live(
-    bag_path,
+    bag_path: str | Path,
     topics: InputTopics | None = None,
     node_name: str = "/gpv_pose",
     publish_topics: InputTopics | None = None,
@@ -659,7 +667,7 @@ def replay_live(
     record_overlay: bool = True,
     discovery_timeout_s: float = 60.0,
     settle_s: float = 5.0,
-    node_alive=None,
+    node_alive: Callable[[], bool] | None = None,
     progress: bool = True,
 ) -> LiveResult:
     """Publish a bag's camera topics into a running node and record what it publishes.
@@ -708,7 +716,7 @@ def replay_live(
     received: list[ReceivedMessage] = []
     lock = threading.Lock()
 
-    def make_callback(topic: str, msgtype: str):
+    def make_callback(topic: str, msgtype: str) -> Callable[[bytes], None]:
         def callback(raw: bytes) -> None:
             item = ReceivedMessage(topic, msgtype, time.time_ns(), time.monotonic(), raw)
             with lock:
@@ -773,7 +781,7 @@ def replay_live(
     return LiveResult(published, publish_mono, got, publish_s, outputs)
 
 
-def _info_first(messages: Iterable, info_topic: str):
+def _info_first(messages: Iterable[Any], info_topic: str) -> Iterator[Any]:
     """Yield bag messages in order, but camera info first among messages of one record time
     (so the node's synchroniser has it when the depth/label pair completes)."""
     group: list = []
@@ -868,10 +876,8 @@ def percentile_text(values_ms: Sequence[float], what: str) -> str:
     )
 
 
-def write_json_lines(path, frames: Iterable[FrameRecord]) -> int:
+def write_json_lines(path: str | Path, frames: Iterable[FrameRecord]) -> int:
     """Write one JSON line per frame (format of the module docstring); returns the count."""
-    from pathlib import Path
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     n = 0
@@ -882,10 +888,8 @@ def write_json_lines(path, frames: Iterable[FrameRecord]) -> int:
     return n
 
 
-def add_arguments(parser) -> None:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``gpv-pose replay``."""
-    from pathlib import Path
-
     from gpv_pose_ros.bag_io import STORAGE_FORMATS
 
     parser.add_argument("bag", type=Path, help="rosbag2 bag (directory, .mcap or .db3)")
@@ -916,7 +920,7 @@ def add_arguments(parser) -> None:
                         help="offline: sync slop between depth and labels in seconds")
 
 
-def _make_estimator(args):
+def _make_estimator(args: argparse.Namespace) -> Any:
     from gpv_pose_core.checkpoints import CheckpointError, default_checkpoint_path
     from gpv_pose_core.estimator import PoseEstimator
 
@@ -928,7 +932,7 @@ def _make_estimator(args):
     return PoseEstimator.from_checkpoint(path, device=args.device, precision=args.precision)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     """Run ``gpv-pose replay``; returns the exit status."""
     import sys
 

@@ -22,6 +22,7 @@ import argparse
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,7 +54,7 @@ class SynthBagSummary:
     objects_per_frame: tuple[int, ...]
 
 
-def _scene(seed: int, objects: int):
+def _scene(seed: int, objects: int) -> Any:
     from gpv_pose_core.synth import SceneConfig, generate_scene
 
     # Held-out ("test") shape parameters; occluded objects below the visibility limit are dropped.
@@ -61,7 +62,7 @@ def _scene(seed: int, objects: int):
     return generate_scene(seed, config)
 
 
-def ground_truth_records(scene) -> list:
+def ground_truth_records(scene: Any) -> list[Any]:
     """The true poses of a synthetic scene as :class:`gpv_pose_ros.replay.ObjectRecord`."""
     from gpv_pose_core.categories import category_by_id
     from gpv_pose_ros.replay import ObjectRecord
@@ -79,7 +80,7 @@ def ground_truth_records(scene) -> list:
     ]
 
 
-def ground_truth_markers(records: list, header):
+def ground_truth_markers(records: list[Any], header: Any) -> Any:
     """MarkerArray of true poses (marker convention above, via msg_adapters.markers).
 
     Mug CUBE markers get ``text = "handle_visible: 0|1"`` (:data:`replay.HANDLE_TEXT_PREFIX`).
@@ -95,7 +96,7 @@ def ground_truth_markers(records: list, header):
     return markers
 
 
-def scene_messages(scene, stamp_ns: int, frame_id: str) -> tuple:
+def scene_messages(scene: Any, stamp_ns: int, frame_id: str) -> tuple[Any, Any, Any, Any]:
     """(depth Image, CameraInfo, instances Image, ground truth MarkerArray) of one scene."""
     from std_msgs.msg import Header
 
