@@ -154,7 +154,11 @@ def _tiny_config(data, out, steps, **extra):
                  "num_points=128", "cache_points=128", "min_points=20", "threads=1",
                  "log_every=1", "checkpoint_every=2", "seed=1"]
     overrides += [f"{k}={v}" for k, v in extra.items()]
-    return load_train_config(None, overrides)
+    # An empty file: the dataclass defaults, independent of config/train_default.yaml.
+    empty = out.parent / f"{out.name}_empty.yaml"
+    empty.parent.mkdir(parents=True, exist_ok=True)
+    empty.write_text("{}\n")
+    return load_train_config(empty, overrides)
 
 
 def test_exact_resume(tmp_path):
