@@ -428,7 +428,7 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # directions and the graph convolutions stay in the input dtype.
 
 _HEAD_WIDTH = 1024
-_HEAD_ROWS_PER_CHUNK = 512
+_HEAD_ROWS_PER_CHUNK = 256
 
 
 class _FoldedHead(NamedTuple):
@@ -639,19 +639,25 @@ def fast_pose(
     a2 = a2.view(batch * count2, -1)
 
     rows_total = batch * count
-    second = [points.new_empty(rows_total, h.w2.shape[1]) for h in fw.heads]
+    # Second-layer products in their compute dtype (max over points is exact in any dtype).
+    second = [torch.empty(rows_total, w2.shape[1], dtype=w2.dtype, device=device) for w2 in w2s]
+    gathered = torch.empty(_HEAD_ROWS_PER_CHUNK, a1.shape[1], dtype=dtype, device=device)
     for start in range(0, rows_total, _HEAD_ROWS_PER_CHUNK):
         stop = min(start + _HEAD_ROWS_PER_CHUNK, rows_total)
-        h = (x01p[start:stop] @ w01p).to(dtype)
-        h.add_(a1.index_select(0, up1[start:stop]))
-        h.add_(a2.index_select(0, up2[start:stop]))
+        g = gathered[: stop - start]
+        h = torch.mm(x01p[start:stop], w01p)
+        if h.dtype != dtype:
+            h = h.to(dtype)
+        h.add_(torch.index_select(a1, 0, up1[start:stop], out=g))
+        h.add_(torch.index_select(a2, 0, up2[start:stop], out=g))
         h.clamp_(min=0)
-        hl = h.to(w2s[0].dtype)
+        hl = h if h.dtype == w2s[0].dtype else h.to(w2s[0].dtype)
         for j, w2 in enumerate(w2s):
-            second[j][start:stop] = hl[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH] @ w2
+            cols = hl[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH]
+            torch.mm(cols, w2, out=second[j][start:stop])
     outs = []
     for j, head in enumerate(fw.heads):
-        pooled = second[j].view(batch, count, -1).amax(dim=1)
+        pooled = second[j].view(batch, count, -1).amax(dim=1).to(dtype)
         # max_n ReLU(x_n + b) == ReLU(max_n x_n + b): add bias and ReLU after the max.
         x = (pooled + head.b2).clamp_(min=0)
         x = torch.addmm(head.b3, x, head.w3).clamp_(min=0)
