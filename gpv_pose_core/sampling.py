@@ -195,7 +195,11 @@ def remove_depth_outliers(
     Keeps ``|z - median(z)| <= max(min_band_m, mad_factor * 1.4826 * MAD)``. ``mad_factor=None``
     keeps everything.
     """
-    z = points[:, 2]
+    return _depth_inliers(points[:, 2], mad_factor, min_band_m)
+
+
+def _depth_inliers(z: np.ndarray, mad_factor: float | None, min_band_m: float) -> np.ndarray:
+    """``(M,)`` bool inliers of the depth-outlier rule for depths ``z (M,)`` in metres."""
     if mad_factor is None or z.size == 0:
         return np.ones(z.shape, dtype=bool)
     # The statistics come from an evenly strided subset of at most ~2 x _STAT_SAMPLES points
@@ -205,9 +209,8 @@ def remove_depth_outliers(
     z_stat = z[::step]
     median_m = np.median(z_stat)
     mad_m = float(np.median(np.abs(z_stat - median_m)))
-    deviation = np.abs(z - median_m)
     band_m = max(float(min_band_m), float(mad_factor) * _MAD_TO_SIGMA * mad_m)
-    return deviation <= band_m
+    return np.abs(z - median_m) <= band_m
 
 
 def sample_points_from_pixels(
@@ -248,10 +251,14 @@ def sample_points_from_pixels(
             f"(finite, {min_depth_m:g}..{max_depth_m:g} m); at least {min_points} are needed: "
             "check the depth image, its depth_scale and that the mask lies on the object"
         )
-    points = backproject_pixels(depth_m_flat, pixel_index[valid], width, K)
-    keep = remove_depth_outliers(points, outlier_mad_factor, outlier_min_band_m)
-    points = points[keep]
-    count = points.shape[0]
+    # Outliers are decided on depth alone, so only the drawn pixels are back-projected.
+    all_valid = valid_count == pixel_index.size
+    index_valid = pixel_index if all_valid else pixel_index[valid]
+    z_valid = z_all if all_valid else z_all[valid]
+    keep = _depth_inliers(z_valid, outlier_mad_factor, outlier_min_band_m)
+    count = int(np.count_nonzero(keep))
+    if count < valid_count:
+        index_valid = index_valid[keep]
     if count < min_points:
         raise SamplingError(
             f"only {count} points remain after removing {valid_count - count} depth outliers; "
@@ -264,7 +271,8 @@ def sample_points_from_pixels(
     else:
         extra = rng.integers(0, count, size=num_points - count)
         choice = rng.permutation(np.concatenate((np.arange(count), extra)))
-    return np.ascontiguousarray(points[choice], dtype=np.float32), count
+    points = backproject_pixels(depth_m_flat, index_valid[choice], width, K)
+    return np.ascontiguousarray(points, dtype=np.float32), count
 
 
 def sample_object_points(
@@ -331,7 +339,7 @@ def label_pixel_groups(labels: np.ndarray) -> dict[int, np.ndarray]:
         the cost does not grow with the number of objects.
     """
     flat = np.asarray(labels).reshape(-1)
-    foreground = np.flatnonzero(flat)
+    foreground = np.flatnonzero(flat != 0)  # nonzero on a bool array is about 2x faster
     if foreground.size == 0:
         return {}
     values = flat[foreground]
