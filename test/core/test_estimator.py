@@ -314,3 +314,24 @@ def test_from_checkpoint(tmp_path: Path, fixed_net: GPVNet, scene, monkeypatch) 
     monkeypatch.setattr(estimator_module, "default_checkpoint_path", lambda: missing)
     with pytest.raises(CheckpointError, match="no default model is packaged.*pass a checkpoint"):
         PoseEstimator.from_checkpoint()
+
+
+def test_background_through_a_loose_mask_is_ignored(fixed_net: GPVNet) -> None:
+    objects = [o for o in _scene_objects() if o.label == 4002]
+    walled = render_scene(objects, K, HEIGHT, WIDTH, background_depth_m=2.5)
+    mask = walled.labels == 4002
+    loose = mask.copy()
+    for shift in range(1, 4):  # dilate by 3 pixels: a ring of wall pixels joins the mask
+        loose[shift:, :] |= mask[:-shift, :]
+        loose[:-shift, :] |= mask[shift:, :]
+        loose[:, shift:] |= mask[:, :-shift]
+        loose[:, :-shift] |= mask[:, shift:]
+    ring = int(loose.sum() - mask.sum())
+    assert ring > 0.2 * mask.sum()
+    labels = np.where(loose, 4002, 0).astype(np.int32)
+    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=128)
+    (pose,) = est.estimate(walled.depth_mm, labels, K)
+    assert pose.num_points == int(mask.sum())  # exactly the wall pixels were dropped
+    visible = _visible_points(walled.depth_m, mask)
+    tolerance = 5 * visible.std(axis=0) / np.sqrt(128) + 1e-3
+    assert np.all(np.abs(pose.translation - (visible.mean(axis=0) + T_BIAS)) <= tolerance)
