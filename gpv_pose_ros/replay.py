@@ -770,6 +770,7 @@ def replay_live(
             if bar is not None:
                 bar.close()
         _settle(received, lock, set(published), settle_s, node_alive)
+        _wait_for_diagnostics(received, lock, time.monotonic(), DIAGNOSTICS_WAIT_S, node_alive)
     finally:
         executor.shutdown(timeout_sec=1.0)
         if spinner.is_alive():
@@ -813,6 +814,27 @@ def _wait_for_node(node, publishers: dict, poses_topic: str, timeout_s: float, n
                 f"{', '.join(missing)}); start one (gpv-pose-node, same ROS_DOMAIN_ID) or pass "
                 "its name with --node-name"
             )
+        time.sleep(0.05)
+
+
+#: Seconds a live replay waits after the last answer for one more ``/diagnostics`` message
+#: (the node publishes them periodically, by default every second).
+DIAGNOSTICS_WAIT_S = 2.5
+
+
+def _wait_for_diagnostics(
+    received: list, lock: Any, since_mono_s: float, timeout_s: float, node_alive: Any
+) -> None:
+    """Wait until a ``/diagnostics`` message arrives after ``since_mono_s`` (or timeout)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with lock:
+            if any(r.topic == DIAGNOSTICS_TOPIC and r.mono_s >= since_mono_s for r in received):
+                return
+        if node_alive is not None and not node_alive():
+            return
         time.sleep(0.05)
 
 
