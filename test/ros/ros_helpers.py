@@ -28,6 +28,11 @@ Stable API (the bag/replay/demo tests reuse it):
 - ``make_flat_scene(objects, K, shape)``: depth (uint16 mm) and panoptic labels of fronto-parallel
   rectangles at given depths, and each object's expected back-projected point mean.
 
+Importing this module sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` to ``config/fastdds_large_data.xml``
+(unless already set) for this process and the nodes it starts: see ``use_large_data_profile``.
+Import it from a test with ``sys.path.insert(0, str(Path(__file__).parent))`` then
+``import ros_helpers`` (pytest runs with ``--import-mode=importlib``).
+
 Everything takes generous timeouts: node start-up (imports, model load, DDS discovery) takes
 a few seconds on the 2-core machine.
 """
@@ -50,6 +55,21 @@ import numpy as np
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RELIABLE_PARAMS: dict[str, Any] = {"qos_reliability": "reliable"}
+LARGE_DATA_PROFILE = REPO_ROOT / "config" / "fastdds_large_data.xml"
+
+
+def use_large_data_profile() -> None:
+    """Make this process and the nodes it starts use ``config/fastdds_large_data.xml``.
+
+    Fast DDS reads the profile when the process creates its first participant, so this runs at
+    import (before any test creates a Context). Without it, 600 KB images are fragmented over
+    UDP and lost (see the profile's comment). A profile the user set is kept.
+    """
+    if LARGE_DATA_PROFILE.is_file():
+        os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(LARGE_DATA_PROFILE))
+
+
+use_large_data_profile()
 
 _last_stamp_ns = 0
 _stamp_lock = threading.Lock()

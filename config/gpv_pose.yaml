@@ -1,0 +1,26 @@
+# Parameters of the gpv_pose node (gpv_pose_ros/node.py). Every value here is the default.
+# Use: gpv-pose-node --ros-args --params-file config/gpv_pose.yaml
+#      (or ros2 launch gpv_pose gpv_pose.launch.py params_file:=...)
+# "/**" applies the block to the node whatever its name or namespace.
+/**:
+  ros__parameters:
+    # Model file: .safetensors written by `gpv-pose train`, or the authors' GPV-Pose .pth.
+    # "" = the packaged default model (gpv_pose_core/models/gpv_pose_default.safetensors).
+    checkpoint: ""
+    device: "cpu"              # torch device, e.g. "cpu" or "cuda:0"
+    precision: "auto"          # auto | fp32 | bf16 (auto: bf16 on CPUs with AMX / capable GPUs)
+    num_points: 1028           # points sampled per object mask (as trained)
+    min_valid_points: 50       # masks with fewer valid depth pixels are skipped with a warning
+    max_objects: 0             # most objects per frame (largest masks first); 0 = no limit
+    # Remap the segmenter's category ids to NOCS ids (1 bottle, 2 bowl, 3 camera, 4 can,
+    # 5 laptop, 6 mug) as "from:to" strings; "to" = 0 ignores that category. Example:
+    # category_id_map: ["7:1", "9:6", "3:0"]
+    label_8bit_mode: "category"  # 8-bit labels: "category" (value = category id) | "panoptic"
+    sync_slop_s: 0.02          # largest depth/label stamp difference of one frame (seconds)
+    sync_queue_size: 5         # messages per input waiting for a partner
+    qos_depth: 5               # input subscription history depth
+    qos_reliability: "best_effort"  # best_effort (sensor data) | reliable
+    publish_overlay: false     # always publish ~/overlay (else only while subscribed)
+    warning_throttle_s: 5.0    # each kind of warning is logged at most once per period
+    diagnostics_period_s: 1.0  # /diagnostics period (seconds)
+    seed: -1                   # point-sampling seed for reproducible output; -1 = unseeded
