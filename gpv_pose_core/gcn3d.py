@@ -44,6 +44,7 @@ __all__ = [
     "GraphPool",
     "surface_rows",
     "graph_rows",
+    "gather_add_relu",
     "native_kernels",
     "native_kernels_status",
 ]
@@ -296,6 +297,53 @@ def graph_conv_rows(
 _NATIVE_SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
+#include <string.h>
+
+static inline float bf16_to_f32(uint16_t h) {
+    uint32_t u = (uint32_t)h << 16;
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+
+static inline uint16_t f32_to_bf16(float f) {  /* round to nearest even; finite input */
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    u += 0x7FFFu + ((u >> 16) & 1u);
+    return (uint16_t)(u >> 16);
+}
+
+/* out[r] = ReLU(a0[r] + a1[i1[r]] + a2[i2[r]]), rows of `width` values (fp32). */
+void gpv_gather_add_relu_f32(const float *a0, const float *a1, const int64_t *i1,
+                             const float *a2, const int64_t *i2, float *out, int64_t rows,
+                             int64_t width, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const float *x = a0 + r * width, *y = a1 + i1[r] * width, *z = a2 + i2[r] * width;
+        float *o = out + r * width;
+        #pragma omp simd
+        for (int64_t w = 0; w < width; ++w) {
+            float v = x[w] + y[w] + z[w];
+            o[w] = v > 0.0f ? v : 0.0f;
+        }
+    }
+}
+
+/* The same on bf16 rows (summed in fp32, result rounded to bf16). */
+void gpv_gather_add_relu_bf16(const uint16_t *a0, const uint16_t *a1, const int64_t *i1,
+                              const uint16_t *a2, const int64_t *i2, uint16_t *out,
+                              int64_t rows, int64_t width, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const uint16_t *x = a0 + r * width, *y = a1 + i1[r] * width, *z = a2 + i2[r] * width;
+        uint16_t *o = out + r * width;
+        #pragma omp simd
+        for (int64_t w = 0; w < width; ++w) {
+            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + bf16_to_f32(z[w]);
+            o[w] = f32_to_bf16(v > 0.0f ? v : 0.0f);
+        }
+    }
+}
 
 static inline void finish_row(const float *acc, float *out, int64_t c_num, int64_t s_num,
                               int relu) {
@@ -404,6 +452,10 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_surface_rows.restype = None
     lib.gpv_graph_rows.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_graph_rows.restype = None
+    for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
+        fn = getattr(lib, name)
+        fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
+        fn.restype = None
     return lib
 
 
@@ -437,6 +489,47 @@ def native_kernels(enable: bool = True) -> object | None:
 
 def _native_ok(*tensors: Tensor) -> bool:
     return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+
+
+def gather_add_relu(
+    a0: Tensor, a1: Tensor, index1: Tensor, a2: Tensor, index2: Tensor, out: Tensor
+) -> Tensor:
+    """``out = ReLU(a0 + a1[index1] + a2[index2])`` row-wise, written into ``out``.
+
+    Args:
+        a0: ``(R, W)``; a1 ``(R1, W)``; a2 ``(R2, W)``; all the same dtype (fp32 or bf16 run
+            the native kernel; bf16 is summed in fp32 and rounded once).
+        index1, index2: ``(R,)`` long row indices into a1 and a2.
+        out: ``(R, W)`` of a0's dtype.
+    """
+    dtype = a0.dtype
+    same = a1.dtype == dtype and a2.dtype == dtype and out.dtype == dtype
+    lib = (
+        native_kernels()
+        if same and dtype in (torch.float32, torch.bfloat16) and a0.device.type == "cpu"
+        else None
+    )
+    if lib is None:
+        torch.add(a0, a1.index_select(0, index1), out=out)
+        out.add_(a2.index_select(0, index2))
+        return out.clamp_(min=0)
+    a0, a1, a2 = a0.contiguous(), a1.contiguous(), a2.contiguous()
+    i1, i2 = index1.to(torch.int64).contiguous(), index2.to(torch.int64).contiguous()
+    if not out.is_contiguous():
+        raise ValueError("gather_add_relu: out must be contiguous")
+    fn = lib.gpv_gather_add_relu_f32 if dtype == torch.float32 else lib.gpv_gather_add_relu_bf16
+    fn(  # type: ignore[attr-defined]
+        a0.data_ptr(),
+        a1.data_ptr(),
+        i1.data_ptr(),
+        a2.data_ptr(),
+        i2.data_ptr(),
+        out.data_ptr(),
+        a0.shape[0],
+        a0.shape[1],
+        torch.get_num_threads(),
+    )
+    return out
 
 
 def surface_rows(directions: Tensor, support_unit: Tensor, support_num: int) -> Tensor:

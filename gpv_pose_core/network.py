@@ -623,7 +623,6 @@ def fast_pose(
 
     x01p = torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
     x23 = torch.cat([f2, f3], dim=1)
-    dtype = points.dtype
     onehot_bias = fw.onehot_bias.index_select(0, category_index.long())  # (B, 3072)
     if low and fw.low is not None:
         bf = torch.bfloat16
@@ -633,31 +632,27 @@ def fast_pose(
     else:
         w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
         w2s = tuple(h.w2 for h in fw.heads)
-    # Sums of the first layers stay in the input dtype (only the products run in bf16).
-    a1 = (x23 @ w23).to(dtype)  # (B * N1, 3072)
-    a2 = (f4 @ w4).to(dtype).view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
+    # First layers: W F = [f0 f1 p] W01p + gather1(A1) + gather2(A2), then ReLU. In bf16 the
+    # three terms are bf16 products, summed in fp32 and rounded once.
+    cdtype = w01p.dtype
+    a1 = x23 @ w23  # (B * N1, 3072)
+    a2 = (f4 @ w4).view(batch, count2, -1).add_(onehot_bias.to(cdtype).unsqueeze(1))
     a2 = a2.view(batch * count2, -1)
 
     rows_total = batch * count
-    # Second-layer products in their compute dtype (max over points is exact in any dtype).
-    second = [torch.empty(rows_total, w2.shape[1], dtype=w2.dtype, device=device) for w2 in w2s]
-    gathered = torch.empty(_HEAD_ROWS_PER_CHUNK, a1.shape[1], dtype=dtype, device=device)
+    # Second-layer products in the compute dtype (the max over points is exact in any dtype).
+    second = [torch.empty(rows_total, w2.shape[1], dtype=cdtype, device=device) for w2 in w2s]
+    hidden = torch.empty(_HEAD_ROWS_PER_CHUNK, a1.shape[1], dtype=cdtype, device=device)
     for start in range(0, rows_total, _HEAD_ROWS_PER_CHUNK):
         stop = min(start + _HEAD_ROWS_PER_CHUNK, rows_total)
-        g = gathered[: stop - start]
-        h = torch.mm(x01p[start:stop], w01p)
-        if h.dtype != dtype:
-            h = h.to(dtype)
-        h.add_(torch.index_select(a1, 0, up1[start:stop], out=g))
-        h.add_(torch.index_select(a2, 0, up2[start:stop], out=g))
-        h.clamp_(min=0)
-        hl = h if h.dtype == w2s[0].dtype else h.to(w2s[0].dtype)
+        h = hidden[: stop - start]
+        a0 = torch.mm(x01p[start:stop], w01p)
+        gcn3d.gather_add_relu(a0, a1, up1[start:stop], a2, up2[start:stop], out=h)
         for j, w2 in enumerate(w2s):
-            cols = hl[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH]
-            torch.mm(cols, w2, out=second[j][start:stop])
+            torch.mm(h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH], w2, out=second[j][start:stop])
     outs = []
     for j, head in enumerate(fw.heads):
-        pooled = second[j].view(batch, count, -1).amax(dim=1).to(dtype)
+        pooled = second[j].view(batch, count, -1).amax(dim=1).to(points.dtype)
         # max_n ReLU(x_n + b) == ReLU(max_n x_n + b): add bias and ReLU after the max.
         x = (pooled + head.b2).clamp_(min=0)
         x = torch.addmm(head.b3, x, head.w3).clamp_(min=0)

@@ -152,3 +152,26 @@ def test_row_kernels_equal_modules(cloud: torch.Tensor, native: bool, monkeypatc
         got_conv = gcn3d.graph_rows(dirs, rows, y[:, 6:], unit_c, 3) + y[:, :6]
     torch.testing.assert_close(got_surf, expected_surf)
     torch.testing.assert_close(got_conv, expected_conv)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_gather_add_relu_matches_indexing(dtype: torch.dtype) -> None:
+    gen = torch.Generator().manual_seed(9)
+    a0 = torch.randn(37, 40, generator=gen)
+    a1 = torch.randn(11, 40, generator=gen)
+    a2 = torch.randn(5, 40, generator=gen)
+    i1 = torch.randint(0, 11, (37,), generator=gen)
+    i2 = torch.randint(0, 5, (37,), generator=gen)
+    # Independent: explicit per-row loop in float64 of the same (rounded) inputs.
+    b0, b1, b2 = (t.to(dtype) for t in (a0, a1, a2))
+    expected = torch.stack(
+        [
+            (b0[r].double() + b1[i1[r]].double() + b2[i2[r]].double()).clamp(min=0)
+            for r in range(37)
+        ]
+    )
+    out = torch.empty(37, 40, dtype=dtype)
+    got = gcn3d.gather_add_relu(b0, b1, i1, b2, i2, out=out)
+    assert got.data_ptr() == out.data_ptr() and got.dtype == dtype
+    tol = {"atol": 1e-6, "rtol": 1e-6} if dtype == torch.float32 else {"atol": 2e-2, "rtol": 1e-2}
+    torch.testing.assert_close(got.double(), expected, **tol)
