@@ -50,14 +50,14 @@ from gpv_pose_core.checkpoints import (
 from gpv_pose_core.geometry import recover_pose, symmetric_y_only
 from gpv_pose_core.hardware import cpu_supports_amx_bf16
 from gpv_pose_core.sampling import (
-    CATEGORY_BAND_FACTOR,
+    CATEGORY_BAND_FLOOR_M,
     DEFAULT_MAX_DEPTH_M,
     DEFAULT_MIN_DEPTH_M,
     DEFAULT_MIN_POINTS,
     DEFAULT_NUM_POINTS,
     DEFAULT_OUTLIER_MAD_FACTOR,
-    DEFAULT_OUTLIER_MIN_BAND_M,
     SamplingError,
+    category_outlier_band_m,
     depth_to_metres,
     label_pixel_groups,
     sample_points_from_pixels,
@@ -207,8 +207,9 @@ class PoseEstimator:
             ``torch.manual_seed(seed)`` inside ``torch.random.fork_rng`` (the global state is
             restored afterwards).
         min_depth_m, max_depth_m, outlier_mad_factor, outlier_min_band_m: sampling settings
-            (see :mod:`gpv_pose_core.sampling`); the outlier band of an object is at least
-            ``CATEGORY_BAND_FACTOR`` (1.25) x its category's mean box diagonal.
+            (see :mod:`gpv_pose_core.sampling`); an object's outlier band floor is
+            ``category_outlier_band_m(category_id, outlier_min_band_m)`` (1.25 x its category's
+            mean box diagonal, at least ``outlier_min_band_m``).
         num_threads: if given, ``torch.set_num_threads(num_threads)`` (a process-wide setting).
     """
 
@@ -224,7 +225,7 @@ class PoseEstimator:
         min_depth_m: float = DEFAULT_MIN_DEPTH_M,
         max_depth_m: float = DEFAULT_MAX_DEPTH_M,
         outlier_mad_factor: float | None = DEFAULT_OUTLIER_MAD_FACTOR,
-        outlier_min_band_m: float = DEFAULT_OUTLIER_MIN_BAND_M,
+        outlier_min_band_m: float = CATEGORY_BAND_FLOOR_M,
         num_threads: int | None = None,
     ) -> None:
         try:
@@ -268,11 +269,7 @@ class PoseEstimator:
         self.outlier_min_band_m = float(outlier_min_band_m)
         # Depth-outlier band per category: never tighter than the object can be deep.
         self._band_m = {
-            c.id: max(
-                self.outlier_min_band_m,
-                CATEGORY_BAND_FACTOR * float(np.linalg.norm(c.mean_size_m)),
-            )
-            for c in CATEGORIES
+            c.id: category_outlier_band_m(c.id, self.outlier_min_band_m) for c in CATEGORIES
         }
         self.checkpoint_metadata: dict[str, Any] = {}
         self._rng = np.random.default_rng()

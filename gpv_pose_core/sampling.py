@@ -14,12 +14,14 @@ Pipeline of :func:`sample_object_points` (all vectorised, numpy only):
    median absolute deviation from it, keep ``|z - med| <= max(outlier_min_band_m,
    outlier_mad_factor * 1.4826 * MAD)`` (1.4826 * MAD estimates a standard deviation). The
    floor must be at least the object's largest depth extent, or a legitimate far corner of an
-   object whose visible surface is mostly near would be cut: the estimator passes 1.25 x the
-   diagonal of the category's mean box (0.22 m for a can, 0.65 m for a laptop), never less than
-   ``DEFAULT_OUTLIER_MIN_BAND_M`` (0.15 m, the standalone default: pass a larger floor for
-   deeper objects). Median and MAD come from an evenly strided subset of at most about 4096
-   points (for speed on big masks). This drops background seen through a loose mask (a wall,
-   the floor far behind) and flying pixels; background closer than the band stays;
+   object whose visible surface is mostly near would be cut. The standalone default,
+   ``DEFAULT_OUTLIER_MIN_BAND_M`` = 0.66 m (1.25 x the laptop's mean box diagonal), is safe for
+   every NOCS category; :func:`category_outlier_band_m` gives the tighter per-category floor
+   that the estimator uses (1.25 x the category's mean box diagonal: 0.22 m for a can, 0.65 m
+   for a laptop; never below 0.15 m). Median and MAD come from an evenly strided subset of at
+   most about 4096 points (for speed on big masks). This drops background seen through a
+   loose mask (a wall, the floor far behind) and flying pixels; background closer than the band
+   stays;
 3. refuse (:class:`SamplingError`) when fewer than ``min_points`` points remain;
 4. return exactly ``num_points`` points drawn uniformly: without replacement when enough points
    exist; otherwise every point once plus uniform draws with replacement for the remainder,
@@ -30,6 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gpv_pose_core.categories import category_by_id
+
 __all__ = [
     "SamplingError",
     "DEFAULT_NUM_POINTS",
@@ -39,6 +43,8 @@ __all__ = [
     "DEFAULT_OUTLIER_MAD_FACTOR",
     "DEFAULT_OUTLIER_MIN_BAND_M",
     "CATEGORY_BAND_FACTOR",
+    "CATEGORY_BAND_FLOOR_M",
+    "category_outlier_band_m",
     "validate_intrinsics",
     "depth_to_metres",
     "backproject",
@@ -54,15 +60,29 @@ DEFAULT_MIN_POINTS = 50
 DEFAULT_MIN_DEPTH_M = 0.05
 DEFAULT_MAX_DEPTH_M = 10.0
 DEFAULT_OUTLIER_MAD_FACTOR = 3.0
-DEFAULT_OUTLIER_MIN_BAND_M = 0.15
-#: The estimator's band floor per object: this factor times the category's mean box diagonal.
+#: Band floor safe for every category (1.25 x the laptop's mean box diagonal, rounded up).
+DEFAULT_OUTLIER_MIN_BAND_M = 0.66
+#: Per-category band floor: this factor times the category's mean box diagonal ...
 CATEGORY_BAND_FACTOR = 1.25
+#: ... but never below this many metres.
+CATEGORY_BAND_FLOOR_M = 0.15
 _MAD_TO_SIGMA = 1.4826
 _STAT_SAMPLES = 2048
 
 
 class SamplingError(ValueError):
     """A mask or depth image that cannot give the network's input points (the message says why)."""
+
+
+def category_outlier_band_m(category_id: int, floor_m: float = CATEGORY_BAND_FLOOR_M) -> float:
+    """Depth-outlier band floor for an object of NOCS category ``category_id``, metres.
+
+    ``max(floor_m, CATEGORY_BAND_FACTOR * |mean box size|)``: no point of an object up to 1.25x
+    the category's mean size lies farther than this from the median depth of its points.
+    Raises ``UnknownCategoryError`` for ids outside 1..6.
+    """
+    size = np.asarray(category_by_id(category_id).mean_size_m, dtype=np.float64)
+    return max(float(floor_m), CATEGORY_BAND_FACTOR * float(np.linalg.norm(size)))
 
 
 def validate_intrinsics(K: np.ndarray) -> np.ndarray:

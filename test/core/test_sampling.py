@@ -201,3 +201,24 @@ def test_analytic_scene_renders_known_depths() -> None:
     # Box pixel count matches the front face's projected area (0.1 m square at 0.95 m).
     side_px = 200 * 0.1 / 0.95
     assert abs(int((scene.labels == 3001).sum()) - side_px**2) < 4 * side_px
+
+
+def test_category_outlier_bands() -> None:
+    from gpv_pose_core.categories import UnknownCategoryError
+    from gpv_pose_core.sampling import DEFAULT_OUTLIER_MIN_BAND_M, category_outlier_band_m
+
+    mean_mm = {
+        1: (87, 220, 89),
+        2: (165, 80, 165),
+        3: (88, 128, 156),
+        4: (68, 146, 72),
+        5: (346, 200, 335),
+        6: (146, 83, 114),
+    }  # REFERENCE §1
+    for category_id, size_mm in mean_mm.items():
+        want = max(0.15, 1.25 * np.sqrt(sum(v * v for v in size_mm)) / 1000)
+        assert category_outlier_band_m(category_id) == pytest.approx(want, abs=1e-6)
+        assert category_outlier_band_m(category_id) <= DEFAULT_OUTLIER_MIN_BAND_M
+    assert category_outlier_band_m(4, floor_m=0.5) == 0.5
+    with pytest.raises(UnknownCategoryError):
+        category_outlier_band_m(7)
