@@ -17,7 +17,8 @@ Stable API (the bag/replay/demo tests reuse it):
   depth_encoding=None, labels_encoding=None) -> stamp_ns``, ``publish_messages(depth_msg,
   labels_msg, info_msg)``, ``request(..., timeout_s) -> FrameOutputs`` (publish one frame and
   wait for the node's PoseArray and MarkerArray with that stamp), ``wait_for_outputs(stamp_ns,
-  timeout_s)``, ``wait_for_diagnostics(predicate, timeout_s)``, ``close()``.
+  timeout_s)``, ``wait_for_diagnostics(predicate, timeout_s, fresh=False)``, ``close()``;
+  ``diagnostic_values(msg)`` gives the node's diagnostics as ``{key: value}``.
   The client's QoS is reliable by default: start the node with ``qos_reliability:=reliable``
   (``RELIABLE_PARAMS``) so that no test frame is lost; ``reliable=False`` uses best effort.
 - ``next_stamp_ns()``: strictly increasing wall-clock stamps (the node rejects repeats).
@@ -398,13 +399,13 @@ class RosTestClient:
         return self.wait_for_outputs(stamp_ns, timeout_s)
 
     def wait_for_diagnostics(
-        self, predicate: Callable[[Any], bool], timeout_s: float = 10.0
+        self, predicate: Callable[[Any], bool], timeout_s: float = 10.0, fresh: bool = False
     ) -> Any | None:
-        """The first DiagnosticArray (received from now on or already) that satisfies
-        ``predicate``; None on timeout."""
+        """The first DiagnosticArray that satisfies ``predicate``, among those already received
+        (unless ``fresh``: only those that arrive after this call); None on timeout."""
         deadline = time.monotonic() + timeout_s
-        seen = 0
         with self._lock:
+            seen = len(self.diagnostics) if fresh else 0
             while True:
                 for msg in self.diagnostics[seen:]:
                     if predicate(msg):
