@@ -54,7 +54,10 @@ def _pairwise_sq_dist_self(points: Tensor) -> Tensor:
     """Squared distances ``(B, N, N)`` between all points, in the authors' operation order."""
     inner = torch.bmm(points, points.transpose(1, 2))
     sq_norm = torch.sum(points**2, dim=2)
-    return inner * (-2) + sq_norm.unsqueeze(1) + sq_norm.unsqueeze(2)
+    if torch.is_grad_enabled() and points.requires_grad:
+        return inner * (-2) + sq_norm.unsqueeze(1) + sq_norm.unsqueeze(2)
+    # Same operations in the same order, in place.
+    return inner.mul_(-2).add_(sq_norm.unsqueeze(1)).add_(sq_norm.unsqueeze(2))
 
 
 def neighbor_indices(points: Tensor, k: int) -> Tensor:
