@@ -7,9 +7,10 @@ Stable API (the bag/replay/demo tests reuse it):
   ...`` (``-p name:=value`` per entry of ``params``; lists/bools written as YAML), ``.stop()``
   sends SIGTERM and returns the exit code (SIGKILL after a timeout), ``.log_text()`` is its
   stdout+stderr so far, ``.alive``; also a context manager (start on enter, stop on exit).
-- ``RosTestClient(node_name="gpv_pose", namespace="", reliable=True)``: an rclpy node in the
-  test process with its own ``Context`` and a background executor thread. It publishes on
-  ``depth/image``, ``depth/camera_info`` and ``instances`` (relative, so a namespace applies)
+- ``RosTestClient(node_name="gpv_pose", namespace="", reliable=True, depth_topic=
+  "depth/image", info_topic="depth/camera_info", instances_topic="instances")``: an rclpy node
+  in the test process with its own ``Context`` and a background executor thread. It publishes
+  on those three topics (relative names take ``namespace``; match the node's remappings)
   and records everything the node publishes on ``~/poses``, ``~/pose``, ``~/markers``,
   ``~/overlay`` and ``/diagnostics``. Main calls:
   ``wait_for_node(timeout_s)`` (the node's three input subscriptions are matched, i.e. the
@@ -18,7 +19,8 @@ Stable API (the bag/replay/demo tests reuse it):
   labels_msg, info_msg)``, ``request(..., timeout_s) -> FrameOutputs`` (publish one frame and
   wait for the node's PoseArray and MarkerArray with that stamp), ``wait_for_outputs(stamp_ns,
   timeout_s)``, ``wait_for_diagnostics(predicate, timeout_s, fresh=False)``, ``close()``;
-  ``diagnostic_values(msg)`` gives the node's diagnostics as ``{key: value}``.
+  ``get_parameters(names)`` reads the node's parameters; ``diagnostic_values(msg)`` gives the
+  node's diagnostics as ``{key: value}``.
   The client's QoS is reliable by default: start the node with ``qos_reliability:=reliable``
   (``RELIABLE_PARAMS``) so that no test frame is lost; ``reliable=False`` uses best effort.
 - ``next_stamp_ns()``: strictly increasing wall-clock stamps (the node rejects repeats).
@@ -102,7 +104,7 @@ def node_command(
     """The command line that runs the node with these ROS arguments."""
     cmd = [sys.executable, "-m", "gpv_pose_ros.node", "--ros-args", "-r", f"__node:={node_name}"]
     if namespace:
-        cmd += ["-r", f"__ns:={namespace}"]
+        cmd += ["-r", f"__ns:=/{namespace.lstrip('/')}"]
     for src, dst in (remaps or {}).items():
         cmd += ["-r", f"{src}:={dst}"]
     if params_file is not None:
@@ -220,6 +222,9 @@ class RosTestClient:
         namespace: str = "",
         reliable: bool = True,
         client_name: str = "gpv_pose_test_client",
+        depth_topic: str = "depth/image",
+        info_topic: str = "depth/camera_info",
+        instances_topic: str = "instances",
     ) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
@@ -236,9 +241,9 @@ class RosTestClient:
         self.node = Node(client_name, namespace=namespace or None, context=self.context)
         reliability = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=reliability)
-        self.pub_depth = self.node.create_publisher(Image, "depth/image", qos)
-        self.pub_info = self.node.create_publisher(CameraInfo, "depth/camera_info", qos)
-        self.pub_labels = self.node.create_publisher(Image, "instances", qos)
+        self.pub_depth = self.node.create_publisher(Image, depth_topic, qos)
+        self.pub_info = self.node.create_publisher(CameraInfo, info_topic, qos)
+        self.pub_labels = self.node.create_publisher(Image, instances_topic, qos)
         prefix = "/".join(p for p in (namespace.strip("/"), node_name) if p)
         self.output_prefix = "/" + prefix
         self._lock = threading.Condition()
@@ -415,6 +420,32 @@ class RosTestClient:
                 if left <= 0:
                     return None
                 self._lock.wait(min(left, 0.1))
+
+    def get_parameters(self, names: Sequence[str], timeout_s: float = 10.0) -> dict[str, Any]:
+        """Read the node's parameters through its ``get_parameters`` service.
+
+        Returns ``{name: python value}`` (None for a parameter that is not set).
+
+        Raises:
+            RuntimeError: the service did not answer within ``timeout_s``.
+        """
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        client = self.node.create_client(GetParameters, f"{self.output_prefix}/get_parameters")
+        try:
+            if not client.wait_for_service(timeout_sec=timeout_s):
+                raise RuntimeError(f"{self.output_prefix}/get_parameters is not available")
+            future = client.call_async(GetParameters.Request(names=list(names)))
+            deadline = time.monotonic() + timeout_s
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if not future.done():
+                raise RuntimeError(f"{self.output_prefix}/get_parameters did not answer")
+            values = future.result().values
+            return {n: parameter_value_to_python(v) for n, v in zip(names, values, strict=True)}
+        finally:
+            self.node.destroy_client(client)
 
     def close(self) -> None:
         """Shut the client's context down and join its thread."""
