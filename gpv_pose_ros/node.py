@@ -270,7 +270,8 @@ class GpvPoseNode(Node):
         now_s = time.monotonic()
         stamp_age_s = (self.get_clock().now().nanoseconds - frame.depth.stamp_ns) * 1e-9
         self.stats.record_processed(
-            now_s - arrival_s, len(poses), len(result.skipped), stamp_age_s, now_s)
+            now_s - arrival_s, len(poses), len(result.skipped), stamp_age_s, now_s,
+            estimator_ms=result.timings_ms.get("total"))
 
     def _publish_diagnostics(self) -> None:
         snap = self.stats.snapshot()

@@ -52,6 +52,8 @@ class StatsSnapshot:
     latency_p95_ms: float
     stamp_age_p50_ms: float
     stamp_age_p95_ms: float
+    estimator_p50_ms: float
+    estimator_p95_ms: float
     objects_per_frame: float
     objects_skipped: int
     warning_counts: dict[str, int]
@@ -74,6 +76,7 @@ class NodeStats:
         self._processed: deque[float] = deque()
         self._latency_s: deque[float] = deque(maxlen=history)
         self._stamp_age_s: deque[float] = deque(maxlen=history)
+        self._estimator_ms: deque[float] = deque(maxlen=history)
         self._objects: deque[int] = deque(maxlen=history)
         self._warning_times: deque[tuple[float, str]] = deque()
         self.frames_in = 0
@@ -118,12 +121,14 @@ class NodeStats:
         num_skipped: int = 0,
         stamp_age_s: float | None = None,
         now_s: float | None = None,
+        estimator_ms: float | None = None,
     ) -> None:
         """A frame was processed and published.
 
         Args:
             latency_s: from the arrival of the frame's last message to publishing its outputs.
             stamp_age_s: from the header stamp to publishing (needs synchronised clocks).
+            estimator_ms: time spent in the estimator (the rest of the latency is the node's).
         """
         now = time.monotonic() if now_s is None else now_s
         with self._lock:
@@ -132,6 +137,8 @@ class NodeStats:
             self._latency_s.append(float(latency_s))
             if stamp_age_s is not None:
                 self._stamp_age_s.append(float(stamp_age_s))
+            if estimator_ms is not None:
+                self._estimator_ms.append(float(estimator_ms))
             self._objects.append(int(num_objects))
             self.objects_skipped += int(num_skipped)
             self._trim(now)
@@ -157,6 +164,7 @@ class NodeStats:
             self._trim(now)
             lat = np.asarray(self._latency_s, dtype=np.float64) * 1e3
             age = np.asarray(self._stamp_age_s, dtype=np.float64) * 1e3
+            est = np.asarray(self._estimator_ms, dtype=np.float64)
 
             def pct(a: np.ndarray, q: float) -> float:
                 return float(np.percentile(a, q)) if a.size else float("nan")
@@ -174,6 +182,8 @@ class NodeStats:
                 latency_p95_ms=pct(lat, 95),
                 stamp_age_p50_ms=pct(age, 50),
                 stamp_age_p95_ms=pct(age, 95),
+                estimator_p50_ms=pct(est, 50),
+                estimator_p95_ms=pct(est, 95),
                 objects_per_frame=float(np.mean(self._objects)) if self._objects else 0.0,
                 objects_skipped=self.objects_skipped,
                 warning_counts=dict(self._warning_counts),
@@ -188,7 +198,8 @@ def snapshot_to_diagnostics(snap: StatsSnapshot, stamp, node_name: str, hardware
     Level: WARN while any warning happened in the last window, else OK. Keys (values as
     strings): input_rate_hz, processed_rate_hz, frames_in, frames_processed,
     frames_dropped_stale, frames_failed, messages_rejected, latency_p50_ms, latency_p95_ms,
-    stamp_age_p50_ms, stamp_age_p95_ms, objects_per_frame, objects_skipped, then
+    stamp_age_p50_ms, stamp_age_p95_ms, estimator_p50_ms, estimator_p95_ms, objects_per_frame,
+    objects_skipped, then
     ``warnings/<kind>`` = count and ``last_warning/<kind>`` = its latest text.
     """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -216,6 +227,8 @@ def snapshot_to_diagnostics(snap: StatsSnapshot, stamp, node_name: str, hardware
         "latency_p95_ms": f"{snap.latency_p95_ms:.1f}",
         "stamp_age_p50_ms": f"{snap.stamp_age_p50_ms:.1f}",
         "stamp_age_p95_ms": f"{snap.stamp_age_p95_ms:.1f}",
+        "estimator_p50_ms": f"{snap.estimator_p50_ms:.1f}",
+        "estimator_p95_ms": f"{snap.estimator_p95_ms:.1f}",
         "objects_per_frame": f"{snap.objects_per_frame:.2f}",
         "objects_skipped": str(snap.objects_skipped),
     }
