@@ -30,7 +30,7 @@ num_workers: 0
 log_every: 10
 checkpoint_every: 100
 keep_checkpoints: 3
-save_half: false
+save_half: true
 tensorboard: false
 eval_every: 0
 eval_split: test

@@ -184,6 +184,13 @@ def _coerce(name: str, value: Any, default: Any, type_hint: Any) -> Any:
         if not isinstance(value, list | tuple) or len(value) != 2:
             raise TrainConfigError(f"option {name} must be a list of two numbers, got {value!r}")
         return tuple(float(v) for v in value)
+    if isinstance(value, str) and (hint.startswith(("int", "float"))
+                                   or isinstance(default, int | float)):
+        # YAML 1.1 reads "1e-3" (no dot) as a string; accept it as the number it spells.
+        try:
+            value = float(value)
+        except ValueError:
+            raise TrainConfigError(f"option {name} must be a number, got {value!r}") from None
     if hint.startswith("int") or isinstance(default, int):
         if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
             raise TrainConfigError(f"option {name} must be an integer, got {value!r}")

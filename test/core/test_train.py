@@ -136,8 +136,9 @@ def test_config_file_overrides_and_errors(tmp_path):
     path.write_text(
         "steps: 12\nbatch_size: 3\nloss:\n  use_pc: false\naugment:\n  noise_m: 0.001\n"
     )
-    config = load_train_config(path, ["steps=7", "loss.lambda_bb=2", "augment.enabled=false"])
-    assert config.steps == 7 and config.batch_size == 3
+    config = load_train_config(path, ["steps=7", "loss.lambda_bb=2", "augment.enabled=false",
+                                      "lr=3e-4"])
+    assert config.steps == 7 and config.batch_size == 3 and config.lr == 3e-4
     assert config.loss.use_pc is False and config.loss.lambda_bb == 2.0
     assert config.augment.noise_m == 0.001 and config.augment.enabled is False
     with pytest.raises(TrainConfigError, match="unknown option"):
