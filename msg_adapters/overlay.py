@@ -40,14 +40,20 @@ def colorize_depth(
     d = np.asarray(depth)
     if d.ndim != 2:
         raise AdapterError(f"depth must be a 2-D (H, W) array, got shape {d.shape}")
-    depth_m = d.astype(np.float32) * np.float32(depth_scale)
-    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if d.dtype.kind in "ui":
+        valid = d > 0
+        units = d
+    else:
+        valid = np.isfinite(d) & (d > 0)
+        units = np.where(valid, d, 0).astype(np.float32)
     if max_depth_m is None:
-        max_depth_m = float(depth_m[valid].max()) if np.any(valid) else 1.0
-    scale = 255.0 / max(float(max_depth_m), 1e-6)
-    gray = np.clip(np.where(valid, depth_m, 0.0) * scale, 0, 255).astype(np.uint8)
+        max_units = float(units.max()) if np.any(valid) else 1.0
+    else:
+        max_units = float(max_depth_m) / float(depth_scale)
+    # cv2.convertScaleAbs: saturate(|units * alpha|) -> uint8, fast for uint16 and float32
+    gray = cv2.convertScaleAbs(units, alpha=255.0 / max(max_units, 1e-9))
     color = cv2.applyColorMap(255 - gray, cv2.COLORMAP_TURBO)
-    color[~valid] = 0
+    color *= valid[:, :, None]
     return color
 
 
