@@ -838,25 +838,32 @@ def _wait_for_diagnostics(
         time.sleep(0.05)
 
 
-def _settle(received: list, lock, stamps: set[int], settle_s: float, node_alive) -> None:
-    """Wait until all ``stamps`` are answered on ~/poses or nothing new came for ``settle_s``."""
+def _settle(
+    received: list, lock: Any, stamps: set[int], settle_s: float, node_alive: Any,
+    max_wait_s: float = 120.0,
+) -> None:
+    """Wait until all ``stamps`` are answered on ~/poses, or no new ~/poses came for
+    ``settle_s`` (frames the node dropped as stale are never answered), at most ``max_wait_s``.
+    Periodic topics (``/diagnostics``) do not count as answers."""
     import time
 
     from gpv_pose_ros.bag_io import cdr_header
 
-    last_count = -1
-    last_change = time.monotonic()
+    answered: set[int] = set()
+    seen = 0
+    start = last_change = time.monotonic()
     while True:
         with lock:
-            count = len(received)
-            answered = {cdr_header(r.raw)[0] for r in received if r.topic.endswith("/poses")}
+            new = [r for r in received[seen:] if r.topic.endswith("/poses")]
+            seen = len(received)
+        if new:
+            answered.update(cdr_header(r.raw)[0] for r in new)
+            last_change = time.monotonic()
         if stamps <= answered:
             time.sleep(0.2)  # the rest of the frame's topics (markers, overlay) follow ~/poses
             return
         now = time.monotonic()
-        if count != last_count:
-            last_count, last_change = count, now
-        elif now - last_change > settle_s:
+        if now - last_change > settle_s or now - start > max_wait_s:
             return
         if node_alive is not None and not node_alive():
             return
@@ -962,6 +969,10 @@ def run(args: argparse.Namespace) -> int:
 
     topics = InputTopics(args.depth_topic, args.info_topic, args.instances_topic)
     progress = sys.stderr.isatty()
+    if args.output is not None and args.output.exists() and not args.overwrite:
+        print(f"gpv-pose replay: {args.output} exists already; choose a new --output or pass "
+              "--overwrite", file=sys.stderr)
+        return 1
     try:
         truth = read_ground_truth(args.bag, args.ground_truth_topic)
         if args.live:

@@ -291,3 +291,41 @@ def test_sync_with_sparse_late_camera_info_and_jittered_labels(tmp_path):
     assert [cdr_header(f.labels_raw)[0] - f.stamp_ns for f in frames] == [5_000_000] * 4
     # with a slop below the 5 ms offset nothing pairs
     assert replay.synchronised_frames(path, replay.InputTopics(), 0.001) == []
+
+
+def test_settle_ends_when_answers_stop_despite_periodic_diagnostics():
+    """Frames the node dropped are never answered; periodic /diagnostics must not keep the
+    replay waiting."""
+    import threading
+    import time
+
+    from geometry_msgs.msg import PoseArray
+
+    from gpv_pose_ros.bag_io import message_to_cdr, ns_to_stamp
+
+    received: list = []
+    lock = threading.Lock()
+    answer = PoseArray()
+    answer.header.stamp = ns_to_stamp(10)
+    received.append(replay.ReceivedMessage("/gpv_pose/poses", "geometry_msgs/msg/PoseArray",
+                                           0, time.monotonic(), message_to_cdr(answer)))
+    stop = threading.Event()
+
+    def diagnostics():
+        while not stop.is_set():
+            with lock:
+                received.append(replay.ReceivedMessage(
+                    replay.DIAGNOSTICS_TOPIC, replay.DIAGNOSTICS_TYPE, 0, time.monotonic(), b""))
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=diagnostics, daemon=True)
+    thread.start()
+    start = time.monotonic()
+    replay._settle(received, lock, {10, 20}, settle_s=0.5, node_alive=None)
+    waited = time.monotonic() - start
+    stop.set()
+    thread.join()
+    assert 0.4 < waited < 3.0
+    start = time.monotonic()
+    replay._settle(received, lock, {10}, settle_s=5.0, node_alive=None)  # all answered
+    assert time.monotonic() - start < 1.0
