@@ -139,7 +139,7 @@ class GpvPoseNode(Node):
         return PoseEstimator.from_checkpoint(
             p.checkpoint or None,
             device=p.device,
-            precision=p.precision,
+            precision=p.precision,  # type: ignore[arg-type]  # validated by NodeParams
             num_points=p.num_points,
             min_points=p.min_valid_points,
             max_objects=p.max_objects or None,

@@ -30,11 +30,20 @@ __all__ = [
 class PoseLike(Protocol):
     """What the adapters read from an object pose (``ObjectPose`` of the estimator fits)."""
 
-    category: str
-    instance_label: int
-    rotation: np.ndarray  # (3, 3) object -> camera
-    translation: np.ndarray  # (3,) metres, camera frame
-    size: np.ndarray  # (3,) metres, full extents
+    @property
+    def category(self) -> str: ...  # category name
+
+    @property
+    def instance_label(self) -> int: ...  # category_id * 1000 + instance_number
+
+    @property
+    def rotation(self) -> np.ndarray: ...  # (3, 3) object -> camera
+
+    @property
+    def translation(self) -> np.ndarray: ...  # (3,) metres, camera frame
+
+    @property
+    def size(self) -> np.ndarray: ...  # (3,) metres, full extents
 
 
 def _rotation_translation(rotation: np.ndarray, translation: np.ndarray):
