@@ -369,21 +369,44 @@ class GPVNet(nn.Module):
     ) -> PoseOutput:
         """Pose outputs only, on the fast inference path (eval mode; no gradients needed).
 
-        Same arguments, random draws and pose meanings as ``forward``. ``precision`` is
-        ``"fp32"`` (compute in the input dtype) or ``"bf16"`` (the large products in bfloat16;
-        outputs in the input dtype). In training mode it falls back to the pose fields of the
-        straightforward computation.
+        Same arguments, random draws and pose meanings as ``forward``; with the same random
+        state its fp32 outputs equal ``forward``'s pose fields to float rounding.
+
+        Args:
+            points: ``(B, N, 3)`` float, metres, camera frame, on the network's device; cast
+                to the network's dtype for the computation, outputs in the points' dtype.
+            category_index: ``(B,)`` long, zero-based category.
+            precision: ``"fp32"`` (everything in the network's dtype) or ``"bf16"`` (the
+                heads' first- and second-layer products in bfloat16, their sums in fp32; kNN and
+                graph convolutions stay in the network's dtype).
+
+        In training mode it returns the pose fields of the straightforward computation
+        (BatchNorm then uses, and updates, batch statistics as in ``forward``). Runs without
+        autograd. The fused weights are cached on the module (see the class docstring).
 
         Raises:
-            NetworkInputError: wrong shapes, dtypes, category indices or precision.
+            NetworkInputError: wrong shapes, dtypes, device, category indices or precision.
         """
         validate_inputs(points, category_index)
         if precision not in ("fp32", "bf16"):
             raise NetworkInputError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        param = next(self.parameters())
+        if points.device != param.device:
+            raise NetworkInputError(
+                f"points are on {points.device} but the network is on {param.device}; "
+                "move one of them"
+            )
+        in_dtype = points.dtype
+        points = points.to(param.dtype)
+        category_index = category_index.to(points.device)
         with torch.no_grad():
             if self.training:
-                return reference_pose(self, points, category_index)
-            return fast_pose(self, points, category_index, precision)
+                out = reference_pose(self, points, category_index)
+            else:
+                out = fast_pose(self, points, category_index, precision)
+        if in_dtype != param.dtype:
+            out = PoseOutput(*(t.to(in_dtype) for t in out))
+        return out
 
     def train(self, mode: bool = True) -> GPVNet:
         """Switch mode; also drops the fast path's cached fused weights."""

@@ -75,3 +75,16 @@ def test_bench_rejects_bad_options() -> None:
         bench.run_bench(objects=[1], iterations=0)
     with pytest.raises(bench.BenchError):
         bench.run_bench(objects=[1], precision="fp8")
+
+
+def test_hardware_flags_follow_proc_cpuinfo() -> None:
+    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    flag_lines = [ln for ln in text.splitlines() if ln.split(":")[0].strip() == "flags"]
+    flags = set(flag_lines[0].split(":", 1)[1].split()) if flag_lines else set()
+    assert hardware.cpu_flags() == frozenset(flags)
+    assert hardware.cpu_supports_avx512() == ("avx512f" in flags)
+    if not {"amx_bf16", "amx_tile"} <= flags:
+        assert not hardware.cpu_supports_amx_bf16()
+    desc = hardware.cpu_description()
+    assert hardware.cpu_model_name() in desc
+    assert ("AMX-BF16" in desc) == hardware.cpu_supports_amx_bf16()

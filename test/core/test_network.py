@@ -260,3 +260,30 @@ def test_bad_inputs_raise_network_input_error(
         net(points, cats)
     with pytest.raises(NetworkInputError):
         net.forward_pose(points, cats)
+
+
+def test_forward_pose_casts_points_to_network_dtype(net: GPVNet) -> None:
+    points, cats = _points(1, 256, seed=12), torch.tensor([3])
+    with torch.inference_mode():
+        torch.manual_seed(2)
+        ref = net.forward_pose(points, cats)
+        torch.manual_seed(2)
+        out64 = net.forward_pose(points.double(), cats)
+    assert out64.translation.dtype == torch.float64
+    torch.testing.assert_close(out64.translation.float(), ref.translation)
+
+
+def test_forward_pose_in_training_mode_matches_forward() -> None:
+    torch.manual_seed(6)
+    model = GPVNet().train()
+    points, cats = _points(2, 200, seed=13), torch.tensor([0, 2])
+    torch.manual_seed(3)
+    fast = model.forward_pose(points, cats)
+    model.train()  # reset nothing but the cache; BN stats moved once, as forward would
+    torch.manual_seed(6)
+    again = GPVNet().train()
+    torch.manual_seed(3)
+    with torch.no_grad():
+        full = again(points, cats)
+    for field in POSE_FIELDS:
+        torch.testing.assert_close(getattr(fast, field), getattr(full, field), msg=field)
