@@ -33,6 +33,7 @@ __all__ = [
     "BagReader",
     "BagWriter",
     "cdr_header",
+    "cdr_with_stamp",
     "cdr_to_message",
     "message_class",
     "message_to_cdr",
@@ -121,6 +122,18 @@ def cdr_header(raw: bytes | memoryview) -> tuple[int, str]:
         raise BagError("payload is too short for its header frame_id")
     frame_id = bytes(data[16 : 16 + length - 1]).decode("utf-8", errors="replace")
     return int(sec) * 1_000_000_000 + int(nanosec), frame_id
+
+
+def cdr_with_stamp(raw: bytes | memoryview, stamp_ns: int) -> bytes:
+    """A copy of a serialized header-first message (see :func:`cdr_header`) with its header
+    stamp set to ``stamp_ns``; every other byte is unchanged."""
+    cdr_header(raw)  # validates
+    out = bytearray(raw)
+    order = "<" if out[1] == 1 else ">"
+    if stamp_ns < 0:
+        raise BagError(f"negative time stamp {stamp_ns} ns; stamps must be >= 0")
+    struct.pack_into(order + "iI", out, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+    return bytes(out)
 
 
 def stamp_to_ns(stamp: Any) -> int:

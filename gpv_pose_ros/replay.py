@@ -586,6 +586,9 @@ class LiveResult:
         received: every message received from the node, in arrival order.
         publish_s: seconds spent publishing (first to last message).
         node_topics: the output topics subscribed to (topic -> type).
+        stamp_offset_ns: what was added to every input stamp when publishing (0 = none); the
+            node's outputs carry the shifted stamps, :meth:`frames` and :meth:`latency_ms`
+            report the bag's stamps.
     """
 
     published_stamps_ns: list[int]
@@ -593,6 +596,7 @@ class LiveResult:
     received: list[ReceivedMessage]
     publish_s: float
     node_topics: dict[str, str]
+    stamp_offset_ns: int = 0
 
     def of_topic(self, suffix: str) -> list[ReceivedMessage]:
         """Received messages whose topic ends with ``/suffix`` (e.g. ``"markers"``)."""
@@ -605,7 +609,7 @@ class LiveResult:
         out = []
         for r in self.of_topic("markers"):
             msg = cdr_to_message(r.raw, r.msgtype)
-            stamp = markers_stamp_ns(msg, 0)
+            stamp = markers_stamp_ns(msg, 0) - self.stamp_offset_ns
             frame_id = next((m.header.frame_id for m in msg.markers), "")
             out.append(FrameRecord(stamp, frame_id, records_from_markers(msg)))
         return out
@@ -616,7 +620,7 @@ class LiveResult:
 
         out: dict[int, float] = {}
         for r in self.of_topic("poses"):
-            stamp, _ = cdr_header(r.raw)
+            stamp = cdr_header(r.raw)[0] - self.stamp_offset_ns
             sent = self.publish_mono_s.get(stamp)
             if sent is not None and stamp not in out:
                 out[stamp] = 1000.0 * (r.mono_s - sent)
@@ -669,6 +673,7 @@ def replay_live(
     settle_s: float = 5.0,
     node_alive: Callable[[], bool] | None = None,
     progress: bool = True,
+    restamp: bool = True,
 ) -> LiveResult:
     """Publish a bag's camera topics into a running node and record what it publishes.
 
@@ -684,6 +689,10 @@ def replay_live(
             input topics after remapping.
         record_overlay: subscribe to ``~/overlay`` too (this makes the node render overlays).
         node_alive: optional callable returning False once the node process has died.
+        restamp: shift every header stamp by one offset so the first frame is stamped "now"
+            (the node rejects stamps older than those it has seen, e.g. a bag replayed twice;
+            it also makes the node's stamp-age diagnostics meaningful). Results are reported
+            in the bag's own stamps (:attr:`LiveResult.stamp_offset_ns` is subtracted).
 
     Raises:
         LiveReplayError: discovery timed out or the node died.
@@ -696,7 +705,7 @@ def replay_live(
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from gpv_pose_ros.bag_io import BagReader, cdr_header, message_class
+    from gpv_pose_ros.bag_io import BagReader, cdr_header, cdr_with_stamp, message_class
     from gpv_pose_ros.node_bench import use_large_message_dds_profile
 
     if not rate_factor > 0:
@@ -750,6 +759,7 @@ def replay_live(
                 bar = tqdm(total=total, desc="replay --live", unit="frame")
             start_mono = time.monotonic()
             first_ns: int | None = None
+            offset_ns: int | None = None
             for m in _info_first(bag.messages(list(topics.as_tuple())), topics.info):
                 if first_ns is None:
                     first_ns = m.timestamp_ns
@@ -759,8 +769,13 @@ def replay_live(
                     time.sleep(delay)
                 if node_alive is not None and not node_alive():
                     raise LiveReplayError("the node died during the replay")
-                publishers[m.topic].publish(bytes(m.raw))
                 stamp, _ = cdr_header(m.raw)
+                if restamp and offset_ns is None:
+                    offset_ns = time.time_ns() - stamp
+                if restamp:
+                    publishers[m.topic].publish(cdr_with_stamp(m.raw, stamp + offset_ns))
+                else:
+                    publishers[m.topic].publish(bytes(m.raw))
                 publish_mono[stamp] = time.monotonic()
                 if m.topic == topics.depth:
                     published.append(stamp)
@@ -769,7 +784,7 @@ def replay_live(
             publish_s = time.monotonic() - start_mono
             if bar is not None:
                 bar.close()
-        _settle(received, lock, set(published), settle_s, node_alive)
+        _settle(received, lock, {p + (offset_ns or 0) for p in published}, settle_s, node_alive)
         _wait_for_diagnostics(received, lock, time.monotonic(), DIAGNOSTICS_WAIT_S, node_alive)
     finally:
         executor.shutdown(timeout_sec=1.0)
@@ -779,7 +794,7 @@ def replay_live(
         context.try_shutdown()
     with lock:
         got = list(received)
-    return LiveResult(published, publish_mono, got, publish_s, outputs)
+    return LiveResult(published, publish_mono, got, publish_s, outputs, offset_ns or 0)
 
 
 def _info_first(messages: Iterable[Any], info_topic: str) -> Iterator[Any]:
@@ -937,6 +952,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--live: playback speed relative to the recorded rate (default 1)")
     parser.add_argument("--node-name", default="/gpv_pose",
                         help="--live: fully qualified name of the running node")
+    parser.add_argument("--node-depth-topic", default=InputTopics.depth,
+                        help="--live: publish the bag's depth images here (the node's input)")
+    parser.add_argument("--node-info-topic", default=InputTopics.info,
+                        help="--live: publish the bag's camera info here")
+    parser.add_argument("--node-instances-topic", default=InputTopics.instances,
+                        help="--live: publish the bag's label images here")
+    parser.add_argument("--keep-stamps", action="store_true",
+                        help="--live: publish the bag's header stamps unchanged (default: shift "
+                        "them to the current time; the node ignores stamps older than seen)")
     parser.add_argument("--no-overlay", action="store_true",
                         help="--live: do not subscribe to (and so not record) ~/overlay")
     parser.add_argument("--timeout", type=float, default=60.0,
@@ -976,9 +1000,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         truth = read_ground_truth(args.bag, args.ground_truth_topic)
         if args.live:
+            node_inputs = InputTopics(args.node_depth_topic, args.node_info_topic,
+                                      args.node_instances_topic)
             live = replay_live(
-                args.bag, topics, node_name=args.node_name, rate_factor=args.rate_factor,
+                args.bag, topics, node_name=args.node_name, publish_topics=node_inputs,
+                rate_factor=args.rate_factor,
                 record_overlay=not args.no_overlay, discovery_timeout_s=args.timeout,
+                restamp=not args.keep_stamps,
                 progress=progress,
             )
             frames = live.frames()

@@ -16,6 +16,7 @@ from gpv_pose_ros.bag_io import (
     BagWriter,
     cdr_header,
     cdr_to_message,
+    cdr_with_stamp,
     message_class,
     message_to_cdr,
     msgtype_of,
@@ -257,3 +258,15 @@ def test_reads_bags_written_like_ros2_bag_record(tmp_path, plugin, mode):
         assert img.header.frame_id == "depth_optical"
         got = np.frombuffer(bytes(img.data), "<u2").reshape(3, 4)
         np.testing.assert_array_equal(got, values + i)
+
+
+def test_cdr_with_stamp_changes_only_the_stamp():
+    msg = _image(5_000_000_001, np.arange(6, dtype=np.uint16).reshape(2, 3))
+    raw = message_to_cdr(msg)
+    moved = cdr_with_stamp(raw, 1_800_000_000_123_456_789)
+    back = cdr_to_message(moved, "sensor_msgs/msg/Image")
+    assert stamp_to_ns(back.header.stamp) == 1_800_000_000_123_456_789
+    back.header.stamp = msg.header.stamp
+    assert back == msg and len(moved) == len(raw)
+    with pytest.raises(BagError, match="negative"):
+        cdr_with_stamp(raw, -1)

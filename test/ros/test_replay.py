@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -251,7 +252,10 @@ def test_live_replay_matches_known_outputs(small_bag, live_node, capsys):
         assert topic in topics, topics
     assert counts["/gpv_pose/poses"] == 2
     assert counts["/gpv_pose/pose"] == sum(len(r["objects"]) for r in records)
-    assert [cdr_header(m.raw)[0] for m in poses] == sorted(frames)
+    # the node's outputs carry the restamped (shifted to "now") input stamps
+    stamps, original = [cdr_header(m.raw)[0] for m in poses], sorted(frames)
+    assert [s - stamps[0] for s in stamps] == [o - original[0] for o in original]
+    assert abs(stamps[0] - time.time_ns()) < 300 * 10**9
 
 
 def test_live_replay_without_node_fails_clearly(small_bag, capsys, monkeypatch):
@@ -329,3 +333,18 @@ def test_settle_ends_when_answers_stop_despite_periodic_diagnostics():
     start = time.monotonic()
     replay._settle(received, lock, {10}, settle_s=5.0, node_alive=None)  # all answered
     assert time.monotonic() - start < 1.0
+
+
+def test_live_replay_publishes_renamed_topics_to_the_node_inputs(small_bag, live_node, capsys):
+    root, _, _ = small_bag
+    bag = root / "renamed"
+    names = synth_bag.BagTopics("/cam/depth/image_rect_raw", "/cam/depth/camera_info",
+                                "/seg/panoptic", "/ground_truth/markers")
+    summary = synth_bag.write_synth_bag(bag, frames=1, objects=1, seed=9, topics=names)
+    out_json = root / "renamed.jsonl"
+    args = _parse([bag, "--live", "--depth-topic", names.depth, "--info-topic", names.info,
+                   "--instances-topic", names.instances, "--json", out_json, "--no-overlay"])
+    assert replay.run(args) == 0, live_node.log_text(3000)
+    records = [json.loads(line) for line in out_json.read_text().splitlines()]
+    assert [r["stamp"] for r in records] == pytest.approx([summary.stamps_ns[0] / 1e9])
+    assert len(records[0]["objects"]) == summary.objects_per_frame[0]
