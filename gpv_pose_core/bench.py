@@ -284,7 +284,12 @@ def run_bench(
         variants += [(f"fast_{p}", net, p, iterations) for p in fast]
         reference_poses = None
         for name, model, prec, iters in variants:
-            estimator = PoseEstimator(model, device=device, precision=prec, seed=seed)
+            estimator = PoseEstimator(
+                model,
+                device=device,
+                precision="bf16" if prec == "bf16" else "fp32",
+                seed=seed,
+            )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
             median = statistics.median(wall)

@@ -409,7 +409,7 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
 """
 
 _native_lock = threading.Lock()
-_native_lib: object | None = None
+_native_lib: ctypes.CDLL | None = None
 _native_state = "untried"  # "untried" | "ready" | reason it is unavailable
 
 
@@ -467,7 +467,7 @@ def native_kernels_status() -> str:
     return _native_state
 
 
-def native_kernels(enable: bool = True) -> object | None:
+def native_kernels(enable: bool = True) -> ctypes.CDLL | None:
     """The loaded native kernel library, building it on first use; None when unavailable.
 
     Disabled by ``enable=False`` or the environment variable ``GPV_POSE_NATIVE_KERNELS=0``.
@@ -521,7 +521,7 @@ def gather_add_relu(
     if not out.is_contiguous():
         raise ValueError("gather_add_relu: out must be contiguous")
     fn = lib.gpv_gather_add_relu_f32 if dtype == torch.float32 else lib.gpv_gather_add_relu_bf16
-    fn(  # type: ignore[attr-defined]
+    fn(
         a0.data_ptr(),
         a1.data_ptr(),
         i1.data_ptr(),
@@ -571,13 +571,13 @@ def graph_rows(
 
 
 def surface_conv_rows_native(
-    directions: Tensor, support_unit: Tensor, support_num: int, lib: object
+    directions: Tensor, support_unit: Tensor, support_num: int, lib: ctypes.CDLL
 ) -> Tensor:
     """``surface_conv_rows`` with the native kernel (fp32 contiguous CPU tensors)."""
     rows, k, _ = directions.shape
     width = support_unit.shape[1]
     out = directions.new_empty(rows, width // support_num)
-    lib.gpv_surface_rows(  # type: ignore[attr-defined]
+    lib.gpv_surface_rows(
         directions.data_ptr(),
         support_unit.data_ptr(),
         out.data_ptr(),
@@ -596,14 +596,14 @@ def graph_conv_rows_native(
     support_features: Tensor,
     support_unit: Tensor,
     support_num: int,
-    lib: object,
+    lib: ctypes.CDLL,
 ) -> Tensor:
     """``graph_conv_rows`` with the native kernel; ``support_features`` may be a column slice
     (rows contiguous, any row stride)."""
     rows, k, _ = directions.shape
     width = support_unit.shape[1]
     out = directions.new_empty(rows, width // support_num)
-    lib.gpv_graph_rows(  # type: ignore[attr-defined]
+    lib.gpv_graph_rows(
         directions.data_ptr(),
         row_index.data_ptr(),
         support_features.data_ptr(),

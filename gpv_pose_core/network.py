@@ -447,8 +447,10 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 #   + gather2(W4 f4 + W_onehot + b) at N / 16 (every point takes exactly one level-2 row, so
 #   the one-hot column and bias ride along there), evaluated chunk by chunk together with the
 #   heads' second layers so that the (rows, 3072) activations stay in cache.
+# - on CPU in fp32 the surface/graph convolutions and the heads' gather-add-ReLU run as fused C
+#   loops (``gcn3d.native_kernels``, built at first use; torch fallback otherwise).
 # ``precision="bf16"`` runs the head products (first and second layers) in bfloat16; kNN,
-# directions and the graph convolutions stay in the input dtype.
+# directions and the graph convolutions stay in the network's dtype.
 
 _HEAD_WIDTH = 1024
 _HEAD_ROWS_PER_CHUNK = 256
