@@ -170,6 +170,15 @@ class BagMessage:
         """The payload as an rclpy message object."""
         return cdr_to_message(self.raw, self.msgtype)
 
+    def to_rosbags(self) -> Any:
+        """The payload as a rosbags dataclass (ROS 2 Jazzy type store; no rclpy needed)."""
+        try:
+            return _typestore().deserialize_cdr(self.raw, self.msgtype)
+        except KeyError:
+            raise BagError(
+                f"message type {self.msgtype!r} on {self.topic} is not in the Jazzy type store"
+            ) from None
+
 
 class BagReader:
     """Context manager reading a rosbag2 bag (a directory with metadata.yaml, or a .mcap/.db3).

@@ -85,8 +85,11 @@ def test_round_trip_preserves_messages_and_order(tmp_path, storage):
     assert gt[0].markers[0].action == Marker.DELETEALL
     assert [mk.id for mk in gt[0].markers[1:]] == [6000, 6001]
     assert gt[0].markers[2].pose.position.x == pytest.approx(0.1)
-    info = next(m for m in everything if m.topic == "/camera/info").to_message()
-    assert list(info.k) == [500.0, 0, 2, 0, 500, 2, 0, 0, 1]
+    info_message = next(m for m in everything if m.topic == "/camera/info")
+    assert list(info_message.to_message().k) == [500.0, 0, 2, 0, 500, 2, 0, 0, 1]
+    as_dataclass = info_message.to_rosbags()  # the same payload through rosbags' deserializer
+    assert as_dataclass.k.tolist() == [500.0, 0, 2, 0, 500, 2, 0, 0, 1]
+    assert as_dataclass.header.stamp.sec == stamps[0] // 10**9
 
 
 def test_cdr_is_shared_with_rosbags_typestore():
