@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -31,7 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from gpv_pose_core import hardware
+from gpv_pose_core import gcn3d, hardware
 from gpv_pose_core.network import GPVNet, PoseOutput
 
 __all__ = [
@@ -109,6 +110,9 @@ class BenchReport:
     torch_threads: int
     weights: str
     bf16_supported: bool
+    native_kernels: str
+    load_average_start: float | None = None
+    load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
@@ -162,6 +166,21 @@ def _load_weights(checkpoint: Path | None, device: str) -> tuple[GPVNet, str]:
     except (checkpoints.CheckpointError, OSError) as err:
         raise BenchError(f"cannot load checkpoint {checkpoint}: {err}") from None
     return net.eval(), f"checkpoint {checkpoint}"
+
+
+def _load_average() -> float | None:
+    """The 1-minute load average (other work on the machine skews timings), if known."""
+    try:
+        return float(os.getloadavg()[0])
+    except (OSError, AttributeError):
+        return None
+
+
+def _native_status(dev: torch.device) -> str:
+    if dev.type != "cpu":
+        return "not used (device is not the CPU)"
+    gcn3d.native_kernels()
+    return gcn3d.native_kernels_status()
 
 
 def report_device(dev: torch.device) -> str:
@@ -271,6 +290,8 @@ def run_bench(
         torch_threads=torch.get_num_threads(),
         weights=weights,
         bf16_supported=bf16_ok,
+        native_kernels=_native_status(dev),
+        load_average_start=_load_average(),
     )
     seed = 1234
     for count in objects:
@@ -316,6 +337,7 @@ def run_bench(
             if log is not None:
                 print(_format_row(entry, result), file=log, flush=True)
         report.scenes.append(entry)
+    report.load_average_end = _load_average()
     return report
 
 
@@ -338,7 +360,9 @@ def format_report(report: BenchReport) -> str:
     lines = [
         f"CPU: {report.cpu}",
         f"device: {report.device}; weights: {report.weights}; "
-        f"bf16 supported: {report.bf16_supported}",
+        f"bf16 supported: {report.bf16_supported}; native kernels: {report.native_kernels}",
+        f"load average (1 min) at start / end: {report.load_average_start} / "
+        f"{report.load_average_end}",
     ]
     for scene in report.scenes:
         for v in scene.variants:
@@ -426,7 +450,7 @@ def run(args: argparse.Namespace) -> int:
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)
         return 1
-    print("\n".join(format_report(report).split("\n")[:2]))
+    print("\n".join(format_report(report).split("\n")[:3]))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report.to_json(), indent=2) + "\n")
