@@ -45,6 +45,7 @@ __all__ = ["TrainError", "TrainResult", "add_arguments", "run", "train"]
 
 STATE_FILE = "train_state.pt"
 STATE_VERSION = 1
+_BUDGET_CALIBRATION_STEPS = 10
 
 
 class TrainError(RuntimeError):
@@ -93,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="re-read and re-sample frames for every batch")
     parser.add_argument("--checkpoint-every", type=int, help="steps between checkpoints")
     parser.add_argument("--log-every", type=int, help="steps between CSV rows")
+    parser.add_argument("--time-budget-min", type=float,
+                        help="fit the run into this many minutes: after 10 timed steps the "
+                             "step count (and the schedule) shrinks to what fits")
     parser.add_argument("--resume", nargs="?", const="", default=None, metavar="STATE",
                         help="continue from OUT/train_state.pt (or the given state file)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -114,6 +118,7 @@ _FLAG_TO_OPTION = {
     "cache_path": "cache_path",
     "checkpoint_every": "checkpoint_every",
     "log_every": "log_every",
+    "time_budget_min": "time_budget_min",
 }
 
 
@@ -303,7 +308,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
     from gpv_pose_core.losses import compute_losses
     from gpv_pose_core.network import GPVNet
     from gpv_pose_core.optim import Ranger
-    from gpv_pose_core.schedule import flat_cosine_scheduler
+    from gpv_pose_core.schedule import flat_cosine_factor
     from gpv_pose_core.train_data import (
         FrameObjectSource,
         StepBatchDataset,
@@ -379,15 +384,22 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
     optimizer = Ranger(net.parameters(), lr=config.lr, betas=config.betas, eps=config.eps,
                        weight_decay=config.weight_decay, alpha=config.lookahead_alpha,
                        k=config.lookahead_k, use_gc=config.gradient_centralization)
-    scheduler = flat_cosine_scheduler(optimizer, config.steps, config.anneal_point,
-                                      config.warmup_steps, config.warmup_factor,
-                                      config.final_lr_factor)
+    # The schedule's length can shrink once (time budget); the lambda reads it from here.
+    schedule_steps = [config.steps]
+
+    def _lr_factor(done: int) -> float:
+        return flat_cosine_factor(done, schedule_steps[0], config.anneal_point,
+                                  config.warmup_steps, config.warmup_factor,
+                                  config.final_lr_factor)
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_factor)
     start_step = 0
     if saved_state is not None:
         net.load_state_dict(saved_state["model"])
         optimizer.load_state_dict(saved_state["optimizer"])
         scheduler.load_state_dict(saved_state["scheduler"])
         start_step = int(saved_state["step"])
+        schedule_steps[0] = int(saved_state.get("total_steps", config.steps))
         _set_rng_state(saved_state["rng"], device)
 
     log = _CsvLog(out / "train_log.csv", append=saved_state is not None) \
@@ -396,7 +408,11 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
         if dist_info.is_main and config.eval_every > 0 else None
     tb = _make_tensorboard(out, config.tensorboard) if dist_info.is_main else None
 
-    end_step = config.steps if stop_after is None else min(config.steps, int(stop_after))
+    end_step = schedule_steps[0] if stop_after is None else min(schedule_steps[0],
+                                                                int(stop_after))
+    budget_s = config.time_budget_min * 60.0
+    budget_decided = saved_state is not None and "total_steps" in saved_state
+    run_start = time.perf_counter()
     loader = make_train_loader(dataset, start_step, end_step, config.num_workers,
                                pin_memory=device.type == "cuda")
     bar = None
@@ -438,6 +454,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
             "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(),
             "rng": _rng_state(device),
+            "total_steps": schedule_steps[0],
             "config_yaml": yaml.safe_dump(config.to_dict()),
         }
         tmp = state_path.with_name(state_path.name + ".tmp")
@@ -448,6 +465,8 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
 
     try:
         for batch in loader:
+            if step >= end_step:
+                break
             t0 = time.perf_counter()
             points = batch["points"].to(device, non_blocking=True)
             rotation = batch["rotation"].to(device)
@@ -489,7 +508,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
                          if k in ("total", "rot", "trans", "size", "recon", "bb_rot", "pc_match")}
                 bar.set_postfix(shown, refresh=False)
 
-            if step % config.log_every == 0 or step == config.steps:
+            if step % config.log_every == 0 or step == end_step:
                 means = {k: sum(v) / len(v) for k, v in window.items()}
                 last_loss = means["total"]
                 now = time.perf_counter()
@@ -507,7 +526,26 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
                     tb.add_scalar("lr", scheduler.get_last_lr()[0], step)
                 window.clear()
 
-            is_last = step == config.steps
+            is_last = step == end_step
+            if (budget_s > 0 and not budget_decided
+                    and step - start_step == _BUDGET_CALIBRATION_STEPS + 1):
+                # Fit the rest of the run into the time budget (measured after the first step).
+                per_step = timed_seconds / max(timed_steps, 1)
+                left = budget_s - (time.perf_counter() - run_start)
+                fitted = step + max(int(left / per_step), 1)
+                if dist_info.world_size > 1:  # every rank must stop at rank 0's step
+                    import torch.distributed as dist
+
+                    shared = torch.tensor([fitted], device=device)
+                    dist.broadcast(shared, src=0)
+                    fitted = int(shared.item())
+                if fitted < schedule_steps[0]:
+                    schedule_steps[0] = fitted
+                    end_step = min(end_step, fitted)
+                    print(f"gpv-pose train: time budget {config.time_budget_min:g} min at "
+                          f"{per_step:.2f} s/step: training {fitted} steps instead of "
+                          f"{config.steps}", file=sys.stderr)
+                budget_decided = True
             if dist_info.is_main and (step % config.checkpoint_every == 0 or step == end_step):
                 last_checkpoint = _save(step)
             if (eval_log is not None and config.eval_every > 0

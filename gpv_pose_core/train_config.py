@@ -45,7 +45,10 @@ class TrainConfig:
         out: run folder (checkpoints, CSV log, state for resume).
         split: list file of the training frames ("train").
         seed: seed of initialisation, batch order, point draws and augmentation.
-        steps: optimiser steps of the whole run.
+        steps: optimiser steps of the whole run (an upper bound with a time budget).
+        time_budget_min: when > 0, the run times its steps 2..11 and then shrinks ``steps``
+            (and the cosine schedule with it) to what fits in this many minutes of wall time
+            from the start of training (sample extraction excluded). 0: off.
         batch_size: objects per step (per rank under DDP).
         num_points: points per object fed to the network while training (inference uses 1028;
             the network takes any N >= 128).
@@ -82,6 +85,7 @@ class TrainConfig:
     split: str = "train"
     seed: int = 0
     steps: int = 1000
+    time_budget_min: float = 0.0
     batch_size: int = 24
     num_points: int = 1028
     cache_points: int = 1028
@@ -132,7 +136,8 @@ class TrainConfig:
             raise TrainConfigError(f"lr must be > 0, got {self.lr}")
         if self.precision not in ("fp32", "bf16"):
             raise TrainConfigError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
-        for name in ("threads", "num_workers", "eval_every", "warmup_steps", "keep_checkpoints"):
+        for name in ("threads", "num_workers", "eval_every", "warmup_steps", "keep_checkpoints",
+                     "time_budget_min"):
             if getattr(self, name) < 0:
                 raise TrainConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if len(self.betas) != 2:

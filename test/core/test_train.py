@@ -217,3 +217,21 @@ def test_cli_runs_end_to_end(tmp_path):
     assert (tmp_path / "run" / "train_state.pt").exists()
     # A second fresh start into the same folder is refused rather than overwriting it.
     assert train_cli.run(args) == 1
+
+
+def test_time_budget_shrinks_the_run_and_its_schedule(tmp_path):
+    from gpv_pose_core.train import train
+
+    _dataset(tmp_path / "data")
+    # A budget already spent after the 11 calibration steps: the run ends one step later,
+    # with the cosine schedule ending there too (learning rate 0 at the last step).
+    config = _tiny_config(tmp_path / "data", tmp_path / "run", 200, time_budget_min=0.0001,
+                          log_every=4, checkpoint_every=100)
+    result = train(config, progress=False)
+    assert result.step == 12
+    with open(tmp_path / "run" / "train_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [4, 8, 12]
+    assert float(rows[-1]["lr"]) == pytest.approx(0.0, abs=1e-12)
+    assert float(rows[0]["lr"]) == pytest.approx(1e-4)
+    assert (tmp_path / "run" / "checkpoints" / "step_0000012.safetensors").exists()
