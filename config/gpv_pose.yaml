@@ -20,6 +20,7 @@
     sync_queue_size: 5         # messages per input waiting for a partner
     qos_depth: 5               # input subscription history depth
     qos_reliability: "best_effort"  # best_effort (sensor data) | reliable
+    camera_info_latched: false # true: camera info reliable + transient local (a latched publisher)
     publish_overlay: false     # always publish ~/overlay (else only while subscribed)
     warning_throttle_s: 5.0    # each kind of warning is logged at most once per period
     diagnostics_period_s: 1.0  # /diagnostics period (seconds)

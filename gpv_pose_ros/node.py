@@ -5,8 +5,9 @@ Interfaces (relative names; remap them with ``--ros-args -r depth/image:=/camera
 - subscribes ``depth/image`` (``sensor_msgs/Image``, 16UC1 millimetres or 32FC1 metres),
   ``depth/camera_info`` (``sensor_msgs/CameraInfo`` of the depth image; may be latched/sparse),
   ``instances`` (``sensor_msgs/Image``, 16UC1 panoptic ``category_id * 1000 + instance`` or
-  8-bit, see the ``label_8bit_mode`` parameter), all with ``sensor_data``-like QoS by default
-  (``qos_reliability``, ``qos_depth``);
+  8-bit, see the ``label_8bit_mode`` parameter), all with the ``sensor_data`` QoS by default
+  (best effort, keep last 5, volatile; ``qos_reliability``, ``qos_depth``; with
+  ``camera_info_latched`` the camera info is subscribed reliable + transient local);
 - publishes ``~/poses`` (``geometry_msgs/PoseArray``; objects sorted by instance label, the order
   of the CUBE markers), ``~/pose`` (one ``geometry_msgs/PoseStamped`` per object),
   ``~/markers`` (``visualization_msgs/MarkerArray``, convention in :mod:`msg_adapters.markers`),
@@ -19,6 +20,11 @@ Threading: the subscription callbacks only synchronise (:mod:`gpv_pose_ros.sync`
 newest complete frame into a one-slot mailbox; one worker thread converts, runs the estimator
 and publishes. A frame that arrives while the worker is busy replaces the waiting one (counted
 as dropped), so nothing queues without bound.
+
+Large images: with Fast DDS's default transports a 640x480 16-bit image does not fit the
+shared-memory segment and is fragmented over UDP, where fragments get lost (frames lost with best
+effort, 3 s stalls with reliable). Run every process of the pipeline with
+``FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds_large_data.xml`` (the launch file does).
 
 Bad input never stops the node: every problem (wrong encoding, size mismatch, bad camera info,
 missing camera info, duplicate / out-of-order stamps, objects skipped by the estimator) gives a
@@ -43,7 +49,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.logging import get_logger
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import MarkerArray
 
@@ -101,6 +107,7 @@ class GpvPoseNode(Node):
         self._category_map = self.params.category_map
         self.stats = NodeStats()
         self._throttle = WarningThrottle(self.params.warning_throttle_s)
+        self._injected_estimator = estimator is not None
         self.estimator = estimator if estimator is not None else self._load_estimator()
 
         self._sync = FrameSynchronizer(self.params.sync_slop_s, self.params.sync_queue_size)
@@ -121,9 +128,14 @@ class GpvPoseNode(Node):
         self._worker.start()
 
         qos = self._input_qos()
+        info_qos = qos
+        if self.params.camera_info_latched:
+            info_qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._sub_depth = self.create_subscription(Image, "depth/image", self._on_depth, qos)
         self._sub_info = self.create_subscription(
-            CameraInfo, "depth/camera_info", self._on_camera_info, qos)
+            CameraInfo, "depth/camera_info", self._on_camera_info, info_qos)
         self._sub_labels = self.create_subscription(Image, "instances", self._on_labels, qos)
         self.get_logger().info(
             f"ready: model {self._model_description()}, device {self.estimator.device}, "
@@ -147,6 +159,8 @@ class GpvPoseNode(Node):
         )
 
     def _model_description(self) -> str:
+        if self._injected_estimator:
+            return "(estimator given by the caller)"
         return self.params.checkpoint or "packaged default"
 
     def _input_qos(self) -> QoSProfile:

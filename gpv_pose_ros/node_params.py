@@ -45,6 +45,7 @@ class NodeParams:
     sync_queue_size: int = 5
     qos_depth: int = 5
     qos_reliability: str = "best_effort"
+    camera_info_latched: bool = False
     publish_overlay: bool = False
     warning_throttle_s: float = 5.0
     diagnostics_period_s: float = 1.0
@@ -117,6 +118,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "sync_queue_size": "messages per input stream waiting for a partner",
     "qos_depth": "subscription history depth",
     "qos_reliability": "subscription reliability: best_effort (sensor data, default) | reliable",
+    "camera_info_latched": "subscribe camera info reliable + transient local, to receive a "
+                           "latched CameraInfo published once (its publisher must be transient "
+                           "local too); false: the same QoS as the images",
     "publish_overlay": "always publish ~/overlay (else only while it has subscribers)",
     "warning_throttle_s": "the same kind of warning is logged at most once per this period (s)",
     "diagnostics_period_s": "period of /diagnostics messages (s)",

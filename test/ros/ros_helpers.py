@@ -310,8 +310,14 @@ class RosTestClient:
             self.diagnostics.append(msg)
             self._lock.notify_all()
 
-    def wait_for_node(self, timeout_s: float = 60.0, process: NodeProcess | None = None) -> None:
+    def wait_for_node(
+        self, timeout_s: float = 60.0, process: NodeProcess | None = None,
+        require_camera_info: bool = True,
+    ) -> None:
         """Wait until the node's input subscriptions and our output subscriptions are matched.
+
+        ``require_camera_info=False`` skips the camera-info match (for a node that subscribes
+        it transient local, which our volatile camera-info publisher cannot match).
 
         Raises:
             RuntimeError: the node process died, or the timeout passed (the log is included).
@@ -323,7 +329,7 @@ class RosTestClient:
             if (
                 self.pub_depth.get_subscription_count() >= 1
                 and self.pub_labels.get_subscription_count() >= 1
-                and self.pub_info.get_subscription_count() >= 1
+                and (not require_camera_info or self.pub_info.get_subscription_count() >= 1)
                 and self.node.count_publishers(f"{self.output_prefix}/poses") >= 1
                 and self.node.count_publishers(f"{self.output_prefix}/markers") >= 1
             ):

@@ -141,3 +141,41 @@ def test_missing_checkpoint_stops_start_up_with_a_clear_message(tmp_path):
     node.stop()
     assert code == 1, text
     assert "nope.safetensors" in text and "Traceback" not in text
+
+
+@pytest.mark.ros
+def test_latched_camera_info_published_once_before_the_images(tmp_path):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo
+
+    from msg_adapters import make_camera_info
+
+    checkpoint = rh.make_known_checkpoint(tmp_path / "known.safetensors")
+    client = rh.RosTestClient(client_name="latched_client")
+    latched = client.node.create_publisher(
+        CameraInfo, "depth/camera_info",
+        QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                   reliability=ReliabilityPolicy.RELIABLE,
+                   durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    info = make_camera_info(K, 640, 480)
+    info.header.frame_id = "camera"
+    latched.publish(info)  # once, before the node exists
+    node = rh.NodeProcess(
+        params={"checkpoint": str(checkpoint), "num_points": 128, "precision": "fp32",
+                "camera_info_latched": True, **rh.RELIABLE_PARAMS},
+        log_path=tmp_path / "node.log").start()
+    try:
+        client.wait_for_node(90.0, node, require_camera_info=False)
+        depth, labels, _ = rh.make_flat_scene([rh.FlatObject(4001, (200, 200, 260, 300), 0.6)], K)
+        out = None
+        for _ in range(3):
+            d, lab, _, stamp = client.frame_messages(depth, labels, K)
+            client.publish_messages(d, lab, None)  # images only: the info is the latched one
+            out = client.wait_for_outputs(stamp, 15.0)
+            if out is not None:
+                break
+        assert out is not None, node.log_text()[-3000:]
+        assert [o.instance_label for o in marker_array_to_objects(out.markers)] == [4001]
+    finally:
+        client.close()
+        assert node.stop() == 0, node.log_text()[-3000:]
