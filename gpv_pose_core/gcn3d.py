@@ -463,7 +463,9 @@ def _build_native() -> ctypes.CDLL:
 
 
 def native_kernels_status() -> str:
-    """``"ready"``, ``"untried"`` or why the native kernels are unavailable."""
+    """``"ready"``, ``"untried"``, ``"disabled ..."`` or why the native kernels are unavailable."""
+    if os.environ.get("GPV_POSE_NATIVE_KERNELS", "1") == "0":
+        return "disabled by GPV_POSE_NATIVE_KERNELS=0"
     return _native_state
 
 
