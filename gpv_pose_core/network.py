@@ -339,7 +339,9 @@ class GPVNet(nn.Module):
     ``forward_pose`` keeps a cache of fused, BN-folded weights. It is built lazily on the first
     ``forward_pose`` call in eval mode and dropped whenever ``train()``/``eval()`` is called,
     ``load_state_dict`` runs, or any parameter/buffer changes version, device or dtype (checked
-    on every call), so it never goes stale.
+    on every call), so it never goes stale. On CPU in fp32/bf16 it uses small fused C kernels
+    compiled at first use (``gcn3d.native_kernels``; ``GPV_POSE_NATIVE_KERNELS=0`` disables
+    them, and without a C compiler the torch implementation runs).
     """
 
     def __init__(self) -> None:
