@@ -85,6 +85,8 @@ class FrameSynchronizer:
         queue_size: messages per stream that wait for a partner.
     """
 
+    MAX_CAMERA_FRAMES = 16
+
     def __init__(self, slop_s: float = 0.02, queue_size: int = 5) -> None:
         if not slop_s >= 0:
             raise ValueError(f"slop_s must be >= 0 seconds, got {slop_s!r}")
@@ -99,8 +101,15 @@ class FrameSynchronizer:
         self.emitted = 0
 
     def add_camera_info(self, stamp_ns: int, frame_id: str, msg: Any) -> SyncResult:
-        """Keep ``msg`` as the latest camera info of ``frame_id``."""
+        """Keep ``msg`` as the latest camera info of ``frame_id``.
+
+        At most ``MAX_CAMERA_FRAMES`` frame ids are remembered (the least recently updated one
+        is forgotten first), so a publisher that changes frame ids cannot grow memory.
+        """
+        self._camera_info.pop(frame_id, None)
         self._camera_info[frame_id] = Stamped(int(stamp_ns), frame_id, msg)
+        while len(self._camera_info) > self.MAX_CAMERA_FRAMES:
+            del self._camera_info[next(iter(self._camera_info))]
         return SyncResult()
 
     def add_depth(self, stamp_ns: int, frame_id: str, msg: Any) -> SyncResult:

@@ -175,12 +175,15 @@ class NodeProcess:
         except subprocess.TimeoutExpired:
             return None
 
-    def stop(self, timeout_s: float = 15.0) -> int | None:
-        """SIGTERM, wait up to ``timeout_s``, then SIGKILL. Returns the exit code."""
+    def stop(self, timeout_s: float = 15.0, sig: int = signal.SIGTERM) -> int | None:
+        """Send ``sig`` (SIGTERM; SIGINT = Ctrl-C), wait up to ``timeout_s``, then SIGKILL.
+
+        Returns the exit code.
+        """
         if self.process is None:
             return None
         if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
+            self.process.send_signal(sig)
             try:
                 self.process.wait(timeout_s)
             except subprocess.TimeoutExpired:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -116,7 +117,7 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
     finally:
         if client is not None:
             client.close()
-        assert node.stop() == 0, node.log_text()[-3000:]
+        assert node.stop(sig=signal.SIGINT) == 0, node.log_text()[-3000:]  # Ctrl-C
 
 
 @pytest.mark.ros

@@ -85,6 +85,18 @@ def test_camera_info_latest_per_frame_and_missing():
     assert sync.add_labels(400 * MS, "cam", "l4").frame.camera_info.msg == "info-b"
 
 
+def test_camera_info_memory_is_bounded():
+    sync = FrameSynchronizer(slop_s=0.01)
+    for k in range(100):
+        sync.add_camera_info(k, f"frame{k}", f"info{k}")
+    sync.add_camera_info(200, "frame99", "info99b")
+    assert len(sync._camera_info) == FrameSynchronizer.MAX_CAMERA_FRAMES
+    sync.add_depth(300 * MS, "frame99", "d")
+    assert sync.add_labels(300 * MS, "frame99", "l").frame.camera_info.msg == "info99b"
+    sync.add_depth(400 * MS, "frame0", "d")
+    assert sync.add_labels(400 * MS, "frame0", "l").problems[0].kind == "missing_camera_info"
+
+
 def test_invalid_arguments():
     with pytest.raises(ValueError, match="slop_s"):
         FrameSynchronizer(slop_s=-1)
