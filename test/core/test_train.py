@@ -235,3 +235,19 @@ def test_time_budget_shrinks_the_run_and_its_schedule(tmp_path):
     assert float(rows[-1]["lr"]) == pytest.approx(0.0, abs=1e-12)
     assert float(rows[0]["lr"]) == pytest.approx(1e-4)
     assert (tmp_path / "run" / "checkpoints" / "step_0000012.safetensors").exists()
+
+
+def test_on_the_fly_source_resamples_from_the_frames(tmp_path):
+    from gpv_pose_core.augment import AugmentConfig
+    from gpv_pose_core.train_data import FrameObjectSource
+
+    _dataset(tmp_path)
+    samples = extract_object_samples(tmp_path, "train", cache_points=128, min_points=20)
+    source = FrameObjectSource(tmp_path, samples, min_points=20)
+    data = StepBatchDataset(samples, 2, 300, seed=0, augment_config=AugmentConfig(enabled=False),
+                            source=source)
+    batch = data[0]
+    assert batch["points"].shape == (2, 300, 3)  # more points than the cache holds
+    for k, i in enumerate(batch["sample_index"].tolist()):
+        front = samples.translation[i, 2] - samples.size[i, 2] / 2
+        np.testing.assert_allclose(batch["points"][k, :, 2].numpy(), front, atol=1e-3)
