@@ -3,18 +3,23 @@
 Stable API (the bag/replay/demo tests reuse it):
 
 - ``NodeProcess(params=None, params_file=None, remaps=None, node_name="gpv_pose",
-  namespace=None, log_path=None)``: ``.start()`` runs ``python -m gpv_pose_ros.node --ros-args
-  ...`` (``-p name:=value`` per entry of ``params``; lists/bools written as YAML), ``.stop()``
-  sends SIGTERM and returns the exit code (SIGKILL after a timeout), ``.log_text()`` is its
-  stdout+stderr so far, ``.alive``; also a context manager (start on enter, stop on exit).
+  namespace=None, log_path=None, env=None)``: ``.start()`` runs ``python -m gpv_pose_ros.node
+  --ros-args ...`` (``-p name:=value`` per entry of ``params``; lists/bools written as YAML;
+  ``node_command(...)`` gives the same command line), ``.stop(timeout_s=15, sig=SIGTERM)`` sends
+  the signal and returns the exit code (SIGKILL after the timeout), ``.wait_exit(timeout_s)``,
+  ``.log_text()`` is its stdout+stderr so far, ``.log_path``, ``.alive``; also a context
+  manager (start on enter, stop on exit).
 - ``RosTestClient(node_name="gpv_pose", namespace="", reliable=True, depth_topic=
   "depth/image", info_topic="depth/camera_info", instances_topic="instances")``: an rclpy node
   in the test process with its own ``Context`` and a background executor thread. It publishes
   on those three topics (relative names take ``namespace``; match the node's remappings)
   and records everything the node publishes on ``~/poses``, ``~/pose``, ``~/markers``,
   ``~/overlay`` and ``/diagnostics``. Main calls:
-  ``wait_for_node(timeout_s)`` (the node's three input subscriptions are matched, i.e. the
-  model is loaded), ``publish_frame(depth, instances, K, stamp_ns=None, frame_id="camera",
+  ``wait_for_node(timeout_s, process=None, require_camera_info=True)`` (the node's input
+  subscriptions are matched, i.e. the model is loaded; raises with the node's log if the
+  process died), ``frame_messages(depth, instances, K, ...) -> (depth_msg, labels_msg,
+  info_msg, stamp_ns)`` (build without publishing, e.g. to corrupt one),
+  ``publish_frame(depth, instances, K, stamp_ns=None, frame_id="camera",
   depth_encoding=None, labels_encoding=None) -> stamp_ns``, ``publish_messages(depth_msg,
   labels_msg, info_msg)``, ``request(..., timeout_s) -> FrameOutputs`` (publish one frame and
   wait for the node's PoseArray and MarkerArray with that stamp), ``wait_for_outputs(stamp_ns,
@@ -28,8 +33,9 @@ Stable API (the bag/replay/demo tests reuse it):
   whose heads' last layers have zero weights and chosen biases, so its outputs are known:
   rotation axes ``rot_y``/``rot_x``, confidences, translation = point mean + offset,
   size = category mean size + residual.
-- ``make_flat_scene(objects, K, shape)``: depth (uint16 mm) and panoptic labels of fronto-parallel
-  rectangles at given depths, and each object's expected back-projected point mean.
+- ``make_flat_scene(objects: list[FlatObject(label, box_px, depth_m)], K, shape)``: depth
+  (uint16 mm) and panoptic labels (uint16) of fronto-parallel rectangles at given depths, and
+  each object's expected back-projected point mean ``{label: (3,) metres}``.
 
 Importing this module sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` to ``config/fastdds_large_data.xml``
 (unless already set) for this process and the nodes it starts: see ``use_large_data_profile``.
