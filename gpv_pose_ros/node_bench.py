@@ -33,7 +33,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -313,6 +313,7 @@ class NodeBenchResult:
     rss_last_mib: float
     rss_growth_mib: float
     rss_samples: int
+    rss_mib: list[float] = field(default_factory=list)
 
     def format(self) -> str:
         """Human-readable summary."""
@@ -321,7 +322,8 @@ class NodeBenchResult:
             f"node benchmark: {self.objects} objects/frame, 640x480, input {self.input_rate_hz:g} "
             f"Hz for {self.duration_s:.0f} s; model: {self.model}",
             f"  frames sent {self.frames_sent}, answered {self.frames_answered}, "
-            f"not answered {self.dropped_frames} (node's stale-dropped counter: {dropped})",
+            f"not answered {self.dropped_frames} (node's stale-dropped counter, warm-up "
+            f"included: {dropped})",
             f"  sustained output {self.output_fps:.1f} frames/s",
             f"  latency (input stamp -> ~/poses received): p50 {self.latency_p50_ms:.1f} ms, "
             f"p95 {self.latency_p95_ms:.1f} ms, max {self.latency_max_ms:.1f} ms",
@@ -512,6 +514,7 @@ def _run_node_bench(
         latency_max_ms=float(lat.max()), dropped_frames=len(sent) - len(answered),
         node_dropped_stale=int(stale) if stale is not None and stale.isdigit() else None,
         rss_first_mib=first, rss_last_mib=last, rss_growth_mib=last - first, rss_samples=len(rss),
+        rss_mib=[round(v, 2) for v in rss],
     )
 
 

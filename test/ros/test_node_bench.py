@@ -6,6 +6,7 @@ import json
 import time
 
 import numpy as np
+import pytest
 
 from gpv_pose_ros import node_bench
 from gpv_pose_ros.bag_io import cdr_header, cdr_to_message
@@ -86,4 +87,6 @@ def test_short_benchmark_against_the_node(tmp_path):
     assert result["dropped_frames"] == result["frames_sent"] - result["frames_answered"]
     assert 0 < result["latency_p50_ms"] <= result["latency_p95_ms"] <= result["latency_max_ms"]
     assert result["rss_samples"] >= 2 and result["rss_first_mib"] > 50
+    assert len(result["rss_mib"]) == result["rss_samples"]
+    assert result["rss_first_mib"] == pytest.approx(np.mean(result["rss_mib"][:1]), abs=0.01)
     assert result["model"].startswith("checkpoint")
