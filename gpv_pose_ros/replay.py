@@ -471,6 +471,7 @@ class OfflineResult:
     sync_problems: list[str]
     estimate_ms: list[float]
     wall_s: float
+    bad_frames: list[str] = field(default_factory=list)
 
 
 def replay_offline(
@@ -497,8 +498,10 @@ def replay_offline(
 
     from std_msgs.msg import Header
 
+    from gpv_pose_core.estimator import EstimatorInputError
     from gpv_pose_ros.bag_io import ns_to_stamp
     from msg_adapters.camera_info import camera_info_to_K
+    from msg_adapters.errors import AdapterError
     from msg_adapters.image import depth_image_to_array, depth_scale_of, label_image_to_array
     from msg_adapters.markers import object_poses_to_marker_array
     from msg_adapters.poses import object_pose_to_pose_stamped, object_poses_to_pose_array
@@ -508,6 +511,7 @@ def replay_offline(
     synced = synchronised_frames(bag_path, topics, slop_s, sync_problems)
     frames: list[FrameRecord] = []
     skipped: list[str] = []
+    bad_frames: list[str] = []
     estimate_ms: list[float] = []
     iterator = synced
     if progress:
@@ -517,11 +521,18 @@ def replay_offline(
     start = time.perf_counter()
     for f in iterator:
         depth_msg, info_msg, labels_msg = f.decode()
-        depth = depth_image_to_array(depth_msg)
-        labels = label_image_to_array(labels_msg)
-        K = camera_info_to_K(info_msg)
-        t0 = time.perf_counter()
-        result = estimator.estimate_frame(depth, labels, K, depth_scale=depth_scale_of(depth_msg))
+        try:
+            depth = depth_image_to_array(depth_msg)
+            labels = label_image_to_array(labels_msg)
+            K = camera_info_to_K(info_msg)
+            t0 = time.perf_counter()
+            result = estimator.estimate_frame(
+                depth, labels, K, depth_scale=depth_scale_of(depth_msg)
+            )
+        except (AdapterError, EstimatorInputError) as err:
+            # a bad frame (wrong encoding, size mismatch, bad K) is reported, not fatal
+            bad_frames.append(f"{f.stamp_ns / 1e9:.3f}: {err}")
+            continue
         estimate_ms.append(1000.0 * (time.perf_counter() - t0))
         skipped.extend(
             f"{f.stamp_ns / 1e9:.3f} label {s.instance_label}: {s.reason}" for s in result.skipped
@@ -536,7 +547,9 @@ def replay_offline(
             output_bag.write(
                 f"{base}/markers", object_poses_to_marker_array(result.poses, header), f.stamp_ns
             )
-    return OfflineResult(frames, skipped, sync_problems, estimate_ms, time.perf_counter() - start)
+    return OfflineResult(
+        frames, skipped, sync_problems, estimate_ms, time.perf_counter() - start, bad_frames
+    )
 
 
 # --- live replay over DDS ---------------------------------------------------------------------
@@ -1046,6 +1059,10 @@ def run(args: argparse.Namespace) -> int:
             print(percentile_text(offline.estimate_ms, "estimate_frame"))
             for text in offline.sync_problems[:5]:
                 print(f"sync: {text}")
+            for text in offline.bad_frames[:5]:
+                print(f"frame skipped: {text}")
+            if len(offline.bad_frames) > 5:
+                print(f"... {len(offline.bad_frames)} frames skipped in all")
             if offline.skipped:
                 print(f"{len(offline.skipped)} objects skipped, e.g. {offline.skipped[0]}")
     except (BagError, LiveReplayError) as err:

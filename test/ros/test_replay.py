@@ -348,3 +348,28 @@ def test_live_replay_publishes_renamed_topics_to_the_node_inputs(small_bag, live
     records = [json.loads(line) for line in out_json.read_text().splitlines()]
     assert [r["stamp"] for r in records] == pytest.approx([summary.stamps_ns[0] / 1e9])
     assert len(records[0]["objects"]) == summary.objects_per_frame[0]
+
+
+def test_offline_bad_frame_is_reported_not_fatal(tmp_path):
+    from std_msgs.msg import Header
+
+    from gpv_pose_core.estimator import PoseEstimator
+    from gpv_pose_ros.bag_io import BagWriter, ns_to_stamp
+    from msg_adapters.camera_info import make_camera_info
+    from msg_adapters.image import numpy_to_image
+
+    path = tmp_path / "bad"
+    with BagWriter(path) as bag:
+        for i, label_shape in enumerate([(6, 6), (8, 8)]):  # frame 0: labels do not fit depth
+            stamp = 10**9 * (i + 1)
+            head = Header(stamp=ns_to_stamp(stamp), frame_id="cam")
+            bag.write("/depth/camera_info", make_camera_info(np.diag([9.0, 9.0, 1.0]), 8, 8, head))
+            bag.write("/depth/image", numpy_to_image(np.full((8, 8), 500, np.uint16), "16UC1",
+                                                     head))
+            bag.write("/instances", numpy_to_image(np.zeros(label_shape, np.uint16), "16UC1",
+                                                   head))
+    estimator = PoseEstimator(GPVNet(), precision="fp32")
+    result = replay.replay_offline(path, estimator, progress=False)
+    assert [f.stamp_ns for f in result.frames] == [2 * 10**9]
+    assert result.frames[0].objects == []
+    assert len(result.bad_frames) == 1 and result.bad_frames[0].startswith("1.000:")
