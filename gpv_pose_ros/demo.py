@@ -119,7 +119,12 @@ def diagnostics_text(diag: Any) -> str:
     keys = ["input_rate_hz", "processed_rate_hz", "frames_in", "frames_processed",
             "frames_dropped_stale", "latency_p50_ms", "latency_p95_ms", "objects_skipped"]
     shown = ", ".join(f"{k} {values[k]}" for k in keys if k in values)
-    return f"node diagnostics: {shown}"
+    text = f"node diagnostics: {shown}"
+    warnings = [f"  {k[len('last_warning/'):]}: {v}" for k, v in values.items()
+                if k.startswith("last_warning/")]
+    if warnings:
+        text += "\nnode warnings (latest per kind):\n" + "\n".join(warnings[:5])
+    return text
 
 
 def run_demo(

@@ -85,6 +85,9 @@ def test_diagnostics_text():
     text = demo.diagnostics_text(DiagnosticArray(status=[status]))
     assert text == "node diagnostics: processed_rate_hz 4.50, frames_dropped_stale 3"
     assert "none received" in demo.diagnostics_text(None)
+    status.values.append(KeyValue(key="last_warning/empty_mask", value="label 6001: 3 points"))
+    text = demo.diagnostics_text(DiagnosticArray(status=[status]))
+    assert text.endswith("node warnings (latest per kind):\n  empty_mask: label 6001: 3 points")
 
 
 def test_quick_demo_run(tmp_path):
