@@ -124,3 +124,12 @@ def test_quick_demo_run(tmp_path):
     assert counts["/gpv_pose/poses"] == summary["frames_answered"]
     assert counts["/gpv_pose/overlay"] >= 1 and counts["/diagnostics"] >= 1
     assert "node stopped (exit code 0)" in text
+
+
+def test_demo_fails_clearly_when_the_node_dies(tmp_path):
+    bad = tmp_path / "corrupt.safetensors"
+    bad.write_bytes(b"this is not a model")
+    with pytest.raises(demo.DemoError, match="the node died before it was ready") as info:
+        demo.run_demo(out_dir=tmp_path / "o", frames=1, objects=1, checkpoint=bad,
+                      echo=lambda _: None)
+    assert "corrupt.safetensors" in str(info.value)  # the node's own error is shown
