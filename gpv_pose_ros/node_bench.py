@@ -190,6 +190,17 @@ class NodeProcess:
             return None
         return None
 
+    def cpu_seconds(self) -> float | None:
+        """User + system CPU time of the process so far (``/proc/PID/stat``), or None."""
+        if not self.alive():
+            return None
+        try:
+            with open(f"/proc/{self.pid}/stat", encoding="ascii") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            return None
+
     def stop(self, timeout_s: float = 10.0) -> int | None:
         """SIGINT, then SIGTERM, then SIGKILL (each after ``timeout_s``); the exit code."""
         if self.process is None:
@@ -314,6 +325,8 @@ class NodeBenchResult:
     rss_growth_mib: float
     rss_samples: int
     rss_mib: list[float] = field(default_factory=list)
+    node_cpu_percent: float = float("nan")
+    load_average_1min: float = float("nan")
 
     def format(self) -> str:
         """Human-readable summary."""
@@ -330,6 +343,8 @@ class NodeBenchResult:
             f"  node RSS: first window {self.rss_first_mib:.1f} MiB, last window "
             f"{self.rss_last_mib:.1f} MiB, growth {self.rss_growth_mib:+.1f} MiB "
             f"({self.rss_samples} samples)",
+            f"  node CPU {self.node_cpu_percent:.0f} % of one core while measured; machine load "
+            f"average (1 min) {self.load_average_1min:.1f} on {os.cpu_count()} CPUs",
         ])
 
 
@@ -453,6 +468,8 @@ def _run_node_bench(
         t_measure = t_start + warmup_s
         t_end = t_measure + duration_s
         next_rss = t_measure
+        cpu_start: float | None = None
+        cpu_end: float | None = None
         i = 0
         measure_start_ns = None
         while True:
@@ -476,6 +493,9 @@ def _run_node_bench(
                     measure_start_ns = stamp
                 sent.append(stamp)
             if time.monotonic() >= next_rss:
+                cpu_end = node_proc.cpu_seconds()
+                if cpu_start is None:
+                    cpu_start = cpu_end
                 value = node_proc.rss_bytes()
                 if value is not None:
                     rss.append(value / 2**20)
@@ -484,6 +504,7 @@ def _run_node_bench(
                     print(f"\r  {time.monotonic() - t_measure:5.0f} s / {duration_s:.0f} s",
                           end="", file=sys.stderr, flush=True)
             i += 1
+        load = os.getloadavg()[0]
         time.sleep(2.0)  # the last answers
         if progress:
             print(file=sys.stderr)
@@ -515,6 +536,9 @@ def _run_node_bench(
         node_dropped_stale=int(stale) if stale is not None and stale.isdigit() else None,
         rss_first_mib=first, rss_last_mib=last, rss_growth_mib=last - first, rss_samples=len(rss),
         rss_mib=[round(v, 2) for v in rss],
+        node_cpu_percent=(100.0 * (cpu_end - cpu_start) / max(len(rss) - 1, 1)
+                          if cpu_start is not None and cpu_end is not None else float("nan")),
+        load_average_1min=load,
     )
 
 

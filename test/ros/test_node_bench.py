@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -90,3 +91,5 @@ def test_short_benchmark_against_the_node(tmp_path):
     assert len(result["rss_mib"]) == result["rss_samples"]
     assert result["rss_first_mib"] == pytest.approx(np.mean(result["rss_mib"][:1]), abs=0.01)
     assert result["model"].startswith("checkpoint")
+    assert 0 < result["node_cpu_percent"] < 100 * os.cpu_count() + 50
+    assert result["load_average_1min"] >= 0
