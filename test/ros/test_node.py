@@ -174,6 +174,8 @@ def test_overlay_published_while_subscribed(client, node):
     overlay = client.outputs[stamp].overlay
     assert overlay is not None
     assert (overlay.encoding, overlay.width, overlay.height) == ("bgr8", 640, 480)
+    assert overlay.header.frame_id == "camera"
+    assert overlay.header.stamp.sec * 10**9 + overlay.header.stamp.nanosec == stamp
 
 
 def test_diagnostics_report_rates_latency_and_counts(client, node):
