@@ -8,6 +8,9 @@ Two modes:
 - ``--live``: the bag's three input topics are published over DDS into a running ``gpv_pose``
   node at the recorded rate times ``--rate-factor``, and what the node publishes
   (``~/poses``, ``~/pose``, ``~/markers``, ``~/overlay``, ``/diagnostics``) is recorded.
+  Header stamps are shifted by one offset so the first frame is stamped "now" (a node ignores
+  stamps older than those it has seen; ``--keep-stamps`` turns this off); JSON lines and errors
+  use the bag's own stamps, the output bag holds what the node published.
 
 Outputs: ``--output OUT_BAG`` (the node's topics, or in offline mode the same topics built from
 the estimator's poses), ``--json OUT.jsonl`` with one line per answered frame::
