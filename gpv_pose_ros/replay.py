@@ -953,10 +953,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from gpv_pose_ros.bag_io import STORAGE_FORMATS
 
     parser.add_argument("bag", type=Path, help="rosbag2 bag (directory, .mcap or .db3)")
-    parser.add_argument("--depth-topic", default=InputTopics.depth)
-    parser.add_argument("--info-topic", default=InputTopics.info)
-    parser.add_argument("--instances-topic", default=InputTopics.instances)
-    parser.add_argument("--ground-truth-topic", default=GROUND_TRUTH_TOPIC)
+    parser.add_argument("--depth-topic", default=InputTopics.depth,
+                        help="bag topic of the depth images, 16UC1 mm or 32FC1 m "
+                        "(default %(default)s)")
+    parser.add_argument("--info-topic", default=InputTopics.info,
+                        help="bag topic of the depth camera info (default %(default)s)")
+    parser.add_argument("--instances-topic", default=InputTopics.instances,
+                        help="bag topic of the instance label images (default %(default)s)")
+    parser.add_argument("--ground-truth-topic", default=GROUND_TRUTH_TOPIC,
+                        help="MarkerArray ground truth, used when present (default %(default)s)")
     parser.add_argument("--output", type=Path, help="bag to write the node's topics into")
     parser.add_argument("--storage", choices=STORAGE_FORMATS, default="mcap",
                         help="storage of --output (default mcap)")

@@ -175,10 +175,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the first scene (default 0)")
     parser.add_argument("--storage", choices=STORAGE_FORMATS, default="mcap")
     parser.add_argument("--frame-id", default=DEFAULT_FRAME_ID, help="header frame_id")
-    parser.add_argument("--depth-topic", default=BagTopics.depth)
-    parser.add_argument("--info-topic", default=BagTopics.info)
-    parser.add_argument("--instances-topic", default=BagTopics.instances)
-    parser.add_argument("--ground-truth-topic", default=BagTopics.ground_truth)
+    parser.add_argument("--depth-topic", default=BagTopics.depth,
+                        help="depth image topic (default %(default)s)")
+    parser.add_argument("--info-topic", default=BagTopics.info,
+                        help="camera info topic (default %(default)s)")
+    parser.add_argument("--instances-topic", default=BagTopics.instances,
+                        help="panoptic label image topic (default %(default)s)")
+    parser.add_argument("--ground-truth-topic", default=BagTopics.ground_truth,
+                        help="ground truth MarkerArray topic (default %(default)s)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
 
 
