@@ -85,6 +85,22 @@ def _reason_kind(reason: str) -> str:
     return re.sub(r"\d+(\.\d+)?", "#", reason)[:48]
 
 
+def _check_device(device: str) -> None:
+    """Raise ParameterError unless ``device`` names a torch device that is available here."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ParameterError(f"device={device!r} is not a torch device ({err}): use 'cpu' or "
+                             "'cuda:N'") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ParameterError(f"device={device!r} but this torch has no usable CUDA device: "
+                             "use 'cpu'")
+    if dev.type not in ("cpu", "cuda"):
+        raise ParameterError(f"device={device!r}: only 'cpu' and 'cuda[:N]' are supported")
+
+
 class GpvPoseNode(Node):
     """The pose estimation node (module docstring: topics, threading, warnings).
 
@@ -148,6 +164,7 @@ class GpvPoseNode(Node):
 
     def _load_estimator(self) -> PoseEstimator:
         p = self.params
+        _check_device(p.device)
         return PoseEstimator.from_checkpoint(
             p.checkpoint or None,
             device=p.device,

@@ -133,6 +133,21 @@ def test_invalid_parameter_stops_start_up_with_a_clear_message(tmp_path):
 
 
 @pytest.mark.ros
+def test_unusable_device_stops_start_up_with_a_clear_message(tmp_path):
+    import torch
+
+    device = "tpu" if torch.cuda.is_available() else "cuda:0"
+    checkpoint = rh.make_known_checkpoint(tmp_path / "known.safetensors")
+    node = rh.NodeProcess(params={"checkpoint": str(checkpoint), "device": device},
+                          log_path=tmp_path / "bad.log").start()
+    code = node.wait_exit(60.0)
+    text = node.log_text()
+    node.stop()
+    assert code == 1, text
+    assert f"device={device!r}" in text and "Traceback" not in text
+
+
+@pytest.mark.ros
 def test_missing_checkpoint_stops_start_up_with_a_clear_message(tmp_path):
     missing = tmp_path / "nope.safetensors"
     node = rh.NodeProcess(params={"checkpoint": str(missing)},
