@@ -24,7 +24,8 @@ Stable API (the bag/replay/demo tests reuse it):
   labels_msg, info_msg)``, ``request(..., timeout_s) -> FrameOutputs`` (publish one frame and
   wait for the node's PoseArray and MarkerArray with that stamp), ``wait_for_outputs(stamp_ns,
   timeout_s)``, ``wait_for_diagnostics(predicate, timeout_s, fresh=False)``, ``close()``;
-  ``get_parameters(names)`` reads the node's parameters; ``diagnostic_values(msg)`` gives the
+  ``get_parameters(names)`` / ``set_parameters({name: value})`` use the node's
+  parameter services; ``diagnostic_values(msg)`` gives the
   node's diagnostics as ``{key: value}``.
   The client's QoS is reliable by default: start the node with ``qos_reliability:=reliable``
   (``RELIABLE_PARAMS``) so that no test frame is lost; ``reliable=False`` uses best effort.
@@ -459,6 +460,33 @@ class RosTestClient:
                 raise RuntimeError(f"{self.output_prefix}/get_parameters did not answer")
             values = future.result().values
             return {n: parameter_value_to_python(v) for n, v in zip(names, values, strict=True)}
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameters(self, values: Mapping[str, Any], timeout_s: float = 10.0) -> list[Any]:
+        """Try to set the node's parameters through its ``set_parameters`` service.
+
+        Returns the ``rcl_interfaces/SetParametersResult`` of each (``successful``, ``reason``).
+
+        Raises:
+            RuntimeError: the service did not answer within ``timeout_s``.
+        """
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        client = self.node.create_client(SetParameters, f"{self.output_prefix}/set_parameters")
+        try:
+            if not client.wait_for_service(timeout_sec=timeout_s):
+                raise RuntimeError(f"{self.output_prefix}/set_parameters is not available")
+            request = SetParameters.Request(
+                parameters=[Parameter(n, value=v).to_parameter_msg() for n, v in values.items()])
+            future = client.call_async(request)
+            deadline = time.monotonic() + timeout_s
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if not future.done():
+                raise RuntimeError(f"{self.output_prefix}/set_parameters did not answer")
+            return list(future.result().results)
         finally:
             self.node.destroy_client(client)
 

@@ -97,6 +97,10 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
             "sync_slop_s": 0.05, "qos_reliability": "best_effort", "qos_depth": 3,
             "publish_overlay": False,
         }
+        # parameters are read once: changing one at run time is refused with a reason
+        (result,) = client.set_parameters({"max_objects": 2})
+        assert not result.successful and "read-only" in result.reason
+        assert client.get_parameters(["max_objects"]) == {"max_objects": 0}
         objects = [rh.FlatObject(7001, (100, 100, 180, 200), 0.7),
                    rh.FlatObject(6001, (300, 300, 360, 360), 0.9)]
         depth, labels, means = rh.make_flat_scene(objects, K)
