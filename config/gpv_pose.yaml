@@ -17,7 +17,7 @@
     # category_id_map: ["7:1", "9:6", "3:0"]
     label_8bit_mode: "category"  # 8-bit labels: "category" (value = category id) | "panoptic"
     sync_slop_s: 0.02          # largest depth/label stamp difference of one frame (seconds)
-    sync_queue_size: 5         # messages per input waiting for a partner
+    sync_queue_size: 30        # messages per input waiting for a partner (1 s of 30 Hz depth)
     qos_depth: 5               # input subscription history depth
     qos_reliability: "best_effort"  # best_effort (sensor data) | reliable
     camera_info_latched: false # true: camera info reliable + transient local (a latched publisher)

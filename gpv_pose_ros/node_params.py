@@ -42,7 +42,7 @@ class NodeParams:
     category_id_map: tuple[str, ...] = ()
     label_8bit_mode: str = "category"
     sync_slop_s: float = 0.02
-    sync_queue_size: int = 5
+    sync_queue_size: int = 30
     qos_depth: int = 5
     qos_reliability: str = "best_effort"
     camera_info_latched: bool = False
@@ -115,7 +115,8 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "
                        "category) or 'panoptic' (value = category_id*1000+instance)",
     "sync_slop_s": "largest stamp difference between a depth and a label image of one frame (s)",
-    "sync_queue_size": "messages per input stream waiting for a partner",
+    "sync_queue_size": "messages per input stream waiting for a partner (30: 1 s of 30 Hz "
+                       "depth, for a segmenter that answers up to 1 s late)",
     "qos_depth": "subscription history depth",
     "qos_reliability": "subscription reliability: best_effort (sensor data, default) | reliable",
     "camera_info_latched": "subscribe camera info reliable + transient local, to receive a "

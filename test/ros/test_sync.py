@@ -44,6 +44,22 @@ def test_slop_is_respected_and_closest_partner_wins():
     assert sync.add_depth(221 * MS, "cam", "d221").frame.labels.msg == "l211"
 
 
+def test_slow_segmenter_with_late_labels_at_a_lower_rate():
+    # depth at 30 Hz; labels for every third depth frame, same stamps, arriving 300 ms late
+    sync = _sync_with_info(queue_size=30)
+    period = 33 * MS
+    events = [(k * period, "depth", k) for k in range(60)]
+    events += [(k * period + 300 * MS, "labels", k) for k in range(0, 60, 3)]
+    frames = []
+    for _, stream, k in sorted(events):
+        add = sync.add_depth if stream == "depth" else sync.add_labels
+        result = add(k * period, "cam", f"{stream}{k}")
+        assert result.problems == []
+        if result.frame is not None:
+            frames.append((result.frame.depth.msg, result.frame.labels.msg))
+    assert frames == [(f"depth{k}", f"labels{k}") for k in range(0, 60, 3)]
+
+
 def test_queue_is_bounded():
     sync = _sync_with_info(queue_size=3)
     for k in range(10):
