@@ -306,9 +306,12 @@ class GpvPoseNode(Node):
 
     def _publish_diagnostics(self) -> None:
         snap = self.stats.snapshot()
+        with self._sync_lock:
+            unmatched = self._sync.unmatched
         msg = snapshot_to_diagnostics(
             snap, self.get_clock().now().to_msg(), self.get_fully_qualified_name(),
-            f"{self.estimator.device}/{self.estimator.precision}")
+            f"{self.estimator.device}/{self.estimator.precision}",
+            extra_values={"messages_unmatched": str(unmatched)})
         self._pub_diagnostics.publish(msg)
 
     # -- shutdown --------------------------------------------------------------------------

@@ -10,7 +10,9 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -192,7 +194,13 @@ class NodeStats:
             )
 
 
-def snapshot_to_diagnostics(snap: StatsSnapshot, stamp, node_name: str, hardware_id: str):
+def snapshot_to_diagnostics(
+    snap: StatsSnapshot,
+    stamp: Any,
+    node_name: str,
+    hardware_id: str,
+    extra_values: Mapping[str, str] | None = None,
+) -> Any:
     """Build a ``diagnostic_msgs/DiagnosticArray`` with one status for the node.
 
     Level: WARN while any warning happened in the last window, else OK. Keys (values as
@@ -200,7 +208,9 @@ def snapshot_to_diagnostics(snap: StatsSnapshot, stamp, node_name: str, hardware
     frames_dropped_stale, frames_failed, messages_rejected, latency_p50_ms, latency_p95_ms,
     stamp_age_p50_ms, stamp_age_p95_ms, estimator_p50_ms, estimator_p95_ms, objects_per_frame,
     objects_skipped, then
-    ``warnings/<kind>`` = count and ``last_warning/<kind>`` = its latest text.
+    ``warnings/<kind>`` = count and ``last_warning/<kind>`` = its latest text, then
+    ``extra_values`` (the node adds ``messages_unmatched``: images dropped by the synchroniser
+    without a partner).
     """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
@@ -236,6 +246,7 @@ def snapshot_to_diagnostics(snap: StatsSnapshot, stamp, node_name: str, hardware
         values[f"warnings/{kind}"] = str(count)
     for kind, text in sorted(snap.last_warnings.items()):
         values[f"last_warning/{kind}"] = text
+    values.update(extra_values or {})
     status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
     msg = DiagnosticArray()
     msg.header.stamp = stamp

@@ -187,7 +187,7 @@ def test_diagnostics_report_rates_latency_and_counts(client, node):
     assert msg is not None
     values = rh.diagnostic_values(msg)
     for key in ("input_rate_hz", "processed_rate_hz", "frames_dropped_stale", "latency_p50_ms",
-                "latency_p95_ms", "objects_per_frame"):
+                "latency_p95_ms", "objects_per_frame", "messages_unmatched", "estimator_p50_ms"):
         assert key in values
     assert float(values["processed_rate_hz"]) > 0
     assert 0 < float(values["latency_p50_ms"]) <= float(values["latency_p95_ms"])

@@ -60,6 +60,9 @@ def test_diagnostics_message_levels_and_keys():
     assert values["warnings/bad_message"] == "1"
     assert "rgb16" in values["last_warning/bad_message"]
     # once the warning has left the window the level returns to OK, the counts stay
-    later = snapshot_to_diagnostics(stats.snapshot(now_s=20.0), Time(), "/gpv_pose", "cpu")
+    later = snapshot_to_diagnostics(stats.snapshot(now_s=20.0), Time(), "/gpv_pose", "cpu",
+                                    extra_values={"messages_unmatched": "7"})
     assert later.status[0].level == DiagnosticStatus.OK
-    assert {kv.key: kv.value for kv in later.status[0].values}["warnings/bad_message"] == "1"
+    later_values = {kv.key: kv.value for kv in later.status[0].values}
+    assert later_values["warnings/bad_message"] == "1"
+    assert later_values["messages_unmatched"] == "7"
