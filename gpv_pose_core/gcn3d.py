@@ -219,8 +219,11 @@ class GraphPool(nn.Module):
 _CHUNK_ELEMENTS = 1 << 18  # about 1 MiB of fp32 per chunk intermediate
 
 
-def _chunk_rows(per_row: int) -> int:
-    return max(1, _CHUNK_ELEMENTS // max(per_row, 1))
+def _chunk_rows(per_row: int, device: torch.device) -> int:
+    """Rows per chunk: cache-sized on CPU; on accelerators (plenty of memory, launch-bound)
+    up to 64x more."""
+    budget = _CHUNK_ELEMENTS if device.type == "cpu" else _CHUNK_ELEMENTS * 64
+    return max(1, budget // max(per_row, 1))
 
 
 def flat_neighbor_index(index: Tensor) -> Tensor:
@@ -247,7 +250,7 @@ def surface_conv_rows(directions: Tensor, support_unit: Tensor, support_num: int
     rows, k, _ = directions.shape
     width = support_unit.shape[1]
     out = directions.new_empty(rows, width)
-    step = _chunk_rows(k * width)
+    step = _chunk_rows(k * width, directions.device)
     for start in range(0, rows, step):
         theta = torch.matmul(directions[start : start + step], support_unit)
         torch.amax(theta, dim=1, out=out[start : start + step])
@@ -278,7 +281,7 @@ def graph_conv_rows(
     rows, k, _ = directions.shape
     width = support_unit.shape[1]
     out = directions.new_empty(rows, width)
-    step = _chunk_rows(k * width)
+    step = _chunk_rows(k * width, directions.device)
     for start in range(0, rows, step):
         stop = min(start + step, rows)
         theta = torch.matmul(directions[start:stop], support_unit).clamp_(min=0)
