@@ -1,17 +1,20 @@
 # gpv-pose train: default configuration (options documented in gpv_pose_core/train_config.py).
 # Chosen for training the packaged model in about an hour on a 2-core CPU: fewer points per
-# object while training (the network takes any N >= 128), a cached point set, a higher learning
-# rate than the paper's 1e-4 (which needs ~150k steps) with a short warm-up, and the paper's
-# Ranger optimiser with flat-then-cosine schedule. Override with --set key=value or flags.
+# object while training (the network takes any N >= 128), a cached point set, and the paper's
+# Ranger optimiser with its flat-then-cosine schedule, but a learning rate of 1e-2 after a
+# 20-step warm-up instead of the paper's 1e-4 (tuned for ~150k steps). In 110-step trials
+# (batch 8, 128 points, 150 synthetic frames) the loss after 110 steps was 15.0 at 1e-2 and 18.5
+# at 3e-3 (26.3 vs 24.4 at 60 steps for 1e-4 vs 1e-3). Override with --set key=value or flags;
+# add --time-budget-min to fit the run into a wall-time budget.
 split: train
 seed: 0
-steps: 1000
+steps: 1500
 batch_size: 16
 num_points: 256
 cache_points: 1028
 min_points: 50
 use_cache: true
-lr: 1.0e-3
+lr: 1.0e-2
 anneal_point: 0.72
 warmup_steps: 20
 warmup_factor: 0.01
