@@ -227,9 +227,8 @@ def _chunk_rows(per_row: int, device: torch.device) -> int:
 
 
 def flat_neighbor_index(index: Tensor) -> Tensor:
-    """Turn per-cloud indices ``(B, V, K)`` into row indices ``(B * V, K)`` of ``(B * V, C)``.
-
-    The row offset of cloud b is ``b * V_source`` where ``V_source`` is taken equal to ``V``.
+    """Turn per-cloud indices ``(B, V, K)`` (values in ``[0, V)``) into row indices
+    ``(B * V, K)`` of the flattened ``(B * V, C)`` feature table (cloud b starts at row b * V).
     """
     batch, count, k = index.shape
     offsets = torch.arange(batch, device=index.device).view(batch, 1, 1) * count
