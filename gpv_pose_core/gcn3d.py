@@ -425,8 +425,12 @@ def _build_native() -> ctypes.CDLL:
     if compiler is None:
         raise OSError("no C compiler (cc/gcc) on PATH")
     flags = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
+    from gpv_pose_core.hardware import cpu_flags, cpu_model_name
+
+    # -march=native: the build is specific to this CPU model and feature set.
+    machine = cpu_model_name() + " ".join(sorted(cpu_flags())) + platform.machine()
     tag = hashlib.sha256(
-        (_NATIVE_SOURCE + " ".join(flags) + compiler + platform.node()).encode()
+        (_NATIVE_SOURCE + " ".join(flags) + compiler + machine).encode()
     ).hexdigest()[:16]
     cache = _native_cache_dir()
     try:
