@@ -33,6 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gpv_pose_core.hardware import cpu_flags, cpu_model_name
+
 __all__ = [
     "neighbor_indices",
     "nearest_indices",
@@ -425,8 +427,6 @@ def _build_native() -> ctypes.CDLL:
     if compiler is None:
         raise OSError("no C compiler (cc/gcc) on PATH")
     flags = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
-    from gpv_pose_core.hardware import cpu_flags, cpu_model_name
-
     # -march=native: the build is specific to this CPU model and feature set.
     machine = cpu_model_name() + " ".join(sorted(cpu_flags())) + platform.machine()
     tag = hashlib.sha256(
