@@ -15,7 +15,12 @@ from gpv_pose_core.checkpoints import save_checkpoint
 from gpv_pose_core.network import GPVNet
 from gpv_pose_ros import demo
 from gpv_pose_ros.bag_io import BagReader, message_to_cdr
+from gpv_pose_ros.node_bench import use_large_message_dds_profile
 from gpv_pose_ros.replay import FrameRecord, ObjectRecord, ReceivedMessage
+
+# Fast DDS reads its profile once per process, at the first participant: set it at collection,
+# before any test of any module creates one, so 640x480 images reach best-effort readers.
+use_large_message_dds_profile()
 
 
 def _rec(category, label, t, size=(0.1, 0.2, 0.1), rot=None, handle=None):

@@ -11,6 +11,11 @@ import pytest
 
 from gpv_pose_ros import node_bench
 from gpv_pose_ros.bag_io import cdr_header, cdr_to_message
+from gpv_pose_ros.node_bench import use_large_message_dds_profile
+
+# Fast DDS reads its profile once per process, at the first participant: set it at collection,
+# before any test of any module creates one, so 640x480 images reach best-effort readers.
+use_large_message_dds_profile()
 
 
 def test_rss_growth_windows():

@@ -16,6 +16,11 @@ from gpv_pose_core.checkpoints import save_checkpoint
 from gpv_pose_core.network import GPVNet
 from gpv_pose_ros import replay, synth_bag
 from gpv_pose_ros.bag_io import BagReader, cdr_header
+from gpv_pose_ros.node_bench import use_large_message_dds_profile
+
+# Fast DDS reads its profile once per process, at the first participant: set it at collection,
+# before any test of any module creates one, so 640x480 images reach best-effort readers.
+use_large_message_dds_profile()
 
 # Known network outputs: zero last-layer weights, chosen biases (rotation = identity,
 # translation = point mean + T_BIAS_M, size = category mean size + SIZE_BIAS_M).
