@@ -9,7 +9,7 @@
     checkpoint: ""
     device: "cpu"              # torch device, e.g. "cpu" or "cuda:0"
     precision: "auto"          # auto | fp32 | bf16 (auto: bf16 on CPUs with AMX / capable GPUs)
-    num_points: 1028           # points sampled per object mask (as trained)
+    num_points: 0              # points per object mask; 0 = as the checkpoint was trained
     min_valid_points: 50       # masks with fewer valid depth pixels are skipped with a warning
     max_objects: 0             # most objects per frame (largest masks first); 0 = no limit
     # Remap the segmenter's category ids to NOCS ids (1 bottle, 2 bowl, 3 camera, 4 can,

@@ -189,6 +189,16 @@ def resolve_precision(precision: str, device: torch.device) -> Literal["fp32", "
     return "fp32"
 
 
+def checkpoint_num_points(metadata: Mapping[str, Any]) -> int:
+    """Points per object a checkpoint was trained with (``num_points_train``), else 1028."""
+    value = metadata.get("num_points_train")
+    try:
+        count = int(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return DEFAULT_NUM_POINTS
+    return count if count >= 1 else DEFAULT_NUM_POINTS
+
+
 class PoseEstimator:
     """Category-level 6D pose and size of every labelled object of a depth frame.
 
@@ -288,7 +298,11 @@ class PoseEstimator:
         Args:
             path: ours (safetensors) or the authors' ``.pth``; None = the packaged default
                 model (``default_checkpoint_path()``).
-            device, precision, kwargs: as :class:`PoseEstimator`.
+            device, precision, kwargs: as :class:`PoseEstimator`. ``num_points`` left out (or
+                None) means the point count the checkpoint was trained with (its metadata's
+                ``num_points_train``; 1028 for the authors' checkpoints, which carry none): the
+                graph convolutions' neighbourhoods depend on the point density, so a model
+                must run at its training point count.
 
         Raises:
             CheckpointError: no packaged model (when ``path`` is None) or a bad file.
@@ -301,8 +315,11 @@ class PoseEstimator:
                     "pass a checkpoint path: one written by `gpv-pose train` or the authors' "
                     "GPV-Pose .pth"
                 )
+        metadata = read_metadata(path)
+        if kwargs.get("num_points") is None:
+            kwargs["num_points"] = checkpoint_num_points(metadata)
         estimator = cls(load_network(path, device=device), device, precision, **kwargs)
-        estimator.checkpoint_metadata = read_metadata(path)
+        estimator.checkpoint_metadata = metadata
         return estimator
 
     # -- points -> poses -------------------------------------------------------------------

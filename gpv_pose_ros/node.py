@@ -169,7 +169,7 @@ class GpvPoseNode(Node):
             p.checkpoint or None,
             device=p.device,
             precision=p.precision,  # type: ignore[arg-type]  # validated by NodeParams
-            num_points=p.num_points,
+            num_points=p.num_points or None,
             min_points=p.min_valid_points,
             max_objects=p.max_objects or None,
             seed=None if p.seed < 0 else p.seed,

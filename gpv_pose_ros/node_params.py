@@ -36,7 +36,7 @@ class NodeParams:
     checkpoint: str = ""
     device: str = "cpu"
     precision: str = "auto"
-    num_points: int = 1028
+    num_points: int = 0
     min_valid_points: int = 50
     max_objects: int = 0
     category_id_map: tuple[str, ...] = ()
@@ -89,7 +89,11 @@ class NodeParams:
         if self.label_8bit_mode not in ("category", "panoptic"):
             raise ParameterError(
                 f"label_8bit_mode={self.label_8bit_mode!r}: use 'category' or 'panoptic'")
-        for name, low in (("num_points", 128), ("min_valid_points", 1), ("max_objects", 0),
+        if self.num_points != 0 and self.num_points < 128:
+            raise ParameterError(
+                f"num_points={self.num_points!r} must be 0 (as the checkpoint was trained) "
+                "or >= 128")
+        for name, low in (("min_valid_points", 1), ("max_objects", 0),
                           ("sync_queue_size", 1), ("qos_depth", 1)):
             if int(getattr(self, name)) < low:
                 raise ParameterError(f"{name}={getattr(self, name)!r} must be >= {low}")
@@ -107,7 +111,8 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "device": "torch device for inference, e.g. 'cpu' or 'cuda:0'",
     "precision": "inference precision: auto | fp32 | bf16 (auto: bf16 where the CPU has AMX or "
                  "on capable GPUs, else fp32)",
-    "num_points": "points sampled per object mask (trained with 1028; the network needs >= 128)",
+    "num_points": "points sampled per object mask; 0 = the checkpoint's training point count "
+                  "(1028 for the authors' models); otherwise >= 128",
     "min_valid_points": "objects whose mask has fewer valid depth pixels are skipped (warning)",
     "max_objects": "largest number of objects per frame (largest masks first); 0 = no limit",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "

@@ -335,3 +335,16 @@ def test_background_through_a_loose_mask_is_ignored(fixed_net: GPVNet) -> None:
     visible = _visible_points(walled.depth_m, mask)
     tolerance = 5 * visible.std(axis=0) / np.sqrt(128) + 1e-3
     assert np.all(np.abs(pose.translation - (visible.mean(axis=0) + T_BIAS)) <= tolerance)
+
+
+def test_from_checkpoint_uses_the_training_point_count(tmp_path):
+    from gpv_pose_core.checkpoints import save_checkpoint
+    from gpv_pose_core.estimator import PoseEstimator
+    from gpv_pose_core.network import GPVNet
+
+    trained = save_checkpoint(tmp_path / "m256.safetensors", GPVNet(),
+                              {"num_points_train": 256})
+    plain = save_checkpoint(tmp_path / "plain.safetensors", GPVNet())
+    assert PoseEstimator.from_checkpoint(trained).num_points == 256
+    assert PoseEstimator.from_checkpoint(trained, num_points=512).num_points == 512
+    assert PoseEstimator.from_checkpoint(plain).num_points == 1028

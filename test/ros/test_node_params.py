@@ -50,7 +50,7 @@ def test_category_id_map_parsing():
         ({"precision": "fp64"}, "precision"),
         ({"qos_reliability": "sometimes"}, "qos_reliability"),
         ({"label_8bit_mode": "rgb"}, "label_8bit_mode"),
-        ({"num_points": 0}, "num_points"),
+        ({"num_points": 64}, "num_points"),
         ({"max_objects": -1}, "max_objects"),
         ({"sync_slop_s": -0.1}, "sync_slop_s"),
         ({"diagnostics_period_s": 0.0}, "diagnostics_period_s"),
