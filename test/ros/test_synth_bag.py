@@ -129,3 +129,14 @@ def test_cli_sqlite3_custom_topics(tmp_path, capsys):
 def test_bad_arguments(tmp_path, kwargs, message):
     with pytest.raises(BagError, match=message):
         synth_bag.write_synth_bag(tmp_path / "b", **kwargs)
+
+
+def test_through_the_gpv_pose_dispatcher(tmp_path, capsys):
+    from gpv_pose_ros.cli import main
+
+    out = tmp_path / "b"
+    assert main(["synth-bag", str(out), "--frames", "2", "--rate", "20", "--objects", "1"]) == 0
+    assert "wrote 2 frames" in capsys.readouterr().out
+    with BagReader(out) as reader:
+        stamps = [m.timestamp_ns for m in reader.messages(["/depth/image"])]
+    assert stamps[1] - stamps[0] == 50_000_000
