@@ -49,6 +49,7 @@ __all__ = [
     "gather_add_relu",
     "native_kernels",
     "native_kernels_status",
+    "smallest_k",
 ]
 
 
@@ -84,11 +85,16 @@ def nearest_indices(target: Tensor, source: Tensor) -> Tensor:
         target: ``(B, V1, 3)``.
         source: ``(B, V2, 3)``.
     """
+    return torch.topk(cross_sq_dist(target, source), k=1, dim=-1, largest=False)[1][:, :, 0]
+
+
+def cross_sq_dist(target: Tensor, source: Tensor) -> Tensor:
+    """Squared distances ``(B, V1, V2)`` from ``target (B, V1, 3)`` to ``source (B, V2, 3)``,
+    in the authors' operation order (``nearest_indices`` ranks these)."""
     inner = torch.bmm(target, source.transpose(1, 2))
     s_sq = torch.sum(source**2, dim=2)
     t_sq = torch.sum(target**2, dim=2)
-    dist = s_sq.unsqueeze(1) + t_sq.unsqueeze(2) - 2 * inner
-    return torch.topk(dist, k=1, dim=-1, largest=False)[1][:, :, 0]
+    return s_sq.unsqueeze(1) + t_sq.unsqueeze(2) - 2 * inner
 
 
 def gather_rows(tensor: Tensor, index: Tensor) -> Tensor:
@@ -365,19 +371,59 @@ static inline void finish_row(const float *acc, float *out, int64_t c_num, int64
     }
 }
 
+/* Columns are processed in blocks of GPV_WB so that a block's running maxima stay in vector
+   registers across all k neighbours (one load of the gathered row per vector and neighbour). */
+#define GPV_WB 64
+
+static inline void surface_block(const float *d, int64_t k, const float *u0, const float *u1,
+                                 const float *u2, float *acc) {
+    float a[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) a[w] = -INFINITY;
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        #pragma omp simd
+        for (int w = 0; w < GPV_WB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            a[w] = t > a[w] ? t : a[w];
+        }
+    }
+    for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
+}
+
+static inline void graph_block(const float *d, const int64_t *ix, int64_t k,
+                               const float *support, int64_t ld_support, const float *u0,
+                               const float *u1, const float *u2, float *acc) {
+    float a[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) a[w] = -INFINITY;
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        const float *row = support + ix[j] * ld_support;
+        #pragma omp simd
+        for (int w = 0; w < GPV_WB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            t = t > 0.0f ? t : 0.0f;
+            float p = t * row[w];
+            a[w] = p > a[w] ? p : a[w];
+        }
+    }
+    for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
+}
+
 void gpv_surface_rows(const float *dirs, const float *units, float *out, int64_t rows,
                       int64_t k, int64_t width, int64_t s_num, int threads) {
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t c_num = width / s_num;
+    const int64_t blocked = width - width % GPV_WB;
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
         float acc[width];
         const float *d = dirs + r * k * 3;
-        for (int64_t w = 0; w < width; ++w) acc[w] = -INFINITY;
+        for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
+            surface_block(d, k, u0 + w0, u1 + w0, u2 + w0, acc + w0);
+        for (int64_t w = blocked; w < width; ++w) acc[w] = -INFINITY;
         for (int64_t j = 0; j < k; ++j) {
             const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-            #pragma omp simd
-            for (int64_t w = 0; w < width; ++w) {
+            for (int64_t w = blocked; w < width; ++w) {
                 float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
                 acc[w] = t > acc[w] ? t : acc[w];
             }
@@ -391,16 +437,20 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
                     int64_t k, int64_t width, int64_t s_num, int threads) {
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t c_num = width / s_num;
+    const int64_t blocked = width - width % GPV_WB;
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
         float acc[width];
         const float *d = dirs + r * k * 3;
-        for (int64_t w = 0; w < width; ++w) acc[w] = -INFINITY;
+        const int64_t *ix = index + r * k;
+        for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
+            graph_block(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0, u2 + w0,
+                        acc + w0);
+        for (int64_t w = blocked; w < width; ++w) acc[w] = -INFINITY;
         for (int64_t j = 0; j < k; ++j) {
             const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-            const float *row = support + index[r * k + j] * ld_support;
-            #pragma omp simd
-            for (int64_t w = 0; w < width; ++w) {
+            const float *row = support + ix[j] * ld_support;
+            for (int64_t w = blocked; w < width; ++w) {
                 float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
                 t = t > 0.0f ? t : 0.0f;
                 float p = t * row[w];
@@ -408,6 +458,35 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
             }
         }
         finish_row(acc, out + r * c_num, c_num, s_num, 0);
+    }
+}
+
+/* The k smallest entries of selected rows of a distance table, nearest first.
+   dist: rows of n floats (row stride ld); sel[r] = row of dist to scan; out[r * k ...] gets
+   the column indices. Ties keep the lower column index first; NaN never enters (an entry that
+   cannot be filled is left at -1 and the caller falls back to torch.topk). */
+void gpv_smallest_k(const float *dist, int64_t ld, const int64_t *sel, int64_t rows,
+                    int64_t n, int64_t k, int64_t *out, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const float *row = dist + sel[r] * ld;
+        float best[k];
+        int64_t *idx = out + r * k;
+        for (int64_t i = 0; i < k; ++i) { best[i] = INFINITY; idx[i] = -1; }
+        int64_t filled = 0;
+        for (int64_t c = 0; c < n; ++c) {
+            const float v = row[c];
+            /* Full: only values strictly below the current k-th enter (NaN compares false). */
+            if (filled == k ? !(v < best[k - 1]) : v != v) continue;
+            int64_t p = filled < k ? filled++ : k - 1;
+            while (p > 0 && best[p - 1] > v) {
+                best[p] = best[p - 1];
+                idx[p] = idx[p - 1];
+                --p;
+            }
+            best[p] = v;
+            idx[p] = c;
+        }
     }
 }
 """
@@ -422,45 +501,71 @@ def _native_cache_dir() -> Path:
     return Path(base) / "gpv_pose" / "kernels"
 
 
-def _build_native() -> ctypes.CDLL:
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if compiler is None:
-        raise OSError("no C compiler (cc/gcc) on PATH")
-    flags = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
-    # -march=native: the build is specific to this CPU model and feature set.
+#: Compiler flag sets tried in order; the first that compiles is used. ``-march=native`` makes the
+#: build specific to this CPU (the cache key includes the CPU model and flags); 512-bit vectors
+#: are only preferred, so CPUs without AVX-512 still build with the first set.
+_FLAG_SETS = (
+    ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp"],
+    ["-O3", "-march=native", "-fopenmp"],
+    ["-O3", "-fopenmp"],
+    ["-O3"],
+)
+
+
+def _compile(compiler: str, flags: list[str], cache: Path) -> Path:
     machine = cpu_model_name() + " ".join(sorted(cpu_flags())) + platform.machine()
     tag = hashlib.sha256(
         (_NATIVE_SOURCE + " ".join(flags) + compiler + machine).encode()
     ).hexdigest()[:16]
+    lib_path = cache / f"gcn3d_{tag}.so"
+    if lib_path.is_file():
+        return lib_path
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        src = os.path.join(tmp, "gcn3d.c")
+        out = os.path.join(tmp, "gcn3d.so")
+        with open(src, "w", encoding="utf-8") as fh:
+            fh.write(_NATIVE_SOURCE)
+        proc = subprocess.run(
+            [compiler, *flags, "-shared", "-fPIC", "-std=c11", src, "-o", out, "-lm"],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            check=False,
+        )
+        if proc.returncode != 0:
+            raise OSError(f"compiling the gcn3d kernels failed: {proc.stderr[-500:]}")
+        os.replace(out, lib_path)
+    return lib_path
+
+
+def _build_native() -> ctypes.CDLL:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise OSError("no C compiler (cc/gcc) on PATH")
     cache = _native_cache_dir()
     try:
         cache.mkdir(parents=True, exist_ok=True)
     except OSError:
         cache = Path(tempfile.gettempdir()) / "gpv_pose_kernels"
         cache.mkdir(parents=True, exist_ok=True)
-    lib_path = cache / f"gcn3d_{tag}.so"
-    if not lib_path.is_file():
-        with tempfile.TemporaryDirectory(dir=cache) as tmp:
-            src = os.path.join(tmp, "gcn3d.c")
-            out = os.path.join(tmp, "gcn3d.so")
-            with open(src, "w", encoding="utf-8") as fh:
-                fh.write(_NATIVE_SOURCE)
-            proc = subprocess.run(
-                [compiler, *flags, src, "-o", out, "-lm"],
-                capture_output=True,
-                text=True,
-                timeout=180,
-                check=False,
-            )
-            if proc.returncode != 0:
-                raise OSError(f"compiling the gcn3d kernels failed: {proc.stderr[-500:]}")
-            os.replace(out, lib_path)
+    errors = []
+    lib_path = None
+    for flags in _FLAG_SETS:
+        try:
+            lib_path = _compile(compiler, flags, cache)
+            break
+        except (OSError, subprocess.SubprocessError) as err:
+            errors.append(str(err))
+    if lib_path is None:
+        raise OSError(errors[-1])
     lib = ctypes.CDLL(str(lib_path))
     i64, ptr, c_int = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
     lib.gpv_surface_rows.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_surface_rows.restype = None
     lib.gpv_graph_rows.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_graph_rows.restype = None
+    lib.gpv_smallest_k.argtypes = [ptr, i64, ptr, i64, i64, i64, ptr, c_int]
+    lib.gpv_smallest_k.restype = None
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
@@ -541,6 +646,44 @@ def gather_add_relu(
         torch.get_num_threads(),
     )
     return out
+
+
+def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
+    """Column indices ``(B, R, k)`` of the ``k`` smallest entries of rows of ``dist``, nearest
+    first: the selection of ``torch.topk(dist[:, rows], k, largest=False)``.
+
+    Args:
+        dist: ``(B, V, W)`` distances (any unit).
+        k: how many; ``k <= W``.
+        rows: ``(R,)`` long row subset shared by the batch (None: all ``V`` rows).
+
+    On contiguous fp32 CPU tensors a native partial selection runs (a single pass per row;
+    among exactly equal distances the lower column index comes first, where ``torch.topk``
+    leaves the order unspecified). Otherwise, and for rows with NaN, ``torch.topk``.
+    """
+    batch, count, width = dist.shape
+    lib = native_kernels() if _native_ok(dist) and dist.is_contiguous() else None
+    if lib is None or k > width:
+        sub = dist if rows is None else dist[:, rows, :]
+        return torch.topk(sub, k=k, dim=-1, largest=False)[1]
+    base = torch.arange(batch, device=dist.device).view(batch, 1) * count
+    local = torch.arange(count, device=dist.device) if rows is None else rows.to(torch.int64)
+    sel = (base + local.view(1, -1)).reshape(-1).contiguous()
+    out = torch.empty(sel.shape[0], k, dtype=torch.int64)
+    lib.gpv_smallest_k(
+        dist.data_ptr(),
+        width,
+        sel.data_ptr(),
+        sel.shape[0],
+        width,
+        k,
+        out.data_ptr(),
+        torch.get_num_threads(),
+    )
+    if bool((out[:, -1] < 0).any()):  # a row with NaN: leave the ordering to torch
+        sub = dist if rows is None else dist[:, rows, :]
+        return torch.topk(sub, k=k, dim=-1, largest=False)[1]
+    return out.view(batch, -1, k)
 
 
 def surface_rows(directions: Tensor, support_unit: Tensor, support_num: int) -> Tensor:

@@ -455,7 +455,11 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # directions and the graph convolutions stay in the network's dtype.
 
 _HEAD_WIDTH = 1024
+#: Rows per chunk of the heads' per-point layers. fp32: the (rows, 3072) activations stay in
+#: cache. bf16: oneDNN's AMX products have a fixed per-call cost (weight packing), so larger
+#: chunks win (measured 256 rows: 40 ms, 2048 rows: 20 ms per 5 objects, 1 thread).
 _HEAD_ROWS_PER_CHUNK = 256
+_HEAD_ROWS_PER_CHUNK_BF16 = 2048
 
 
 class _FoldedHead(NamedTuple):
@@ -574,7 +578,7 @@ def _fast_weights(net: GPVNet, low: bool) -> _FastWeights:
 def _level_neighbors(points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """Squared-distance matrix ``(B, V, V)`` and kNN ``(B, V, k)`` (same as the reference)."""
     dist = gcn3d._pairwise_sq_dist_self(points)
-    return dist, torch.topk(dist, k=k + 1, dim=-1, largest=False)[1][:, :, 1:]
+    return dist, gcn3d.smallest_k(dist, k + 1)[:, :, 1:]
 
 
 def _graph_conv(
@@ -588,14 +592,19 @@ def _graph_conv(
     return act.add_(y[:, :out_c])
 
 
+def _nearest(target: Tensor, source: Tensor) -> Tensor:
+    """``gcn3d.nearest_indices`` (same distances) with the native selection: ``(B, V1)``."""
+    return gcn3d.smallest_k(gcn3d.cross_sq_dist(target, source), 1)[:, :, 0]
+
+
 def _pool_rows(dist: Tensor, keep: Tensor, features: Tensor) -> Tensor:
     """Pooled features ``(B * V', C)`` at the kept vertices: max over their 4 neighbours.
 
     ``dist (B, V, V)`` level distances, ``keep (V',)``, ``features (B * V, C)``.
     """
     batch, count, _ = dist.shape
-    nbr = torch.topk(dist[:, keep, :], k=gcn3d.GraphPool.neighbor_num + 1, dim=-1, largest=False)
-    idx = nbr[1][:, :, 1:] + torch.arange(batch, device=dist.device).view(batch, 1, 1) * count
+    nbr = gcn3d.smallest_k(dist, gcn3d.GraphPool.neighbor_num + 1, keep)
+    idx = nbr[:, :, 1:] + torch.arange(batch, device=dist.device).view(batch, 1, 1) * count
     gathered = features.index_select(0, idx.reshape(-1))
     return gathered.view(batch * keep.shape[0], -1, features.shape[1]).amax(dim=1)
 
@@ -645,8 +654,8 @@ def fast_pose(
 
     # Back to all points: each point's nearest pooled vertex, as flat rows.
     arange_b = torch.arange(batch, device=device).view(batch, 1)
-    up1 = (gcn3d.nearest_indices(centred, v1) + arange_b * count1).reshape(-1)
-    up2 = (gcn3d.nearest_indices(centred, v2) + arange_b * count2).reshape(-1)
+    up1 = (_nearest(centred, v1) + arange_b * count1).reshape(-1)
+    up2 = (_nearest(centred, v2) + arange_b * count2).reshape(-1)
 
     x01p = torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
     x23 = torch.cat([f2, f3], dim=1)
@@ -669,9 +678,11 @@ def fast_pose(
     rows_total = batch * count
     # Second-layer products in the compute dtype (the max over points is exact in any dtype).
     second = [torch.empty(rows_total, w2.shape[1], dtype=cdtype, device=device) for w2 in w2s]
-    hidden = torch.empty(_HEAD_ROWS_PER_CHUNK, a1.shape[1], dtype=cdtype, device=device)
-    for start in range(0, rows_total, _HEAD_ROWS_PER_CHUNK):
-        stop = min(start + _HEAD_ROWS_PER_CHUNK, rows_total)
+    chunk = _HEAD_ROWS_PER_CHUNK_BF16 if cdtype == torch.bfloat16 else _HEAD_ROWS_PER_CHUNK
+    chunk = min(chunk, rows_total)
+    hidden = torch.empty(chunk, a1.shape[1], dtype=cdtype, device=device)
+    for start in range(0, rows_total, chunk):
+        stop = min(start + chunk, rows_total)
         h = hidden[: stop - start]
         a0 = torch.mm(x01p[start:stop], w01p)
         gcn3d.gather_add_relu(a0, a1, up1[start:stop], a2, up2[start:stop], out=h)

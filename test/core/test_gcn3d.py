@@ -175,3 +175,72 @@ def test_gather_add_relu_matches_indexing(dtype: torch.dtype) -> None:
     assert got.data_ptr() == out.data_ptr() and got.dtype == dtype
     tol = {"atol": 1e-6, "rtol": 1e-6} if dtype == torch.float32 else {"atol": 2e-2, "rtol": 1e-2}
     torch.testing.assert_close(got.double(), expected, **tol)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_row_kernels_wide_blocks_and_tail(cloud: torch.Tensor, native: bool, monkeypatch) -> None:
+    """Widths over the native kernels' 64-column blocks plus a remainder (3 * 70 = 210)."""
+    if native and gcn3d.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if not native:
+        monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
+    torch.manual_seed(5)
+    surf = gcn3d.SurfaceConv(kernel_num=70, support_num=3)
+    conv = gcn3d.GraphConv(8, 70, 3)
+    pts, index, dirs, rows = _rows_inputs(cloud, 6, 210)
+    feats = torch.randn(2, 24, 8)
+    with torch.no_grad():
+        expected_surf = surf(index, pts).reshape(-1, 70)
+        expected_conv = conv(index, pts, feats).reshape(-1, 70)
+        unit_s = torch.nn.functional.normalize(surf.directions, dim=0)
+        unit_c = torch.nn.functional.normalize(conv.directions, dim=0)
+        y = feats.reshape(-1, 8) @ conv.weights + conv.bias
+        got_surf = gcn3d.surface_rows(dirs, unit_s, 3)
+        got_conv = gcn3d.graph_rows(dirs, rows, y[:, 70:], unit_c, 3) + y[:, :70]
+    torch.testing.assert_close(got_surf, expected_surf)
+    torch.testing.assert_close(got_conv, expected_conv)
+
+
+def _sorted_smallest(dist: torch.Tensor, k: int) -> list[list[list[int]]]:
+    """k smallest per row by a stable Python sort (lower index first among equal values)."""
+    return [
+        [sorted(range(len(row)), key=lambda c, row=row: (row[c], c))[:k] for row in cloud]
+        for cloud in dist.tolist()
+    ]
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_smallest_k_matches_sorting(native: bool, monkeypatch) -> None:
+    if native and gcn3d.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if not native:
+        monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
+    gen = torch.Generator().manual_seed(11)
+    dist = torch.rand(3, 40, 57, generator=gen)
+    expected = _sorted_smallest(dist, 6)
+    assert gcn3d.smallest_k(dist, 6).tolist() == expected
+    rows = torch.tensor([5, 0, 39, 17])
+    got = gcn3d.smallest_k(dist, 6, rows)
+    assert got.shape == (3, 4, 6)
+    assert got.tolist() == [[cloud[r] for r in rows.tolist()] for cloud in expected]
+    # k = 1 is the argmin.
+    assert gcn3d.smallest_k(dist, 1)[:, :, 0].tolist() == dist.argmin(dim=2).tolist()
+
+
+def test_smallest_k_native_ties_and_nan() -> None:
+    if gcn3d.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    nan = float("nan")
+    dist = torch.tensor([[[3.0, 1.0, 1.0, 0.5, 1.0, 2.0], [1.0, nan, 0.0, 2.0, 0.0, 5.0]]])
+    # Equal values: lower column first; NaN never selected while finite values remain.
+    assert gcn3d.smallest_k(dist, 3).tolist() == [[[3, 1, 2], [2, 4, 0]]]
+    # Too few non-NaN entries: falls back to torch.topk (NaN ranked last).
+    few = torch.tensor([[[float("nan"), 1.0, float("nan")]]])
+    assert gcn3d.smallest_k(few, 2)[0, 0, 0].item() == 1
+
+
+def test_cross_sq_dist_matches_explicit(cloud: torch.Tensor) -> None:
+    other = cloud[:, :7, :] * 0.5
+    expected = ((cloud.unsqueeze(2) - other.unsqueeze(1)) ** 2).sum(dim=-1)
+    torch.testing.assert_close(gcn3d.cross_sq_dist(cloud, other), expected)
+    assert gcn3d.nearest_indices(cloud, other).tolist() == expected.argmin(dim=2).tolist()
