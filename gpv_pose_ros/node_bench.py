@@ -46,6 +46,8 @@ _PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 #: Fast DDS profile with 16 MiB shared-memory segments. With Fast DDS's default 512 KiB segments a
 #: 640x480 16-bit image (600 KiB) cannot go through shared memory; it falls back to fragmented
 #: UDP, where best-effort readers (the node's default ``sensor_data`` QoS) lose every image here.
+#: The package ships the same profile as ``config/fastdds_large_data.xml``; this copy is used
+#: only where that file cannot be found.
 FASTDDS_LARGE_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -59,6 +61,8 @@ FASTDDS_LARGE_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
       <transport_descriptor>
         <transport_id>gpv_pose_udp</transport_id>
         <type>UDPv4</type>
+        <sendBufferSize>4194304</sendBufferSize>
+        <receiveBufferSize>4194304</receiveBufferSize>
       </transport_descriptor>
     </transport_descriptors>
     <participant profile_name="gpv_pose_large_shm" is_default_profile="true">
@@ -74,25 +78,37 @@ FASTDDS_LARGE_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 </dds>
 """
 _PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+_SHIPPED_PROFILE = "fastdds_large_data.xml"
 
 
 def large_message_dds_env(env: Mapping[str, str] | None = None) -> dict[str, str]:
     """``env`` (default ``os.environ``) plus a Fast DDS profile for large images.
 
-    Sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` to :data:`FASTDDS_LARGE_SHM_PROFILE` (written once to
-    the temporary directory) unless the user already chose a profile or another RMW.
+    Sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` to the package's ``config/fastdds_large_data.xml``
+    (source checkout or installed share directory), else to :data:`FASTDDS_LARGE_SHM_PROFILE`
+    written once to the temporary directory -- unless the user already chose a profile or
+    another RMW.
     """
     out = dict(os.environ if env is None else env)
     rmw = out.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     if _PROFILE_ENV in out or "FASTDDS_DEFAULT_PROFILES_FILE" in out or "fastrtps" not in rmw:
         return out
+    out[_PROFILE_ENV] = str(large_message_profile_path())
+    return out
+
+
+def large_message_profile_path() -> Path:
+    """The Fast DDS large-image profile file (shipped one if found, else a written copy)."""
+    for shipped in (_PACKAGE_ROOT / "config" / _SHIPPED_PROFILE,
+                    Path(sys.prefix) / "share" / "gpv_pose" / "config" / _SHIPPED_PROFILE):
+        if shipped.is_file():
+            return shipped
     path = Path(tempfile.gettempdir()) / "gpv_pose_fastdds_large_shm.xml"
     if not path.exists() or path.read_text() != FASTDDS_LARGE_SHM_PROFILE:
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(FASTDDS_LARGE_SHM_PROFILE)
         tmp.replace(path)
-    out[_PROFILE_ENV] = str(path)
-    return out
+    return path
 
 
 def use_large_message_dds_profile() -> None:

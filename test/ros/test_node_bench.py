@@ -49,6 +49,7 @@ def test_dds_profile_env_respects_user_choice(tmp_path):
     env = node_bench.large_message_dds_env({"PATH": "/bin"})
     profile = env["FASTRTPS_DEFAULT_PROFILES_FILE"]
     assert "<segment_size>16777216</segment_size>" in open(profile).read()
+    assert "<segment_size>16777216</segment_size>" in node_bench.FASTDDS_LARGE_SHM_PROFILE
     mine = {"FASTRTPS_DEFAULT_PROFILES_FILE": str(tmp_path / "mine.xml")}
     assert node_bench.large_message_dds_env(mine) == mine
     cyclone = {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
