@@ -378,3 +378,24 @@ def test_offline_bad_frame_is_reported_not_fatal(tmp_path):
     assert [f.stamp_ns for f in result.frames] == [2 * 10**9]
     assert result.frames[0].objects == []
     assert len(result.bad_frames) == 1 and result.bad_frames[0].startswith("1.000:")
+
+
+def test_nocs_entries_of_perfect_predictions_score_100():
+    """Our conversion to the NOCS result format (RT without scale, metric extents): exact
+    predictions give AP 100 at every threshold; a 3 cm shift fails the 2 cm ones only."""
+    from gpv_pose_core.nocs_metrics import evaluate_results
+
+    spin = _rot_y(0.4) @ _rot_x(0.2)
+    truth = [_rec("camera", 3001, t=(0.1, 0.0, 0.7), size=(0.1, 0.12, 0.15), rot=spin),
+             _rec("mug", 6001, t=(-0.1, 0.05, 0.9), size=(0.14, 0.09, 0.11), handle=False)]
+    perfect = evaluate_results([replay.nocs_result_entry(truth, truth)])
+    for name in ("camera", "mug"):
+        for key in ("iou25", "iou50", "iou75", "5deg2cm", "5deg5cm", "10deg10cm"):
+            assert perfect[name][key] == pytest.approx(100.0), (name, key)
+    shifted = [replay.ObjectRecord(t.category, t.instance_label, t.rotation,
+                                   t.translation + np.array([0.03, 0.0, 0.0]), t.size)
+               for t in truth]
+    scores = evaluate_results([replay.nocs_result_entry(shifted, truth)])
+    assert scores["camera"]["5deg2cm"] == pytest.approx(0.0)
+    assert scores["camera"]["5deg5cm"] == pytest.approx(100.0)
+    assert "100.0" in replay.nocs_metrics_text([replay.nocs_result_entry(truth, truth)])
