@@ -89,6 +89,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", help="auto, cpu, cuda, cuda:N")
     parser.add_argument("--precision", choices=("fp32", "bf16"), help="compute precision")
     parser.add_argument("--max-frames", type=int, help="use only the first frames of the list")
+    parser.add_argument("--init", dest="init_checkpoint", metavar="CKPT",
+                        help="start from these weights (fresh optimiser and schedule)")
     parser.add_argument("--cache-path", help="sample cache .npz (default: OUT/cache/...)")
     parser.add_argument("--no-cache", action="store_true",
                         help="re-read and re-sample frames for every batch")
@@ -115,6 +117,7 @@ _FLAG_TO_OPTION = {
     "device": "device",
     "precision": "precision",
     "max_frames": "max_frames",
+    "init_checkpoint": "init_checkpoint",
     "cache_path": "cache_path",
     "checkpoint_every": "checkpoint_every",
     "log_every": "log_every",
@@ -303,7 +306,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
         TrainError: missing data, incompatible or missing resume state, bad device.
         NocsDataError / TrainDataError: unreadable dataset.
     """
-    from gpv_pose_core.checkpoints import save_checkpoint
+    from gpv_pose_core.checkpoints import load_network, save_checkpoint
     from gpv_pose_core.loss_targets import build_targets
     from gpv_pose_core.losses import compute_losses
     from gpv_pose_core.network import GPVNet
@@ -372,6 +375,8 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
 
     torch.manual_seed(config.seed)
     net = network if network is not None else GPVNet()
+    if config.init_checkpoint and saved_state is None and network is None:
+        net.load_state_dict(load_network(config.init_checkpoint).state_dict())
     net = net.to(device).train()
     model: torch.nn.Module = net
     if dist_info.world_size > 1:

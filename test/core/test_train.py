@@ -251,3 +251,24 @@ def test_on_the_fly_source_resamples_from_the_frames(tmp_path):
     for k, i in enumerate(batch["sample_index"].tolist()):
         front = samples.translation[i, 2] - samples.size[i, 2] / 2
         np.testing.assert_allclose(batch["points"][k, :, 2].numpy(), front, atol=1e-3)
+
+
+def test_init_checkpoint_starts_from_given_weights(tmp_path):
+    from gpv_pose_core.checkpoints import load_network, save_checkpoint
+    from gpv_pose_core.network import GPVNet
+    from gpv_pose_core.train import train
+
+    _dataset(tmp_path / "data")
+    torch.manual_seed(123)
+    start = GPVNet()
+    init = save_checkpoint(tmp_path / "init.safetensors", start)
+    # lr ~0: the weights stay where they started, so the run must end with the init weights
+    # (BN running statistics excepted: they move in train mode).
+    config = _tiny_config(tmp_path / "data", tmp_path / "ft", 1, lr=1e-12,
+                          init_checkpoint=str(init), save_half="false")
+    train(config, progress=False)
+    got = load_network(tmp_path / "ft" / "latest.safetensors").state_dict()
+    for key, value in start.state_dict().items():
+        if "running_" in key or "num_batches" in key:
+            continue
+        torch.testing.assert_close(got[key], value, msg=key)
