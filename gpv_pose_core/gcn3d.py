@@ -463,8 +463,21 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
 
 /* The k smallest entries of selected rows of a distance table, nearest first.
    dist: rows of n floats (row stride ld); sel[r] = row of dist to scan; out[r * k ...] gets
-   the column indices. Ties keep the lower column index first; NaN never enters (an entry that
-   cannot be filled is left at -1 and the caller falls back to torch.topk). */
+   the column indices. Only values strictly below the current k-th enter, so among equal
+   values the lower column index comes first, and NaN and +inf never enter (a slot that stays
+   unfilled keeps -1 and the caller falls back to torch.topk). Blocks of 16 columns are first
+   compared with the current k-th value at once; most blocks need no insertion. */
+static inline void insert_sorted(float *best, int64_t *idx, int64_t k, float v, int64_t c) {
+    int64_t p = k - 1;
+    while (p > 0 && best[p - 1] > v) {
+        best[p] = best[p - 1];
+        idx[p] = idx[p - 1];
+        --p;
+    }
+    best[p] = v;
+    idx[p] = c;
+}
+
 void gpv_smallest_k(const float *dist, int64_t ld, const int64_t *sel, int64_t rows,
                     int64_t n, int64_t k, int64_t *out, int threads) {
     #pragma omp parallel for num_threads(threads) schedule(static)
@@ -473,19 +486,27 @@ void gpv_smallest_k(const float *dist, int64_t ld, const int64_t *sel, int64_t r
         float best[k];
         int64_t *idx = out + r * k;
         for (int64_t i = 0; i < k; ++i) { best[i] = INFINITY; idx[i] = -1; }
-        int64_t filled = 0;
-        for (int64_t c = 0; c < n; ++c) {
-            const float v = row[c];
-            /* Full: only values strictly below the current k-th enter (NaN compares false). */
-            if (filled == k ? !(v < best[k - 1]) : v != v) continue;
-            int64_t p = filled < k ? filled++ : k - 1;
-            while (p > 0 && best[p - 1] > v) {
-                best[p] = best[p - 1];
-                idx[p] = idx[p - 1];
-                --p;
+        float worst = INFINITY;
+        int64_t c0 = 0;
+        for (; c0 + 16 <= n; c0 += 16) {
+            int any = 0;
+            #pragma omp simd reduction(|:any)
+            for (int w = 0; w < 16; ++w) any |= row[c0 + w] < worst;
+            if (!any) continue;
+            for (int w = 0; w < 16; ++w) {
+                const float v = row[c0 + w];
+                if (v < worst) {
+                    insert_sorted(best, idx, k, v, c0 + w);
+                    worst = best[k - 1];
+                }
             }
-            best[p] = v;
-            idx[p] = c;
+        }
+        for (; c0 < n; ++c0) {
+            const float v = row[c0];
+            if (v < worst) {
+                insert_sorted(best, idx, k, v, c0);
+                worst = best[k - 1];
+            }
         }
     }
 }
