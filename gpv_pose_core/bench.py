@@ -11,7 +11,14 @@ the same weights:
 
 All variants use the same estimator seed, so they see the same sampled points and pooling
 draws; the accuracy figures are the largest differences of each variant's poses against
-``full_forward`` (rotation angle in degrees, translation and size in millimetres).
+``full_forward`` (rotation angle in degrees, translation and size in millimetres), judged
+against the project's tolerances: fp32 within ``FP32_TOLERANCE`` (float rounding), bf16 within
+``BF16_TOLERANCE`` (0.5 degrees, 2 mm). A bf16 run outside it is reported as such, not hidden.
+
+Timings on a shared machine: the 1-minute load average at start and end and the OpenMP wait
+policy are part of the report. With libgomp's default (active spinning) and more runnable
+threads than cores, torch's parallel regions can be 5-10x slower; ``OMP_WAIT_POLICY=PASSIVE``
+(set in the environment before Python starts) or ``--threads 1`` avoid that.
 
 With ``--node`` the ROS node benchmark of ``gpv_pose_ros.node_bench`` runs instead.
 """
@@ -48,6 +55,9 @@ __all__ = [
 ]
 
 VARIANTS = ("full_forward", "fast_fp32", "fast_bf16")
+#: Largest accepted pose differences against the full forward: (degrees, millimetres).
+FP32_TOLERANCE = (1e-2, 1e-2)
+BF16_TOLERANCE = (0.5, 2.0)
 
 
 class BenchError(RuntimeError):
@@ -88,6 +98,8 @@ class VariantResult:
     max_rotation_diff_deg: float | None = None
     max_translation_diff_mm: float | None = None
     max_size_diff_mm: float | None = None
+    within_tolerance: bool | None = None
+    tolerance_deg_mm: tuple[float, float] | None = None
 
 
 @dataclass
@@ -108,6 +120,8 @@ class BenchReport:
     device: str
     torch_version: str
     torch_threads: int
+    torch_interop_threads: int
+    omp_wait_policy: str
     weights: str
     bf16_supported: bool
     native_kernels: str
@@ -288,6 +302,8 @@ def run_bench(
         device=report_device(dev),
         torch_version=torch.__version__,
         torch_threads=torch.get_num_threads(),
+        torch_interop_threads=torch.get_num_interop_threads(),
+        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "unset (libgomp default: active)"),
         weights=weights,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
@@ -333,6 +349,9 @@ def run_bench(
                 result.max_rotation_diff_deg = rot
                 result.max_translation_diff_mm = trans
                 result.max_size_diff_mm = size
+                tol = BF16_TOLERANCE if prec == "bf16" else FP32_TOLERANCE
+                result.tolerance_deg_mm = tol
+                result.within_tolerance = rot <= tol[0] and max(trans, size) <= tol[1]
             entry.variants.append(result)
             if log is not None:
                 print(_format_row(entry, result), file=log, flush=True)
@@ -348,6 +367,9 @@ def _format_row(scene: SceneResult, v: VariantResult) -> str:
             f"  vs full: rot {v.max_rotation_diff_deg:.2e} deg, "
             f"t {v.max_translation_diff_mm:.2e} mm, size {v.max_size_diff_mm:.2e} mm"
         )
+        if v.tolerance_deg_mm is not None:
+            verdict = "within" if v.within_tolerance else "OUTSIDE"
+            acc += f" ({verdict} {v.tolerance_deg_mm[0]:g} deg / {v.tolerance_deg_mm[1]:g} mm)"
     return (
         f"{scene.objects:>3} obj  {v.variant:<13} {v.ms_median:9.1f} ms median "
         f"{v.ms_p95:9.1f} ms p95  {v.objects_per_s:7.1f} obj/s "
@@ -363,6 +385,8 @@ def format_report(report: BenchReport) -> str:
         f"bf16 supported: {report.bf16_supported}; native kernels: {report.native_kernels}",
         f"load average (1 min) at start / end: {report.load_average_start} / "
         f"{report.load_average_end}",
+        f"torch threads: {report.torch_threads} (interop {report.torch_interop_threads}); "
+        f"OMP_WAIT_POLICY: {report.omp_wait_policy}",
     ]
     for scene in report.scenes:
         for v in scene.variants:
@@ -450,7 +474,7 @@ def run(args: argparse.Namespace) -> int:
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)
         return 1
-    print("\n".join(format_report(report).split("\n")[:3]))
+    print("\n".join(format_report(report).split("\n")[:4]))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report.to_json(), indent=2) + "\n")

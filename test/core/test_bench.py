@@ -68,6 +68,12 @@ def test_bench_one_iteration_writes_consistent_json(tmp_path: Path, capsys) -> N
     assert fast["max_rotation_diff_deg"] < 1e-2
     assert fast["max_translation_diff_mm"] < 1e-2
     assert fast["max_size_diff_mm"] < 1e-2
+    # The verdict follows from the figures and the fp32 tolerance.
+    assert fast["tolerance_deg_mm"] == list(bench.FP32_TOLERANCE)
+    assert fast["within_tolerance"] is True
+    assert full["within_tolerance"] is None
+    assert data["torch_threads"] >= 1 and data["torch_interop_threads"] >= 1
+    assert data["omp_wait_policy"] in printed
 
 
 def test_bench_rejects_bad_options() -> None:
