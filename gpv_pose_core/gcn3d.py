@@ -342,7 +342,18 @@ void gpv_gather_add_relu_f32(const float *a0, const float *a1, const int64_t *i1
     }
 }
 
-/* The same on bf16 rows (summed in fp32, result rounded to bf16). */
+#if defined(__AVX512F__) && defined(__AVX512BF16__)
+#include <immintrin.h>
+#define GPV_HAVE_AVX512BF16 1
+static inline __m512 load_bf16x16(const uint16_t *p) {
+    __m256i h = _mm256_loadu_si256((const __m256i *)p);
+    return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+}
+#endif
+
+/* The same on bf16 rows (summed in fp32 in the same order, result rounded to nearest even
+   bf16). Where the compiler targets AVX512-BF16, 16 columns at a time with the hardware
+   rounding instruction (the same rounding as f32_to_bf16 for finite values). */
 void gpv_gather_add_relu_bf16(const uint16_t *a0, const uint16_t *a1, const int64_t *i1,
                               const uint16_t *a2, const int64_t *i2, uint16_t *out,
                               int64_t rows, int64_t width, int threads) {
@@ -350,8 +361,17 @@ void gpv_gather_add_relu_bf16(const uint16_t *a0, const uint16_t *a1, const int6
     for (int64_t r = 0; r < rows; ++r) {
         const uint16_t *x = a0 + r * width, *y = a1 + i1[r] * width, *z = a2 + i2[r] * width;
         uint16_t *o = out + r * width;
-        #pragma omp simd
-        for (int64_t w = 0; w < width; ++w) {
+        int64_t start = 0;
+#ifdef GPV_HAVE_AVX512BF16
+        const __m512 zero = _mm512_setzero_ps();
+        for (; start + 16 <= width; start += 16) {
+            __m512 v = _mm512_add_ps(load_bf16x16(x + start), load_bf16x16(y + start));
+            v = _mm512_max_ps(_mm512_add_ps(v, load_bf16x16(z + start)), zero);
+            __m256bh packed = _mm512_cvtneps_pbh(v);
+            _mm256_storeu_si256((__m256i *)(o + start), (__m256i)packed);
+        }
+#endif
+        for (int64_t w = start; w < width; ++w) {
             float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + bf16_to_f32(z[w]);
             o[w] = f32_to_bf16(v > 0.0f ? v : 0.0f);
         }

@@ -175,6 +175,11 @@ def test_gather_add_relu_matches_indexing(dtype: torch.dtype) -> None:
     assert got.data_ptr() == out.data_ptr() and got.dtype == dtype
     tol = {"atol": 1e-6, "rtol": 1e-6} if dtype == torch.float32 else {"atol": 2e-2, "rtol": 1e-2}
     torch.testing.assert_close(got.double(), expected, **tol)
+    if dtype == torch.bfloat16:
+        # Summed in fp32 left to right, rounded once to nearest even: exactly torch's rounding
+        # of the same fp32 sum (vector and scalar columns alike: 40 = 2 * 16 + 8).
+        fp32_sum = (b0.float() + b1.float()[i1]) + b2.float()[i2]
+        assert torch.equal(got, fp32_sum.clamp(min=0).to(torch.bfloat16))
 
 
 @pytest.mark.parametrize("native", [False, True])
