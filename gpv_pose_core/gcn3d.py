@@ -483,10 +483,13 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
 
 /* The k smallest entries of selected rows of a distance table, nearest first.
    dist: rows of n floats (row stride ld); sel[r] = row of dist to scan; out[r * k ...] gets
-   the column indices. Only values strictly below the current k-th enter, so among equal
-   values the lower column index comes first, and NaN and +inf never enter (a slot that stays
-   unfilled keeps -1 and the caller falls back to torch.topk). Blocks of 16 columns are first
-   compared with the current k-th value at once; most blocks need no insertion. */
+   the column indices. Blocks of 16 columns are first compared with the current k-th value at
+   once; most blocks need no insertion. Only values strictly below the current k-th enter, so
+   NaN and +inf never do.
+   Rows whose answer could depend on how equal distances are ordered (another entry equal to
+   the k-th, or the two nearest equal: callers drop the first) and rows that could not be
+   filled get out[r * k + k - 1] = -1: the caller answers those rows with torch.topk, so the
+   selection is always the one torch.topk makes. */
 static inline void insert_sorted(float *best, int64_t *idx, int64_t k, float v, int64_t c) {
     int64_t p = k - 1;
     while (p > 0 && best[p - 1] > v) {
@@ -528,6 +531,10 @@ void gpv_smallest_k(const float *dist, int64_t ld, const int64_t *sel, int64_t r
                 worst = best[k - 1];
             }
         }
+        int64_t within = 0;
+        #pragma omp simd reduction(+:within)
+        for (int64_t c = 0; c < n; ++c) within += row[c] <= worst;
+        if (within != k || (k > 1 && best[0] == best[1])) idx[k - 1] = -1;
     }
 }
 """
@@ -698,9 +705,10 @@ def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
         k: how many; ``k <= W``.
         rows: ``(R,)`` long row subset shared by the batch (None: all ``V`` rows).
 
-    On contiguous fp32 CPU tensors a native partial selection runs (a single pass per row;
-    among exactly equal distances the lower column index comes first, where ``torch.topk``
-    leaves the order unspecified). Otherwise, and for rows with NaN, ``torch.topk``.
+    On contiguous fp32 CPU tensors a native partial selection runs (one pass per row); rows
+    where equal distances could change the answer (a tie with the k-th, or the two nearest
+    equal), rows with NaN, and other tensors go to ``torch.topk``, so the result is always
+    ``torch.topk``'s (quantised depth gives exact ties; its tie order is its own).
     """
     batch, count, width = dist.shape
     lib = native_kernels() if _native_ok(dist) and dist.is_contiguous() else None
@@ -721,9 +729,12 @@ def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
         out.data_ptr(),
         torch.get_num_threads(),
     )
-    if bool((out[:, -1] < 0).any()):  # a row with NaN: leave the ordering to torch
-        sub = dist if rows is None else dist[:, rows, :]
-        return torch.topk(sub, k=k, dim=-1, largest=False)[1]
+    flagged = out[:, -1] < 0
+    if bool(flagged.any()):
+        # Ties (or NaN) in these rows: torch.topk decides, row by row as it would in one call.
+        again = flagged.nonzero()[:, 0]
+        table = dist.view(batch * count, width).index_select(0, sel.index_select(0, again))
+        out[again] = torch.topk(table, k=k, dim=-1, largest=False)[1]
     return out.view(batch, -1, k)
 
 

@@ -450,9 +450,23 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 #   the one-hot column and bias ride along there), evaluated chunk by chunk together with the
 #   heads' second layers so that the (rows, 3072) activations stay in cache.
 # - on CPU in fp32 the surface/graph convolutions and the heads' gather-add-ReLU run as fused C
-#   loops (``gcn3d.native_kernels``, built at first use; torch fallback otherwise).
+#   loops (``gcn3d.native_kernels``, built at first use; torch fallback otherwise), and the
+#   k-nearest selections (kNN, pooling neighbours, nearest pooled vertex) use the native
+#   ``gcn3d.smallest_k`` on the very distance tables the reference ranks with ``torch.topk``
+#   (the same selection; among exactly equal distances the lower index first).
 # ``precision="bf16"`` runs the head products (first and second layers) in bfloat16; kNN,
 # directions and the graph convolutions stay in the network's dtype.
+#
+# Where the bf16 pose error comes from (random weights, 6 objects, 3 seeds; each source alone
+# made bf16 while the rest stays fp32, largest angle of r_y / r_x against fp32, degrees):
+# first-layer weights 0.08-0.12, its per-point inputs f0/f1 0.06-0.12, rounding the three
+# first-layer partial products to bf16 before their sum 0.10-0.12, rounding the ReLU output
+# (the second layer's input) 0.12-0.16, rounding the second layer's output before the max
+# 0.08-0.11, second-layer weights 0.04-0.08, level-1/2 inputs f2/f3 0.03-0.05 and f4 0.01-0.02;
+# all together 0.13-0.46. No single product dominates: the error is the sum of many bf16
+# roundings over two 1000-wide layers. The torch CPU matmul has no bf16-in / fp32-out form, so
+# the partial products and the second layer's output are rounded (its accumulation is fp32).
+# The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
 
 _HEAD_WIDTH = 1024
 #: Rows per chunk of the heads' per-point layers. fp32: the (rows, 3072) activations stay in

@@ -236,11 +236,22 @@ def test_smallest_k_native_ties_and_nan() -> None:
     if gcn3d.native_kernels() is None:
         pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
     nan = float("nan")
-    dist = torch.tensor([[[3.0, 1.0, 1.0, 0.5, 1.0, 2.0], [1.0, nan, 0.0, 2.0, 0.0, 5.0]]])
-    # Equal values: lower column first; NaN never selected while finite values remain.
-    assert gcn3d.smallest_k(dist, 3).tolist() == [[[3, 1, 2], [2, 4, 0]]]
-    # Too few non-NaN entries: falls back to torch.topk (NaN ranked last).
-    few = torch.tensor([[[float("nan"), 1.0, float("nan")]]])
+    dist = torch.tensor(
+        [
+            [
+                [3.0, 1.0, 1.0, 0.5, 1.0, 2.0],  # tie at the 3rd: torch.topk decides
+                [1.0, nan, 0.0, 2.0, 0.0, 5.0],  # two nearest equal: torch.topk decides
+                [1.0, nan, 0.0, 2.0, 0.5, 5.0],  # no tie: NaN is never selected
+                [0.0, 0.0, 0.0, 0.5, 1.0, 2.0],  # tie at the first and the 3rd
+            ]
+        ]
+    )
+    got = gcn3d.smallest_k(dist, 3)
+    expected = torch.topk(dist, 3, dim=-1, largest=False)[1]
+    assert torch.equal(got[0, :2], expected[0, :2]) and torch.equal(got[0, 3], expected[0, 3])
+    assert got[0, 2].tolist() == [2, 4, 0]
+    # Too few non-NaN entries: torch.topk (NaN ranked last).
+    few = torch.tensor([[[nan, 1.0, nan]]])
     assert gcn3d.smallest_k(few, 2)[0, 0, 0].item() == 1
 
 

@@ -188,6 +188,25 @@ def test_forward_pose_equals_forward(net: GPVNet, batch: int, count: int) -> Non
         )
 
 
+def test_forward_pose_equals_forward_with_distance_ties(net: GPVNet) -> None:
+    """Points on a 4 mm grid (like back-projected integer depth): many exactly equal neighbour
+    distances and duplicate points; the fast path's selections must still be torch.topk's."""
+    points = torch.round(_points(2, 1028, seed=4) / 0.004) * 0.004
+    dist = ((points.unsqueeze(2) - points.unsqueeze(1)) ** 2).sum(-1)
+    kth = torch.sort(dist, dim=2)[0]
+    assert bool((kth[:, :, 10] == kth[:, :, 11]).any())  # the data really has boundary ties
+    cats = torch.tensor([1, 5])
+    with torch.inference_mode():
+        torch.manual_seed(8)
+        full = net(points, cats)
+        torch.manual_seed(8)
+        fast = net.forward_pose(points, cats)
+    for field in POSE_FIELDS:
+        torch.testing.assert_close(
+            getattr(fast, field), getattr(full, field), atol=2e-5, rtol=1e-4, msg=field
+        )
+
+
 def test_forward_pose_cache_follows_weight_changes() -> None:
     torch.manual_seed(4)
     model = GPVNet().eval()
@@ -233,10 +252,12 @@ def test_forward_pose_bf16_close_to_fp32() -> None:
         ref = model.forward_pose(points, cats)
         torch.manual_seed(5)
         low = model.forward_pose(points, cats, precision="bf16")
-    cos_y = (ref.rot_y * low.rot_y.float()).sum(dim=1).clamp(-1, 1)
-    cos_x = (ref.rot_x * low.rot_x.float()).sum(dim=1).clamp(-1, 1)
-    assert float(torch.rad2deg(torch.arccos(cos_y)).max()) < 0.5
-    assert float(torch.rad2deg(torch.arccos(cos_x)).max()) < 0.5
+    # Angle from atan2(|a x b|, a . b): exact for the not-quite-unit vectors (their norm is
+    # 1 - eps / |raw|; arccos of the dot product would add a spurious ~0.3 degree floor).
+    for a, b in ((ref.rot_y, low.rot_y), (ref.rot_x, low.rot_x)):
+        a64, b64 = a.double(), b.double()
+        angle = torch.atan2(torch.linalg.cross(a64, b64).norm(dim=1), (a64 * b64).sum(dim=1))
+        assert float(torch.rad2deg(angle).max()) < 0.5
     assert float((ref.translation - low.translation.float()).abs().max()) < 2e-3
 
 
