@@ -47,6 +47,7 @@ __all__ = [
     "surface_rows",
     "graph_rows",
     "gather_add_relu",
+    "gather_add_relu_f32",
     "native_kernels",
     "native_kernels_status",
     "smallest_k",
@@ -378,6 +379,24 @@ void gpv_gather_add_relu_bf16(const uint16_t *a0, const uint16_t *a1, const int6
     }
 }
 
+/* out[r] = ReLU(a0[r] + a1[i1[r]] + a2[i2[r]]) from bf16 rows with row strides ld0, ld1, ld2
+   (column slices), summed in fp32 left to right and kept in fp32 (width values per row). */
+void gpv_gather_add_relu_bf16_f32(const uint16_t *a0, int64_t ld0, const uint16_t *a1,
+                                  int64_t ld1, const int64_t *i1, const uint16_t *a2,
+                                  int64_t ld2, const int64_t *i2, float *out, int64_t rows,
+                                  int64_t width, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const uint16_t *x = a0 + r * ld0, *y = a1 + i1[r] * ld1, *z = a2 + i2[r] * ld2;
+        float *o = out + r * width;
+        #pragma omp simd
+        for (int64_t w = 0; w < width; ++w) {
+            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + bf16_to_f32(z[w]);
+            o[w] = v > 0.0f ? v : 0.0f;
+        }
+    }
+}
+
 static inline void finish_row(const float *acc, float *out, int64_t c_num, int64_t s_num,
                               int relu) {
     for (int64_t c = 0; c < c_num; ++c) {
@@ -612,6 +631,10 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_surface_rows.restype = None
     lib.gpv_graph_rows.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_graph_rows.restype = None
+    lib.gpv_gather_add_relu_bf16_f32.argtypes = [
+        ptr, i64, ptr, i64, ptr, ptr, i64, ptr, ptr, i64, i64, c_int
+    ]
+    lib.gpv_gather_add_relu_bf16_f32.restype = None
     lib.gpv_smallest_k.argtypes = [ptr, i64, ptr, i64, i64, i64, ptr, c_int]
     lib.gpv_smallest_k.restype = None
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
@@ -736,6 +759,48 @@ def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
         table = dist.view(batch * count, width).index_select(0, sel.index_select(0, again))
         out[again] = torch.topk(table, k=k, dim=-1, largest=False)[1]
     return out.view(batch, -1, k)
+
+
+def gather_add_relu_f32(
+    a0: Tensor, a1: Tensor, index1: Tensor, a2: Tensor, index2: Tensor
+) -> Tensor:
+    """``ReLU(a0 + a1[index1] + a2[index2])`` in fp32 from low-precision rows: ``(R, W)``.
+
+    Args:
+        a0: ``(R, W)``; a1 ``(R1, W)``; a2 ``(R2, W)``; the same dtype; column slices (unit
+            column stride) are fine. bf16 CPU tensors run a native kernel; the sum is taken in
+            fp32 left to right and not rounded back.
+        index1, index2: ``(R,)`` long row indices into a1 and a2.
+    """
+    tensors = (a0, a1, a2)
+    lib = (
+        native_kernels()
+        if all(t.dtype == torch.bfloat16 and t.device.type == "cpu" for t in tensors)
+        and all(t.stride(1) == 1 for t in tensors)
+        else None
+    )
+    if lib is None:
+        out = a0.float() + a1.index_select(0, index1).float()
+        out += a2.index_select(0, index2).float()
+        return out.clamp_(min=0)
+    rows, width = a0.shape
+    i1, i2 = index1.to(torch.int64).contiguous(), index2.to(torch.int64).contiguous()
+    out = torch.empty(rows, width, dtype=torch.float32)
+    lib.gpv_gather_add_relu_bf16_f32(
+        a0.data_ptr(),
+        a0.stride(0),
+        a1.data_ptr(),
+        a1.stride(0),
+        i1.data_ptr(),
+        a2.data_ptr(),
+        a2.stride(0),
+        i2.data_ptr(),
+        out.data_ptr(),
+        rows,
+        width,
+        torch.get_num_threads(),
+    )
+    return out
 
 
 def surface_rows(directions: Tensor, support_unit: Tensor, support_num: int) -> Tensor:

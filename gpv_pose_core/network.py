@@ -455,7 +455,10 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 #   ``gcn3d.smallest_k`` on the very distance tables the reference ranks with ``torch.topk``
 #   (the same selection; among exactly equal distances the lower index first).
 # ``precision="bf16"`` runs the head products (first and second layers) in bfloat16; kNN,
-# directions and the graph convolutions stay in the network's dtype.
+# directions and the graph convolutions stay in the network's dtype. The max over points of
+# each second-layer channel is then refined (``_refined_max``): the bf16 products only pick
+# the point, whose value is recomputed with an fp32 sum of the first-layer terms and the
+# fp32 second-layer weights.
 #
 # Where the bf16 pose error comes from (random weights, 6 objects, 3 seeds; each source alone
 # made bf16 while the rest stays fp32, largest angle of r_y / r_x against fp32, degrees):
@@ -463,9 +466,12 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # first-layer partial products to bf16 before their sum 0.10-0.12, rounding the ReLU output
 # (the second layer's input) 0.12-0.16, rounding the second layer's output before the max
 # 0.08-0.11, second-layer weights 0.04-0.08, level-1/2 inputs f2/f3 0.03-0.05 and f4 0.01-0.02;
-# all together 0.13-0.46. No single product dominates: the error is the sum of many bf16
-# roundings over two 1000-wide layers. The torch CPU matmul has no bf16-in / fp32-out form, so
-# the partial products and the second layer's output are rounded (its accumulation is fp32).
+# all together 0.13-0.46. With partly trained weights (150 training steps) the rounding of the
+# second layer's output before the max dominated: alone 3.4 mm translation and 0.09 degrees
+# of the 4.4 mm / 0.16 degrees of everything; the refinement removes it together with the
+# second-layer weight and hidden rounding (emulated: 2.1 mm / 0.03 degrees; measured by
+# ``gpv-pose bench`` on 5 objects: 2.7 -> 1.4 mm, 1 object 0.34 -> 0.18 degrees). The torch CPU
+# matmul has no bf16-in / fp32-out form, so the first layer's partial products stay rounded.
 # The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
 
 _HEAD_WIDTH = 1024
@@ -623,6 +629,49 @@ def _pool_rows(dist: Tensor, keep: Tensor, features: Tensor) -> Tensor:
     return gathered.view(batch * keep.shape[0], -1, features.shape[1]).amax(dim=1)
 
 
+class _FirstLayer(NamedTuple):
+    """The heads' first-layer terms (see ``fast_pose``): per point ``x01p @ w01p``, plus rows
+    ``up1`` of ``a1`` and ``up2`` of ``a2``."""
+
+    x01p: Tensor
+    w01p: Tensor
+    a1: Tensor
+    up1: Tensor
+    a2: Tensor
+    up2: Tensor
+
+
+def _refined_max(
+    second: Tensor, first: _FirstLayer, head: int, w2: Tensor, batch: int, count: int
+) -> Tensor:
+    """Max over points of a head's second layer, ``(B, C)`` in ``w2``'s dtype (fp32).
+
+    ``second (B * N, C)``, the low-precision (bf16) products, picks each object's and
+    channel's largest point; at that point the hidden activation is recomputed with its three
+    first-layer terms summed in fp32 (bf16 products, no bf16 rounding of the sum) and the
+    second layer taken with the fp32 weights ``w2 (1024, C)``. With partly trained weights
+    this halved the bf16 translation error (rounding the second layer's output before the max
+    was its largest source) and cut the rotation error 3x; the cost is one small product per
+    head (B * C rows). Where bf16 rounding makes points tie, the first of them is taken.
+    """
+    width = w2.shape[1]
+    # max() with indices: several times faster than argmax() over this axis for bf16 on CPU.
+    top = second.view(batch, count, width).max(dim=1)[1]  # (B, C)
+    rows = (top + (torch.arange(batch, device=top.device) * count).view(batch, 1)).reshape(-1)
+    cols = slice(head * _HEAD_WIDTH, (head + 1) * _HEAD_WIDTH)
+    a0 = torch.mm(first.x01p.index_select(0, rows), first.w01p[:, cols].contiguous())
+    hidden = gcn3d.gather_add_relu_f32(
+        a0,
+        first.a1[:, cols],
+        first.up1.index_select(0, rows),
+        first.a2[:, cols],
+        first.up2.index_select(0, rows),
+    ).to(w2.dtype)
+    # Row r belongs to channel r % C: take each row's dot product with its own channel.
+    w2t = w2.t().contiguous().unsqueeze(0)  # (1, C, 1024)
+    return hidden.view(batch, width, _HEAD_WIDTH).mul_(w2t).sum(dim=2)
+
+
 def fast_pose(
     net: GPVNet, points: Tensor, category_index: Tensor, precision: str = "fp32"
 ) -> PoseOutput:
@@ -692,6 +741,7 @@ def fast_pose(
     rows_total = batch * count
     # Second-layer products in the compute dtype (the max over points is exact in any dtype).
     second = [torch.empty(rows_total, w2.shape[1], dtype=cdtype, device=device) for w2 in w2s]
+    refine = cdtype != points.dtype
     chunk = _HEAD_ROWS_PER_CHUNK_BF16 if cdtype == torch.bfloat16 else _HEAD_ROWS_PER_CHUNK
     chunk = min(chunk, rows_total)
     hidden = torch.empty(chunk, a1.shape[1], dtype=cdtype, device=device)
@@ -704,7 +754,12 @@ def fast_pose(
             torch.mm(h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH], w2, out=second[j][start:stop])
     outs = []
     for j, head in enumerate(fw.heads):
-        pooled = second[j].view(batch, count, -1).amax(dim=1).to(points.dtype)
+        if refine:
+            first = _FirstLayer(x01p, w01p, a1, up1, a2, up2)
+            pooled = _refined_max(second[j], first, j, head.w2, batch, count)
+        else:
+            pooled = second[j].view(batch, count, -1).amax(dim=1)
+        pooled = pooled.to(points.dtype)
         # max_n ReLU(x_n + b) == ReLU(max_n x_n + b): add bias and ReLU after the max.
         x = (pooled + head.b2).clamp_(min=0)
         x = torch.addmm(head.b3, x, head.w3).clamp_(min=0)

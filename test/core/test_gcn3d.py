@@ -260,3 +260,30 @@ def test_cross_sq_dist_matches_explicit(cloud: torch.Tensor) -> None:
     expected = ((cloud.unsqueeze(2) - other.unsqueeze(1)) ** 2).sum(dim=-1)
     torch.testing.assert_close(gcn3d.cross_sq_dist(cloud, other), expected)
     assert gcn3d.nearest_indices(cloud, other).tolist() == expected.argmin(dim=2).tolist()
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_gather_add_relu_f32_from_bf16_column_slices(native: bool, monkeypatch) -> None:
+    if native and gcn3d.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if not native:
+        monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
+    gen = torch.Generator().manual_seed(13)
+    full0 = torch.randn(9, 50, generator=gen).to(torch.bfloat16)
+    full1 = torch.randn(4, 50, generator=gen).to(torch.bfloat16)
+    full2 = torch.randn(3, 50, generator=gen).to(torch.bfloat16)
+    i1 = torch.randint(0, 4, (9,), generator=gen)
+    i2 = torch.randint(0, 3, (9,), generator=gen)
+    cols = slice(10, 43)  # strided column slices of wider tables
+    got = gcn3d.gather_add_relu_f32(full0[:, cols], full1[:, cols], i1, full2[:, cols], i2)
+    assert got.dtype == torch.float32 and got.shape == (9, 33)
+    # Independent: per-row float64 sums of the bf16 values (exact in fp32 up to its rounding).
+    expected = torch.stack(
+        [
+            (
+                full0[r, cols].double() + full1[i1[r], cols].double() + full2[i2[r], cols].double()
+            ).clamp(min=0)
+            for r in range(9)
+        ]
+    )
+    torch.testing.assert_close(got.double(), expected, atol=1e-6, rtol=1e-6)
