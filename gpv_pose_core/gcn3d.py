@@ -352,46 +352,49 @@ static inline __m512 load_bf16x16(const uint16_t *p) {
 }
 #endif
 
-/* The same on bf16 rows (summed in fp32 in the same order, result rounded to nearest even
-   bf16). Where the compiler targets AVX512-BF16, 16 columns at a time with the hardware
-   rounding instruction (the same rounding as f32_to_bf16 for finite values). */
+/* The same with bf16 a0, a1 and out and fp32 a2 (summed in fp32 in the same order, result
+   rounded to nearest even bf16). Where the compiler targets AVX512-BF16, 16 columns at a time
+   with the hardware rounding instruction (the same rounding as f32_to_bf16 for finite
+   values). */
 void gpv_gather_add_relu_bf16(const uint16_t *a0, const uint16_t *a1, const int64_t *i1,
-                              const uint16_t *a2, const int64_t *i2, uint16_t *out,
+                              const float *a2, const int64_t *i2, uint16_t *out,
                               int64_t rows, int64_t width, int threads) {
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
-        const uint16_t *x = a0 + r * width, *y = a1 + i1[r] * width, *z = a2 + i2[r] * width;
+        const uint16_t *x = a0 + r * width, *y = a1 + i1[r] * width;
+        const float *z = a2 + i2[r] * width;
         uint16_t *o = out + r * width;
         int64_t start = 0;
 #ifdef GPV_HAVE_AVX512BF16
         const __m512 zero = _mm512_setzero_ps();
         for (; start + 16 <= width; start += 16) {
             __m512 v = _mm512_add_ps(load_bf16x16(x + start), load_bf16x16(y + start));
-            v = _mm512_max_ps(_mm512_add_ps(v, load_bf16x16(z + start)), zero);
+            v = _mm512_max_ps(_mm512_add_ps(v, _mm512_loadu_ps(z + start)), zero);
             __m256bh packed = _mm512_cvtneps_pbh(v);
             _mm256_storeu_si256((__m256i *)(o + start), (__m256i)packed);
         }
 #endif
         for (int64_t w = start; w < width; ++w) {
-            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + bf16_to_f32(z[w]);
+            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + z[w];
             o[w] = f32_to_bf16(v > 0.0f ? v : 0.0f);
         }
     }
 }
 
-/* out[r] = ReLU(a0[r] + a1[i1[r]] + a2[i2[r]]) from bf16 rows with row strides ld0, ld1, ld2
-   (column slices), summed in fp32 left to right and kept in fp32 (width values per row). */
+/* out[r] = ReLU(a0[r] + a1[i1[r]] + a2[i2[r]]) from bf16 a0, a1 and fp32 a2 rows with row
+   strides ld0, ld1, ld2 (column slices), summed in fp32 left to right and kept in fp32. */
 void gpv_gather_add_relu_bf16_f32(const uint16_t *a0, int64_t ld0, const uint16_t *a1,
-                                  int64_t ld1, const int64_t *i1, const uint16_t *a2,
+                                  int64_t ld1, const int64_t *i1, const float *a2,
                                   int64_t ld2, const int64_t *i2, float *out, int64_t rows,
                                   int64_t width, int threads) {
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
-        const uint16_t *x = a0 + r * ld0, *y = a1 + i1[r] * ld1, *z = a2 + i2[r] * ld2;
+        const uint16_t *x = a0 + r * ld0, *y = a1 + i1[r] * ld1;
+        const float *z = a2 + i2[r] * ld2;
         float *o = out + r * width;
         #pragma omp simd
         for (int64_t w = 0; w < width; ++w) {
-            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + bf16_to_f32(z[w]);
+            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + z[w];
             o[w] = v > 0.0f ? v : 0.0f;
         }
     }
@@ -684,23 +687,34 @@ def gather_add_relu(
     """``out = ReLU(a0 + a1[index1] + a2[index2])`` row-wise, written into ``out``.
 
     Args:
-        a0: ``(R, W)``; a1 ``(R1, W)``; a2 ``(R2, W)``; all the same dtype (fp32 or bf16 run
-            the native kernel; bf16 is summed in fp32 and rounded once).
+        a0: ``(R, W)``; a1 ``(R1, W)``; a2 ``(R2, W)``. fp32 throughout, or bf16 a0, a1 and
+            out with a2 in bf16 or fp32 (the native kernels; the bf16 case sums in fp32, a2
+            at full precision, and rounds once).
         index1, index2: ``(R,)`` long row indices into a1 and a2.
         out: ``(R, W)`` of a0's dtype.
     """
     dtype = a0.dtype
-    same = a1.dtype == dtype and a2.dtype == dtype and out.dtype == dtype
+    same = a1.dtype == dtype and out.dtype == dtype
+    if dtype == torch.bfloat16 and a2.dtype in (torch.bfloat16, torch.float32):
+        a2_native: Tensor | None = a2.float()
+    elif dtype == torch.float32 and a2.dtype == dtype:
+        a2_native = a2
+    else:
+        a2_native = None
     lib = (
         native_kernels()
-        if same and dtype in (torch.float32, torch.bfloat16) and a0.device.type == "cpu"
+        if same and a2_native is not None and a0.device.type == "cpu"
         else None
     )
-    if lib is None:
+    if lib is None or a2_native is None:
+        if dtype == torch.bfloat16:
+            total = a0.float() + a1.index_select(0, index1).float()
+            total += a2.index_select(0, index2).float()
+            return out.copy_(total.clamp_(min=0))
         torch.add(a0, a1.index_select(0, index1), out=out)
         out.add_(a2.index_select(0, index2))
         return out.clamp_(min=0)
-    a0, a1, a2 = a0.contiguous(), a1.contiguous(), a2.contiguous()
+    a0, a1, a2c = a0.contiguous(), a1.contiguous(), a2_native.contiguous()
     i1, i2 = index1.to(torch.int64).contiguous(), index2.to(torch.int64).contiguous()
     if not out.is_contiguous():
         raise ValueError("gather_add_relu: out must be contiguous")
@@ -709,7 +723,7 @@ def gather_add_relu(
         a0.data_ptr(),
         a1.data_ptr(),
         i1.data_ptr(),
-        a2.data_ptr(),
+        a2c.data_ptr(),
         i2.data_ptr(),
         out.data_ptr(),
         a0.shape[0],
@@ -764,19 +778,21 @@ def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
 def gather_add_relu_f32(
     a0: Tensor, a1: Tensor, index1: Tensor, a2: Tensor, index2: Tensor
 ) -> Tensor:
-    """``ReLU(a0 + a1[index1] + a2[index2])`` in fp32 from low-precision rows: ``(R, W)``.
+    """``ReLU(a0 + a1[index1] + a2[index2])`` in fp32 from bf16 ``a0``, ``a1``: ``(R, W)``.
 
     Args:
-        a0: ``(R, W)``; a1 ``(R1, W)``; a2 ``(R2, W)``; the same dtype; column slices (unit
-            column stride) are fine. bf16 CPU tensors run a native kernel; the sum is taken in
-            fp32 left to right and not rounded back.
+        a0: ``(R, W)``; a1 ``(R1, W)`` (bf16); a2 ``(R2, W)`` (bf16 or fp32); column slices
+            (unit column stride) are fine. CPU tensors run a native kernel; the sum is taken
+            in fp32 left to right and not rounded back.
         index1, index2: ``(R,)`` long row indices into a1 and a2.
     """
-    tensors = (a0, a1, a2)
+    a2f = a2.float() if a2.dtype == torch.bfloat16 else a2
     lib = (
         native_kernels()
-        if all(t.dtype == torch.bfloat16 and t.device.type == "cpu" for t in tensors)
-        and all(t.stride(1) == 1 for t in tensors)
+        if a0.dtype == torch.bfloat16
+        and a1.dtype == torch.bfloat16
+        and a2f.dtype == torch.float32
+        and all(t.device.type == "cpu" and t.stride(1) == 1 for t in (a0, a1, a2f))
         else None
     )
     if lib is None:
@@ -792,8 +808,8 @@ def gather_add_relu_f32(
         a1.data_ptr(),
         a1.stride(0),
         i1.data_ptr(),
-        a2.data_ptr(),
-        a2.stride(0),
+        a2f.data_ptr(),
+        a2f.stride(0),
         i2.data_ptr(),
         out.data_ptr(),
         rows,

@@ -727,15 +727,19 @@ def fast_pose(
         bf = torch.bfloat16
         w01p, w23, w4 = fw.low[0], fw.low[1], fw.low[2]
         w2s = fw.low[3:]
-        x01p, x23, f4 = x01p.to(bf), x23.to(bf), f4.to(bf)
+        x01p, x23 = x01p.to(bf), x23.to(bf)
+        # The level-2 term carries the folded biases and the one-hot column (large values):
+        # rounding it to bf16 was the largest remaining translation error with trained
+        # weights, and at N / 16 rows it is cheap in full precision.
+        w4 = fw.w4
     else:
         w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
         w2s = tuple(h.w2 for h in fw.heads)
     # First layers: W F = [f0 f1 p] W01p + gather1(A1) + gather2(A2), then ReLU. In bf16 the
-    # three terms are bf16 products, summed in fp32 and rounded once.
+    # first two terms are bf16 products and A2 is fp32, summed in fp32 and rounded once.
     cdtype = w01p.dtype
     a1 = x23 @ w23  # (B * N1, 3072)
-    a2 = (f4 @ w4).view(batch, count2, -1).add_(onehot_bias.to(cdtype).unsqueeze(1))
+    a2 = (f4 @ w4).view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
     a2 = a2.view(batch * count2, -1)
 
     rows_total = batch * count
