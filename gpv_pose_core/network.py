@@ -641,23 +641,32 @@ class _FirstLayer(NamedTuple):
     up2: Tensor
 
 
+#: Points whose bf16 second-layer value is within this fraction of the bf16 maximum (per object
+#: and channel) are recomputed in fp32: bf16 output rounding is at most 2^-8 relative, so the
+#: true maximum's point is among them unless the first layer's rounding moves it further.
+_REFINE_RELATIVE = 2.0**-7
+
+
 def _refined_max(
     second: Tensor, first: _FirstLayer, head: int, w2: Tensor, batch: int, count: int
 ) -> Tensor:
     """Max over points of a head's second layer, ``(B, C)`` in ``w2``'s dtype (fp32).
 
-    ``second (B * N, C)``, the low-precision (bf16) products, picks each object's and
-    channel's largest point; at that point the hidden activation is recomputed with its three
-    first-layer terms summed in fp32 (bf16 products, no bf16 rounding of the sum) and the
-    second layer taken with the fp32 weights ``w2 (1024, C)``. With partly trained weights
-    this halved the bf16 translation error (rounding the second layer's output before the max
-    was its largest source) and cut the rotation error 3x; the cost is one small product per
-    head (B * C rows). Where bf16 rounding makes points tie, the first of them is taken.
+    ``second (B * N, C)``, the low-precision (bf16) products, only nominates the candidate
+    points of each object and channel (within ``_REFINE_RELATIVE`` of its bf16 maximum;
+    about 2 per channel and 15 % of the points in all with trained weights). At those points
+    the hidden activation is recomputed with its three first-layer terms summed in fp32 (bf16
+    products, no bf16 rounding of the sum), the second layer is taken with the fp32 weights
+    ``w2 (1024, C)``, and the largest candidate value kept. Rounding the second layer's
+    output before the max, and picking the point from it alone, were the largest bf16 errors
+    with trained weights (several mm of translation: many points tie at bf16 resolution).
     """
     width = w2.shape[1]
-    # max() with indices: several times faster than argmax() over this axis for bf16 on CPU.
-    top = second.view(batch, count, width).max(dim=1)[1]  # (B, C)
-    rows = (top + (torch.arange(batch, device=top.device) * count).view(batch, 1)).reshape(-1)
+    low = second.view(batch * count, width).to(w2.dtype)
+    best = low.view(batch, count, width).amax(dim=1, keepdim=True)
+    mask = low.view(batch, count, width) >= best - best.abs() * _REFINE_RELATIVE
+    mask = mask.view(batch * count, width)
+    rows = mask.any(dim=1).nonzero()[:, 0]  # (U,) candidate points of any channel
     cols = slice(head * _HEAD_WIDTH, (head + 1) * _HEAD_WIDTH)
     a0 = torch.mm(first.x01p.index_select(0, rows), first.w01p[:, cols].contiguous())
     hidden = gcn3d.gather_add_relu_f32(
@@ -667,9 +676,10 @@ def _refined_max(
         first.a2[:, cols],
         first.up2.index_select(0, rows),
     ).to(w2.dtype)
-    # Row r belongs to channel r % C: take each row's dot product with its own channel.
-    w2t = w2.t().contiguous().unsqueeze(0)  # (1, C, 1024)
-    return hidden.view(batch, width, _HEAD_WIDTH).mul_(w2t).sum(dim=2)
+    values = torch.full_like(low, float("-inf"))
+    values.index_copy_(0, rows, hidden @ w2)
+    values.masked_fill_(~mask, float("-inf"))
+    return values.view(batch, count, width).amax(dim=1)
 
 
 def fast_pose(
