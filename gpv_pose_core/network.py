@@ -379,8 +379,10 @@ class GPVNet(nn.Module):
                 to the network's dtype for the computation, outputs in the points' dtype.
             category_index: ``(B,)`` long, zero-based category.
             precision: ``"fp32"`` (everything in the network's dtype) or ``"bf16"`` (the
-                heads' first- and second-layer products in bfloat16, their sums in fp32; kNN and
-                graph convolutions stay in the network's dtype).
+                heads' per-point first- and second-layer products in bfloat16 with fp32 sums;
+                the level-2 first-layer term, kNN and graph convolutions stay in the
+                network's dtype, and each head's max over points is recomputed in fp32 at the
+                candidate points the bf16 products nominate; see the module's notes).
 
         In training mode it returns the pose fields of the straightforward computation
         (BatchNorm then uses, and updates, batch statistics as in ``forward``). Runs without
@@ -454,11 +456,12 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 #   k-nearest selections (kNN, pooling neighbours, nearest pooled vertex) use the native
 #   ``gcn3d.smallest_k`` on the very distance tables the reference ranks with ``torch.topk``
 #   (the same selection; among exactly equal distances the lower index first).
-# ``precision="bf16"`` runs the head products (first and second layers) in bfloat16; kNN,
-# directions and the graph convolutions stay in the network's dtype. The max over points of
-# each second-layer channel is then refined (``_refined_max``): the bf16 products only pick
-# the point, whose value is recomputed with an fp32 sum of the first-layer terms and the
-# fp32 second-layer weights.
+# ``precision="bf16"`` runs the per-point head products (first and second layers) in
+# bfloat16; the level-2 first-layer term (which carries the folded biases and the one-hot
+# column), kNN, directions and the graph convolutions stay in the network's dtype. The max
+# over points of each second-layer channel is then refined (``_refined_max``): the bf16
+# products only nominate candidate points, whose values are recomputed with an fp32 sum of
+# the first-layer terms and the fp32 second-layer weights.
 #
 # Where the bf16 pose error comes from (random weights, 6 objects, 3 seeds; each source alone
 # made bf16 while the rest stays fp32, largest angle of r_y / r_x against fp32, degrees):
@@ -467,11 +470,11 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # (the second layer's input) 0.12-0.16, rounding the second layer's output before the max
 # 0.08-0.11, second-layer weights 0.04-0.08, level-1/2 inputs f2/f3 0.03-0.05 and f4 0.01-0.02;
 # all together 0.13-0.46. With partly trained weights (150 training steps) the rounding of the
-# second layer's output before the max dominated: alone 3.4 mm translation and 0.09 degrees
-# of the 4.4 mm / 0.16 degrees of everything; the refinement removes it together with the
-# second-layer weight and hidden rounding (emulated: 2.1 mm / 0.03 degrees; measured by
-# ``gpv-pose bench`` on 5 objects: 2.7 -> 1.4 mm, 1 object 0.34 -> 0.18 degrees). The torch CPU
-# matmul has no bf16-in / fp32-out form, so the first layer's partial products stay rounded.
+# second layer's output before the max dominated (alone 3.4 mm translation and 0.09 degrees
+# of the 4.4 mm / 0.16 degrees of everything), then the level-2 term f4 W4 + biases (1.7 mm).
+# Refining the max and keeping the level-2 term in fp32 leave, on the same clouds, 0.19 mm
+# and about 0.05 degrees (random weights: 0.08-0.12 degrees instead of 0.53). The torch CPU
+# matmul has no bf16-in / fp32-out form, so the per-point first-layer products stay rounded.
 # The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
 
 _HEAD_WIDTH = 1024
