@@ -473,7 +473,9 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # second layer's output before the max dominated (alone 3.4 mm translation and 0.09 degrees
 # of the 4.4 mm / 0.16 degrees of everything), then the level-2 term f4 W4 + biases (1.7 mm).
 # Refining the max and keeping the level-2 term in fp32 leave, on the same clouds, 0.19 mm
-# and about 0.05 degrees (random weights: 0.08-0.12 degrees instead of 0.53). The torch CPU
+# and about 0.05 degrees. ``gpv-pose bench`` (seeded random weights, 1 / 5 / 10 objects,
+# poses after rotation calibration) went from 0.82 / 0.68 / 0.44 to 0.44 / 0.30 / 0.40
+# degrees with translation and size within 0.6 mm. The torch CPU
 # matmul has no bf16-in / fp32-out form, so the per-point first-layer products stay rounded.
 # The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
 
@@ -679,10 +681,11 @@ def _refined_max(
         first.a2[:, cols],
         first.up2.index_select(0, rows),
     ).to(w2.dtype)
-    values = torch.full_like(low, float("-inf"))
-    values.index_copy_(0, rows, hidden @ w2)
-    values.masked_fill_(~mask, float("-inf"))
-    return values.view(batch, count, width).amax(dim=1)
+    values = (hidden @ w2).masked_fill_(~mask.index_select(0, rows), float("-inf"))  # (U, C)
+    owner = torch.div(rows, count, rounding_mode="floor").view(-1, 1).expand(-1, width)
+    pooled = torch.empty(batch, width, dtype=w2.dtype, device=w2.device)
+    # Every object and channel has at least its bf16 maximum among the candidates.
+    return pooled.scatter_reduce_(0, owner, values, reduce="amax", include_self=False)
 
 
 def fast_pose(
