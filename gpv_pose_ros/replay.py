@@ -786,9 +786,9 @@ def replay_live(
                 if node_alive is not None and not node_alive():
                     raise LiveReplayError("the node died during the replay")
                 stamp, _ = cdr_header(m.raw)
-                if restamp and offset_ns is None:
-                    offset_ns = time.time_ns() - stamp
                 if restamp:
+                    if offset_ns is None:
+                        offset_ns = time.time_ns() - stamp
                     publishers[m.topic].publish(cdr_with_stamp(m.raw, stamp + offset_ns))
                 else:
                     publishers[m.topic].publish(bytes(m.raw))

@@ -1,4 +1,4 @@
-"""Test-wide set-up: every test run gets its own ROS_DOMAIN_ID so parallel runs never cross-talk."""
+"""Test-wide set-up: each test run gets its own ROS_DOMAIN_ID so parallel runs never cross-talk."""
 
 from __future__ import annotations
 
