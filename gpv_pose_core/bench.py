@@ -123,6 +123,7 @@ class BenchReport:
     torch_interop_threads: int
     omp_wait_policy: str
     weights: str
+    num_points: int
     bf16_supported: bool
     native_kernels: str
     load_average_start: float | None = None
@@ -165,8 +166,10 @@ def make_scene(objects: int, seed: int = 0, max_tries: int = 40) -> tuple[Any, i
     return best
 
 
-def _load_weights(checkpoint: Path | None, device: str) -> tuple[GPVNet, str]:
+def _load_weights(checkpoint: Path | None, device: str) -> tuple[GPVNet, str, int]:
+    """The network, a description of its weights and the point count it was trained with."""
     from gpv_pose_core import checkpoints
+    from gpv_pose_core.estimator import checkpoint_num_points
 
     if checkpoint is None:
         default = checkpoints.default_checkpoint_path()
@@ -174,12 +177,14 @@ def _load_weights(checkpoint: Path | None, device: str) -> tuple[GPVNet, str]:
             checkpoint = default
     if checkpoint is None:
         torch.manual_seed(0)
-        return GPVNet().to(device).eval(), "random weights (no packaged model found)"
+        return (GPVNet().to(device).eval(), "random weights (no packaged model found)",
+                checkpoint_num_points({}))
     try:
         net = checkpoints.load_network(checkpoint, device=device)
+        trained_points = checkpoint_num_points(checkpoints.read_metadata(checkpoint))
     except (checkpoints.CheckpointError, OSError) as err:
         raise BenchError(f"cannot load checkpoint {checkpoint}: {err}") from None
-    return net.eval(), f"checkpoint {checkpoint}"
+    return net.eval(), f"checkpoint {checkpoint}", trained_points
 
 
 def _load_average() -> float | None:
@@ -250,6 +255,7 @@ def run_bench(
     include_reference: bool = True,
     scene_seed: int = 0,
     log: Any = None,
+    num_points: int | None = None,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -264,6 +270,8 @@ def run_bench(
         include_reference: also time the full forward (needed for the accuracy figures).
         scene_seed: first seed tried for the generated scenes.
         log: a text stream for progress lines (None: quiet).
+        num_points: points per object; None = the checkpoint's training point count (1028
+            for random weights and the authors' models).
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -288,7 +296,10 @@ def run_bench(
         bf16_ok = bool(torch.cuda.is_bf16_supported())
     else:
         bf16_ok = hardware.cpu_supports_amx_bf16()
-    net, weights = _load_weights(checkpoint, device)
+    net, weights, trained_points = _load_weights(checkpoint, device)
+    points_per_object = trained_points if num_points is None else int(num_points)
+    if points_per_object < 128:
+        raise BenchError(f"num_points must be >= 128, got {points_per_object}")
     if precision == "all":
         fast = ["fp32", "bf16"] if bf16_ok else ["fp32"]
     elif precision == "auto":
@@ -305,6 +316,7 @@ def run_bench(
         torch_interop_threads=torch.get_num_interop_threads(),
         omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "unset (libgomp default: active)"),
         weights=weights,
+        num_points=points_per_object,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         load_average_start=_load_average(),
@@ -326,6 +338,7 @@ def run_bench(
                 device=device,
                 precision="bf16" if prec == "bf16" else "fp32",
                 seed=seed,
+                num_points=points_per_object,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
@@ -382,7 +395,8 @@ def format_report(report: BenchReport) -> str:
     lines = [
         f"CPU: {report.cpu}",
         f"device: {report.device}; weights: {report.weights}; "
-        f"bf16 supported: {report.bf16_supported}; native kernels: {report.native_kernels}",
+        f"{report.num_points} points per object; bf16 supported: {report.bf16_supported}; "
+        f"native kernels: {report.native_kernels}",
         f"load average (1 min) at start / end: {report.load_average_start} / "
         f"{report.load_average_end}",
         f"torch threads: {report.torch_threads} (interop {report.torch_interop_threads}); "
@@ -444,6 +458,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="torch.set_num_threads before timing (default: torch's choice)",
     )
     parser.add_argument("--scene-seed", type=int, default=0, help="first scene seed tried")
+    parser.add_argument(
+        "--num-points",
+        type=int,
+        default=None,
+        help="points per object (default: the checkpoint's training point count; 1028 for "
+        "random weights)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -470,6 +491,7 @@ def run(args: argparse.Namespace) -> int:
             include_reference=not getattr(args, "no_reference", False),
             scene_seed=getattr(args, "scene_seed", 0),
             log=sys.stdout,
+            num_points=getattr(args, "num_points", None),
         )
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)

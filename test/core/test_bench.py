@@ -96,3 +96,16 @@ def test_hardware_flags_follow_proc_cpuinfo() -> None:
     desc = hardware.cpu_description()
     assert hardware.cpu_model_name() in desc
     assert ("AMX-BF16" in desc) == hardware.cpu_supports_amx_bf16()
+
+
+def test_bench_runs_a_checkpoint_at_its_training_point_count(tmp_path: Path) -> None:
+    from gpv_pose_core.checkpoints import save_checkpoint
+    from gpv_pose_core.network import GPVNet
+
+    ckpt = save_checkpoint(tmp_path / "m.safetensors", GPVNet(), {"num_points_train": 256})
+    report = bench.run_bench([1], iterations=1, warmup=0, precision="fp32", checkpoint=ckpt,
+                             include_reference=False)
+    assert report.num_points == 256
+    report = bench.run_bench([1], iterations=1, warmup=0, precision="fp32", checkpoint=ckpt,
+                             include_reference=False, num_points=512)
+    assert report.num_points == 512
