@@ -252,6 +252,10 @@ def symmetric_y_only(category_index: Tensor) -> Tensor:
     return table[category_index.long()]
 
 
+#: Smallest box extent ``recover_pose`` returns, metres (1 mm).
+MIN_SIZE_M = 1e-3
+
+
 def recover_pose(
     output: _PoseFields,
     category_index: Tensor,
@@ -270,8 +274,9 @@ def recover_pose(
 
     Returns:
         :class:`RecoveredPose` with ``rotation (B, 3, 3)``, ``translation (B, 3)`` (the
-        network's translation) and ``size = size_residual + mean_sizes_m[category_index]``,
-        all float32 (float64 for float64 input).
+        network's translation) and
+        ``size = max(size_residual + mean_sizes_m[category_index], MIN_SIZE_M)``, all float32
+        (float64 for float64 input).
     """
     category_index = torch.as_tensor(category_index, device=output.rot_y.device).long()
     batch = output.rot_y.shape[:-1]
@@ -295,4 +300,7 @@ def recover_pose(
     dtype = rotation.dtype
     translation = output.translation.to(dtype)
     size = output.size_residual.to(dtype) + mean_sizes_m.to(dtype)[category_index]
+    # A residual below minus the mean size would give a non-positive extent, which no box has:
+    # clamp to MIN_SIZE_M (the network is then far off; the size shows it, NaN stays NaN).
+    size = torch.clamp(size, min=MIN_SIZE_M)
     return RecoveredPose(rotation=rotation, translation=translation, size=size)

@@ -256,3 +256,15 @@ def test_recover_pose_translation_size_and_symmetry() -> None:
     np.testing.assert_allclose(pose_all.rotation.numpy()[:, :, 1], y_unit, atol=1e-12)
     with pytest.raises(GeometryError, match="category_index"):
         recover_pose(out, torch.tensor([0, 1, 2, 3, 4, 6]), torch.from_numpy(mean_sizes_m()))
+
+
+def test_recover_pose_never_returns_a_non_positive_size() -> None:
+    from gpv_pose_core.geometry import MIN_SIZE_M
+
+    y = torch.tensor([[0.0, 1.0, 0.0]] * 2)
+    x = torch.tensor([[1.0, 0.0, 0.0]] * 2)
+    conf = torch.full((2,), 0.5)
+    # Residuals of minus one metre: far below every mean size.
+    out = _pose_output(y, x, conf, conf, torch.zeros(2, 3), torch.full((2, 3), -1.0))
+    pose = recover_pose(out, torch.tensor([0, 4]), torch.from_numpy(mean_sizes_m()))
+    np.testing.assert_allclose(pose.size.numpy(), MIN_SIZE_M)
