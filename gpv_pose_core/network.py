@@ -650,6 +650,8 @@ class _FirstLayer(NamedTuple):
 #: and channel) are recomputed in fp32: bf16 output rounding is at most 2^-8 relative, so the
 #: true maximum's point is among them unless the first layer's rounding moves it further.
 _REFINE_RELATIVE = 2.0**-7
+#: Row bucket of the refinement's bf16 product (bounded number of product shapes).
+_REFINE_ROW_BUCKET = 256
 
 
 def _refined_max(
@@ -673,7 +675,14 @@ def _refined_max(
     mask = mask.view(batch * count, width)
     rows = mask.any(dim=1).nonzero()[:, 0]  # (U,) candidate points of any channel
     cols = slice(head * _HEAD_WIDTH, (head + 1) * _HEAD_WIDTH)
-    a0 = torch.mm(first.x01p.index_select(0, rows), first.w01p[:, cols].contiguous())
+    # The candidate count U changes every call; oneDNN keeps a primitive (and the allocator a
+    # block) per product shape, so the bf16 product runs on U rounded up to a bucket of rows
+    # (repeating the first row) to keep the number of shapes, and the memory, bounded.
+    used = rows.shape[0]
+    padded = -(-used // _REFINE_ROW_BUCKET) * _REFINE_ROW_BUCKET
+    product_rows = rows if padded == used else torch.cat([rows, rows[:1].expand(padded - used)])
+    a0 = torch.mm(first.x01p.index_select(0, product_rows),
+                  first.w01p[:, cols].contiguous())[:used]
     hidden = gcn3d.gather_add_relu_f32(
         a0,
         first.a1[:, cols],
