@@ -260,6 +260,9 @@ def calibrated_rotation(rot_y: Tensor, rot_x: Tensor, conf_y: Tensor, conf_x: Te
     its share in the plane of both (axis ``r_x x r_y``) so that they become perpendicular. The
     matrix is built y first: ``y = r_y'``, ``z = normalise(r_x' x y)``, ``x = y x z``.
     Differentiable; finite for zero or parallel inputs (then the result need not be a rotation).
+    This is the training twin of :func:`gpv_pose_core.geometry.calibrate_rotation` (tested to
+    agree with it): inference's version guarantees a proper rotation for every input through
+    fallbacks whose gradients are not finite at degenerate inputs, which training cannot have.
 
     Args:
         rot_y, rot_x: ``(B, 3)`` predicted object y and x axes (camera frame).
