@@ -345,6 +345,12 @@ def main(args: list[str] | None = None) -> int:
     except (ParameterError, ParameterException, CheckpointError, EstimatorInputError) as err:
         get_logger(NODE_NAME).fatal(f"cannot start: {type(err).__name__}: {err}")
         code = 1
+    except Exception:
+        # SIGINT/SIGTERM shut the context down from the signal handler; if that lands while the
+        # executor builds its wait set, spin raises RCLError ("context is not valid") instead
+        # of ExternalShutdownException. With the context shut down that is a clean stop.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

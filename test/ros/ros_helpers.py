@@ -98,6 +98,8 @@ def _param_text(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(f'"{v}"' if isinstance(v, str) else str(v) for v in value) + "]"
+    if value == "":
+        return "''"  # rcl parses override values as YAML; `name:=` alone is a parse error
     return str(value)
 
 
