@@ -26,7 +26,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor
@@ -41,6 +41,7 @@ from gpv_pose_core.box_planes import (
     point_plane_distance,
 )
 from gpv_pose_core.loss_targets import LossTargets
+from gpv_pose_core.network import GPVOutput
 from gpv_pose_core.symmetry import pose_symmetric_points
 
 __all__ = [
@@ -624,22 +625,9 @@ def _check_output(output: _Prediction, targets: LossTargets) -> None:
             )
 
 
-class _Fields(NamedTuple):
-    rot_y: Tensor
-    rot_x: Tensor
-    conf_y: Tensor
-    conf_x: Tensor
-    translation: Tensor
-    size_residual: Tensor
-    recon: Tensor
-    face_normal: Tensor
-    face_distance: Tensor
-    face_confidence: Tensor
-
-
-def _in_dtype(output: _Prediction, dtype: torch.dtype) -> _Fields:
+def _in_dtype(output: _Prediction, dtype: torch.dtype) -> GPVOutput:
     """The output fields in the targets' dtype (e.g. bf16 autocast outputs -> fp32)."""
-    return _Fields(*(getattr(output, name).to(dtype) for name in _Fields._fields))
+    return GPVOutput(*(getattr(output, name).to(dtype) for name in GPVOutput._fields))
 
 
 def compute_losses(
