@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -149,16 +148,14 @@ def rotation_error_deg(
     axes (``R[:, 1]``); otherwise the geodesic angle ``arccos((trace(R_p R_g^T) - 1) / 2)``.
     Both ``(3, 3)`` rotations map object to camera coordinates.
     """
+    from gpv_pose_core.nocs_metrics import pose_errors
+
     cid = category_by_name(category).id
-    r_pred = np.asarray(r_pred, dtype=np.float64)
-    r_gt = np.asarray(r_gt, dtype=np.float64)
-    if is_rotationally_symmetric(cid, True if handle_visible is None else handle_visible):
-        y_p = r_pred[:, 1] / np.linalg.norm(r_pred[:, 1])
-        y_g = r_gt[:, 1] / np.linalg.norm(r_gt[:, 1])
-        cos = float(np.dot(y_p, y_g))
-    else:
-        cos = (float(np.trace(r_pred @ r_gt.T)) - 1.0) / 2.0
-    return math.degrees(math.acos(min(1.0, max(-1.0, cos))))
+    y_only = is_rotationally_symmetric(cid, True if handle_visible is None else handle_visible)
+    transforms = np.tile(np.eye(4), (2, 1, 1))
+    transforms[0, :3, :3] = r_pred
+    transforms[1, :3, :3] = r_gt
+    return float(pose_errors(transforms[:1], transforms[1:], np.array([y_only]))[0, 0, 0])
 
 
 @dataclass(frozen=True)
