@@ -5,7 +5,7 @@ STAMP := $(VENV)/.gpv-pose-installed
 # A fresh ROS domain per make invocation, so parallel runs and leftover nodes never cross-talk.
 export ROS_DOMAIN_ID ?= $(shell python3 -c "import random; print(random.randint(1, 101))")
 
-.PHONY: setup demo test test-slow lint bench bench-node clean
+.PHONY: setup demo test lint bench bench-node clean
 
 setup: $(STAMP)
 
@@ -26,9 +26,6 @@ lint: setup
 
 test: lint
 	$(BIN)/python -m pytest -m "not slow" -q
-
-test-slow: setup
-	$(BIN)/python -m pytest -m slow -q
 
 bench: setup
 	$(BIN)/gpv-pose bench
