@@ -50,6 +50,9 @@ __all__ = [
     "gather_add_relu_f32",
     "native_kernels",
     "native_kernels_status",
+    "knn",
+    "max_candidates",
+    "pair_dots",
     "smallest_k",
 ]
 
@@ -311,7 +314,11 @@ def graph_conv_rows(
 _NATIVE_SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
+#ifdef __AVX512F__
+#include <immintrin.h>
+#endif
 
 static inline float bf16_to_f32(uint16_t h) {
     uint32_t u = (uint32_t)h << 16;
@@ -432,25 +439,6 @@ static inline void surface_block(const float *d, int64_t k, const float *u0, con
     for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
 }
 
-static inline void graph_block(const float *d, const int64_t *ix, int64_t k,
-                               const float *support, int64_t ld_support, const float *u0,
-                               const float *u1, const float *u2, float *acc) {
-    float a[GPV_WB];
-    for (int w = 0; w < GPV_WB; ++w) a[w] = -INFINITY;
-    for (int64_t j = 0; j < k; ++j) {
-        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-        const float *row = support + ix[j] * ld_support;
-        #pragma omp simd
-        for (int w = 0; w < GPV_WB; ++w) {
-            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
-            t = t > 0.0f ? t : 0.0f;
-            float p = t * row[w];
-            a[w] = p > a[w] ? p : a[w];
-        }
-    }
-    for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
-}
-
 void gpv_surface_rows(const float *dirs, const float *units, float *out, int64_t rows,
                       int64_t k, int64_t width, int64_t s_num, int threads) {
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
@@ -472,6 +460,25 @@ void gpv_surface_rows(const float *dirs, const float *units, float *out, int64_t
         }
         finish_row(acc, out + r * c_num, c_num, s_num, 1);
     }
+}
+
+static inline void graph_block(const float *d, const int64_t *ix, int64_t k,
+                               const float *support, int64_t ld_support, const float *u0,
+                               const float *u1, const float *u2, float *acc) {
+    float a[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) a[w] = -INFINITY;
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        const float *row = support + ix[j] * ld_support;
+        #pragma omp simd
+        for (int w = 0; w < GPV_WB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            t = t > 0.0f ? t : 0.0f;
+            float p = t * row[w];
+            a[w] = p > a[w] ? p : a[w];
+        }
+    }
+    for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
 }
 
 void gpv_graph_rows(const float *dirs, const int64_t *index, const float *support,
@@ -503,6 +510,101 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
     }
 }
 
+/* gpv_graph_rows with bf16 support features (widened exactly, products and maxima in fp32):
+   AVX-512 only (16 columns per vector, GPV_WB columns per block); elsewhere the caller
+   widens to fp32 and uses gpv_graph_rows. Returns 0 when not built with AVX-512. */
+int gpv_graph_rows_bf16(const float *dirs, const int64_t *index, const uint16_t *support,
+                        int64_t ld_support, const float *units, float *out, int64_t rows,
+                        int64_t k, int64_t width, int64_t s_num, int threads) {
+#ifdef __AVX512F__
+    if (width % GPV_WB != 0) return 0;
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        const int64_t *ix = index + r * k;
+        for (int64_t w0 = 0; w0 < width; w0 += GPV_WB) {
+            __m512 a0 = _mm512_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
+            const __m512 zero = _mm512_setzero_ps();
+            for (int64_t j = 0; j < k; ++j) {
+                const __m512 d0 = _mm512_set1_ps(d[3 * j]), d1 = _mm512_set1_ps(d[3 * j + 1]);
+                const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
+                const uint16_t *row = support + ix[j] * ld_support + w0;
+#define GPV_BF16_STEP(ACC, OFF)                                                              \
+                {                                                                            \
+                    __m512 t = _mm512_mul_ps(d0, _mm512_loadu_ps(u0 + w0 + OFF));            \
+                    t = _mm512_fmadd_ps(d1, _mm512_loadu_ps(u1 + w0 + OFF), t);              \
+                    t = _mm512_fmadd_ps(d2, _mm512_loadu_ps(u2 + w0 + OFF), t);              \
+                    t = _mm512_max_ps(t, zero);                                              \
+                    __m256i h = _mm256_loadu_si256((const __m256i *)(row + OFF));            \
+                    __m512 f = _mm512_castsi512_ps(                                          \
+                        _mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));                    \
+                    ACC = _mm512_max_ps(ACC, _mm512_mul_ps(t, f));                           \
+                }
+                GPV_BF16_STEP(a0, 0)
+                GPV_BF16_STEP(a1, 16)
+                GPV_BF16_STEP(a2, 32)
+                GPV_BF16_STEP(a3, 48)
+#undef GPV_BF16_STEP
+            }
+            _mm512_storeu_ps(acc + w0, a0);
+            _mm512_storeu_ps(acc + w0 + 16, a1);
+            _mm512_storeu_ps(acc + w0 + 32, a2);
+            _mm512_storeu_ps(acc + w0 + 48, a3);
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 0);
+    }
+    return 1;
+#else
+    (void)dirs; (void)index; (void)support; (void)ld_support; (void)units; (void)out;
+    (void)rows; (void)k; (void)width; (void)s_num; (void)threads;
+    return 0;
+#endif
+}
+
+/* Candidates of a max over points: second holds batch clouds of count rows of width bf16
+   values; per cloud and column the maximum m (in fp32), and mask[r * width + c] = 1 where
+   the value is >= m - |m| * rel (computed in fp32), else 0. */
+void gpv_max_candidates_bf16(const uint16_t *second, int64_t batch, int64_t count,
+                             int64_t width, float rel, uint8_t *mask, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t b = 0; b < batch; ++b) {
+        const uint16_t *x = second + b * count * width;
+        uint8_t *m = mask + b * count * width;
+        float best[width], lim[width];
+        for (int64_t c = 0; c < width; ++c) best[c] = -INFINITY;
+        for (int64_t r = 0; r < count; ++r) {
+            #pragma omp simd
+            for (int64_t c = 0; c < width; ++c) {
+                const float v = bf16_to_f32(x[r * width + c]);
+                best[c] = v > best[c] ? v : best[c];
+            }
+        }
+        for (int64_t c = 0; c < width; ++c) lim[c] = best[c] - fabsf(best[c]) * rel;
+        for (int64_t r = 0; r < count; ++r) {
+            #pragma omp simd
+            for (int64_t c = 0; c < width; ++c)
+                m[r * width + c] = bf16_to_f32(x[r * width + c]) >= lim[c];
+        }
+    }
+}
+
+/* out[p] = dot(a[ia[p]], b[ib[p]]) over width fp32 values (row strides lda, ldb). */
+void gpv_pair_dots(const float *a, int64_t lda, const int64_t *ia, const float *b,
+                   int64_t ldb, const int64_t *ib, int64_t pairs, int64_t width, float *out,
+                   int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t p = 0; p < pairs; ++p) {
+        const float *x = a + ia[p] * lda, *y = b + ib[p] * ldb;
+        float total = 0.0f;
+        #pragma omp simd reduction(+:total)
+        for (int64_t w = 0; w < width; ++w) total += x[w] * y[w];
+        out[p] = total;
+    }
+}
+
 /* The k smallest entries of selected rows of a distance table, nearest first.
    dist: rows of n floats (row stride ld); sel[r] = row of dist to scan; out[r * k ...] gets
    the column indices. Blocks of 16 columns are first compared with the current k-th value at
@@ -523,40 +625,150 @@ static inline void insert_sorted(float *best, int64_t *idx, int64_t k, float v, 
     idx[p] = c;
 }
 
+/* The k smallest of row[0 .. n) into idx (nearest first); returns 0 where the answer could
+   depend on how equal distances are ordered, or the row could not be filled (see above). */
+#define GPV_LANES 32
+
+static inline int select_k(const float *row, int64_t n, int64_t k, int64_t *idx) {
+    float best[k];
+    for (int64_t i = 0; i < k; ++i) { best[i] = INFINITY; idx[i] = -1; }
+    /* Bound: the k-th smallest of the GPV_LANES column minima of the row read as
+       (n / GPV_LANES, GPV_LANES) (distinct entries, so at least k entries are <= it and
+       every one of the k smallest is too). Entries above the bound are skipped; the rest
+       are visited in column order exactly as without the bound, so the selection is the
+       same, with few scalar steps. */
+    float bound = INFINITY;
+    if (k <= GPV_LANES && n >= 4 * GPV_LANES) {
+        float lane[GPV_LANES];
+        for (int w = 0; w < GPV_LANES; ++w) lane[w] = row[w];
+        for (int64_t c = GPV_LANES; c + GPV_LANES <= n; c += GPV_LANES) {
+            #pragma omp simd
+            for (int w = 0; w < GPV_LANES; ++w)
+                lane[w] = row[c + w] < lane[w] ? row[c + w] : lane[w];
+        }
+        float mins[k];
+        for (int64_t i = 0; i < k; ++i) mins[i] = INFINITY;
+        for (int w = 0; w < GPV_LANES; ++w) {
+            const float m = lane[w];
+            if (m < mins[k - 1]) {
+                int64_t q = k - 1;
+                while (q > 0 && mins[q - 1] > m) { mins[q] = mins[q - 1]; --q; }
+                mins[q] = m;
+            }
+        }
+        if (mins[k - 1] == mins[k - 1]) bound = mins[k - 1];  /* NaN: no bound */
+    }
+    float worst = INFINITY;
+    int64_t c0 = 0;
+#ifdef __AVX512F__
+    const __m512 vbound = _mm512_set1_ps(bound);
+    for (; c0 + 16 <= n; c0 += 16) {
+        const __m512 v = _mm512_loadu_ps(row + c0);
+        unsigned m = _mm512_cmp_ps_mask(v, vbound, _CMP_LE_OQ) &
+                     _mm512_cmp_ps_mask(v, _mm512_set1_ps(worst), _CMP_LT_OQ);
+        while (m) {
+            const int w = __builtin_ctz(m);
+            m &= m - 1;
+            const float x = row[c0 + w];
+            if (x < worst) {
+                insert_sorted(best, idx, k, x, c0 + w);
+                worst = best[k - 1];
+            }
+        }
+    }
+#else
+    for (; c0 + 16 <= n; c0 += 16) {
+        int any = 0;
+        #pragma omp simd reduction(|:any)
+        for (int w = 0; w < 16; ++w) any |= (row[c0 + w] < worst) & (row[c0 + w] <= bound);
+        if (!any) continue;
+        for (int w = 0; w < 16; ++w) {
+            const float v = row[c0 + w];
+            if (v < worst) {
+                insert_sorted(best, idx, k, v, c0 + w);
+                worst = best[k - 1];
+            }
+        }
+    }
+#endif
+    for (; c0 < n; ++c0) {
+        const float v = row[c0];
+        if (v < worst) {
+            insert_sorted(best, idx, k, v, c0);
+            worst = best[k - 1];
+        }
+    }
+    int64_t within = 0;
+    #pragma omp simd reduction(+:within)
+    for (int64_t c = 0; c < n; ++c) within += row[c] <= worst;
+    return !(within != k || (k > 1 && best[0] == best[1]));
+}
+
 void gpv_smallest_k(const float *dist, int64_t ld, const int64_t *sel, int64_t rows,
                     int64_t n, int64_t k, int64_t *out, int threads) {
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
-        const float *row = dist + sel[r] * ld;
-        float best[k];
         int64_t *idx = out + r * k;
-        for (int64_t i = 0; i < k; ++i) { best[i] = INFINITY; idx[i] = -1; }
-        float worst = INFINITY;
-        int64_t c0 = 0;
-        for (; c0 + 16 <= n; c0 += 16) {
-            int any = 0;
-            #pragma omp simd reduction(|:any)
-            for (int w = 0; w < 16; ++w) any |= row[c0 + w] < worst;
-            if (!any) continue;
-            for (int w = 0; w < 16; ++w) {
-                const float v = row[c0 + w];
-                if (v < worst) {
-                    insert_sorted(best, idx, k, v, c0 + w);
-                    worst = best[k - 1];
-                }
-            }
+        if (!select_k(dist + sel[r] * ld, n, k, idx)) idx[k - 1] = -1;
+    }
+}
+
+/* Squared distances from target row `flat` (flat index b * n_target + i into target
+   (B * n_target, 3)) to the n_source points of cloud b (source_soa: per cloud 3 rows x, y, z
+   of n_source values), in the reference's arithmetic: inner = fma(t2, s2, fma(t1, s1,
+   t0 * s0)) (the order torch.bmm takes for 3-term products; the caller checks it once with
+   gpv_dist_rows); self_mode: (-2 * inner + s_sq[j]) + t_sq[i], else (s_sq[j] + t_sq[i]) -
+   2 * inner. Doubling is exact, so contraction to an FMA cannot change either sum. */
+static inline void dist_row(const float *target, const float *t_sq, int64_t flat,
+                            int64_t n_target, const float *source_soa, const float *s_sq,
+                            int64_t n_source, int self_mode, float *row) {
+    const int64_t b = flat / n_target;
+    const float t0 = target[3 * flat], t1 = target[3 * flat + 1], t2 = target[3 * flat + 2];
+    const float tq = t_sq[flat];
+    const float *sx = source_soa + b * 3 * n_source, *sy = sx + n_source, *sz = sy + n_source;
+    const float *sq = s_sq + b * n_source;
+    if (self_mode) {
+        #pragma omp simd
+        for (int64_t j = 0; j < n_source; ++j) {
+            const float inner = fmaf(t2, sz[j], fmaf(t1, sy[j], t0 * sx[j]));
+            row[j] = (-2.0f * inner + sq[j]) + tq;
         }
-        for (; c0 < n; ++c0) {
-            const float v = row[c0];
-            if (v < worst) {
-                insert_sorted(best, idx, k, v, c0);
-                worst = best[k - 1];
-            }
+    } else {
+        #pragma omp simd
+        for (int64_t j = 0; j < n_source; ++j) {
+            const float inner = fmaf(t2, sz[j], fmaf(t1, sy[j], t0 * sx[j]));
+            row[j] = (sq[j] + tq) - 2.0f * inner;
         }
-        int64_t within = 0;
-        #pragma omp simd reduction(+:within)
-        for (int64_t c = 0; c < n; ++c) within += row[c] <= worst;
-        if (within != k || (k > 1 && best[0] == best[1])) idx[k - 1] = -1;
+    }
+}
+
+/* The distance rows of sel into out (rows x n_source): lets the caller check once that they
+   equal the torch tables bit for bit before trusting gpv_knn. */
+void gpv_dist_rows(const float *target, const float *t_sq, const int64_t *sel, int64_t rows,
+                   int64_t n_target, const float *source_soa, const float *s_sq,
+                   int64_t n_source, int self_mode, float *out) {
+    for (int64_t r = 0; r < rows; ++r)
+        dist_row(target, t_sq, sel[r], n_target, source_soa, s_sq, n_source, self_mode,
+                 out + r * n_source);
+}
+
+/* Fused distances + selection (gpv_smallest_k on dist_row): the (B, V, V) distance table
+   is never written to memory. */
+void gpv_knn(const float *target, const float *t_sq, const int64_t *sel, int64_t rows,
+             int64_t n_target, const float *source_soa, const float *s_sq, int64_t n_source,
+             int64_t k, int self_mode, int64_t *out, int threads) {
+    #pragma omp parallel num_threads(threads)
+    {
+        float *row = (float *)malloc((size_t)n_source * sizeof(float));
+        #pragma omp for schedule(static)
+        for (int64_t r = 0; r < rows; ++r) {
+            int64_t *idx = out + r * k;
+            if (row == NULL) { idx[k - 1] = -1; continue; }
+            dist_row(target, t_sq, sel[r], n_target, source_soa, s_sq, n_source, self_mode,
+                     row);
+            if (!select_k(row, n_source, k, idx)) idx[k - 1] = -1;
+        }
+        free(row);
     }
 }
 """
@@ -634,12 +846,22 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_surface_rows.restype = None
     lib.gpv_graph_rows.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_graph_rows.restype = None
+    lib.gpv_graph_rows_bf16.argtypes = lib.gpv_graph_rows.argtypes
+    lib.gpv_graph_rows_bf16.restype = c_int
     lib.gpv_gather_add_relu_bf16_f32.argtypes = [
         ptr, i64, ptr, i64, ptr, ptr, i64, ptr, ptr, i64, i64, c_int
     ]
     lib.gpv_gather_add_relu_bf16_f32.restype = None
     lib.gpv_smallest_k.argtypes = [ptr, i64, ptr, i64, i64, i64, ptr, c_int]
     lib.gpv_smallest_k.restype = None
+    lib.gpv_knn.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, i64, c_int, ptr, c_int]
+    lib.gpv_knn.restype = None
+    lib.gpv_max_candidates_bf16.argtypes = [ptr, i64, i64, i64, ctypes.c_float, ptr, c_int]
+    lib.gpv_max_candidates_bf16.restype = None
+    lib.gpv_pair_dots.argtypes = [ptr, i64, ptr, ptr, i64, ptr, i64, i64, ptr, c_int]
+    lib.gpv_pair_dots.restype = None
+    lib.gpv_dist_rows.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, c_int, ptr]
+    lib.gpv_dist_rows.restype = None
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
@@ -775,6 +997,135 @@ def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
     return out.view(batch, -1, k)
 
 
+def _knn_operands(
+    target: Tensor, source: Tensor, rows: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Contiguous operands of the native kNN: target, its squared norms, selected flat rows,
+    source as per-cloud coordinate rows ``(B, 3, V2)`` and its squared norms."""
+    batch, count, _ = target.shape
+    t = target.contiguous()
+    base = torch.arange(batch, device=t.device).view(batch, 1) * count
+    local = torch.arange(count, device=t.device) if rows is None else rows.to(torch.int64)
+    sel = (base + local.view(1, -1)).reshape(-1).contiguous()
+    return (
+        t,
+        torch.sum(t**2, dim=2).contiguous(),
+        sel,
+        source.transpose(1, 2).contiguous(),
+        torch.sum(source**2, dim=2).contiguous(),
+    )
+
+
+def _torch_sq_dist(target: Tensor, source: Tensor, same: bool) -> Tensor:
+    return _pairwise_sq_dist_self(source) if same else cross_sq_dist(target, source)
+
+
+_knn_exact: bool | None = None  # does the native distance arithmetic equal torch's here?
+
+
+def _native_knn_exact(lib: ctypes.CDLL) -> bool:
+    """Check once, bit for bit, that the native distance rows equal the torch tables (both
+    modes, odd sizes, mixed magnitudes); otherwise ``knn`` keeps the torch tables."""
+    global _knn_exact
+    if _knn_exact is None:
+        gen = torch.Generator().manual_seed(1234)
+        cloud = torch.randn(2, 203, 3, generator=gen) * torch.tensor([0.05, 0.3, 2.0])
+        other = cloud[:, torch.randperm(203, generator=gen)[:37], :] + 1e-3
+        ok = True
+        for target, source, same in ((cloud, cloud, True), (cloud, other, False)):
+            t, t_sq, sel, soa, s_sq = _knn_operands(target, source, None)
+            got = torch.empty(sel.shape[0], source.shape[1])
+            lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0],
+                              target.shape[1], soa.data_ptr(), s_sq.data_ptr(),
+                              source.shape[1], int(same), got.data_ptr())
+            want = _torch_sq_dist(target, source, same).reshape(-1, source.shape[1])
+            ok = ok and torch.equal(got, want)
+        _knn_exact = ok
+    return _knn_exact
+
+
+def knn(
+    target: Tensor, source: Tensor, k: int, rows: Tensor | None = None, *, same: bool
+) -> Tensor:
+    """Indices ``(B, R, k)`` of the ``k`` nearest ``source`` vertices of each ``target``
+    vertex (nearest first): ``smallest_k`` of the reference's distance table, the vertex
+    itself included when ``same``.
+
+    Args:
+        target: ``(B, V1, 3)``; with ``same=True`` it must be ``source`` itself.
+        source: ``(B, V2, 3)``.
+        k: how many; ``k <= V2``.
+        rows: ``(R,)`` long subset of target vertices shared by the batch (None: all).
+        same: distances as ``_pairwise_sq_dist_self`` (True) or ``cross_sq_dist`` (False).
+
+    On fp32 CPU tensors a native kernel computes each distance row in the reference's
+    arithmetic (checked once, bit for bit, against the torch tables) and selects from it,
+    without a ``(B, V1, V2)`` table; rows with ties fall back as in ``smallest_k``. Anything
+    else builds the torch table.
+    """
+    batch, _, _ = target.shape
+    width = source.shape[1]
+    lib = native_kernels() if _native_ok(target, source) and k <= width else None
+    if lib is None or not _native_knn_exact(lib):
+        return smallest_k(_torch_sq_dist(target, source, same), k, rows)
+    t, t_sq, sel, soa, s_sq = _knn_operands(target, source, rows)
+    out = torch.empty(sel.shape[0], k, dtype=torch.int64)
+    lib.gpv_knn(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0], target.shape[1],
+                soa.data_ptr(), s_sq.data_ptr(), width, k, int(same), out.data_ptr(),
+                torch.get_num_threads())
+    flagged = out[:, -1] < 0
+    if bool(flagged.any()):
+        # Ties (or NaN): torch.topk decides these rows, on their distance rows (equal to the
+        # reference table's, as checked above).
+        again = flagged.nonzero()[:, 0]
+        rows_again = sel.index_select(0, again).contiguous()
+        table = torch.empty(rows_again.shape[0], width)
+        lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), rows_again.data_ptr(),
+                          rows_again.shape[0], target.shape[1], soa.data_ptr(), s_sq.data_ptr(),
+                          width, int(same), table.data_ptr())
+        out[again] = torch.topk(table, k=k, dim=-1, largest=False)[1]
+    return out.view(batch, -1, k)
+
+
+def max_candidates(values: Tensor, batch: int, rel: float) -> Tensor:
+    """Bool mask ``(B * N, C)`` of the entries of ``values (B * N, C)`` (B clouds of N rows)
+    within ``rel * |max|`` of their cloud and column's maximum (``v >= m - |m| * rel`` in
+    fp32). Native for contiguous bf16 CPU tensors."""
+    rows, width = values.shape
+    lib = (
+        native_kernels()
+        if values.dtype == torch.bfloat16 and values.device.type == "cpu"
+        and values.is_contiguous()
+        else None
+    )
+    if lib is None:
+        v = values.float().view(batch, rows // batch, width)
+        best = v.amax(dim=1, keepdim=True)
+        return (v >= best - best.abs() * rel).view(rows, width)
+    mask = torch.empty(rows, width, dtype=torch.bool)
+    lib.gpv_max_candidates_bf16(values.data_ptr(), batch, rows // batch, width, rel,
+                                mask.data_ptr(), torch.get_num_threads())
+    return mask
+
+
+def pair_dots(a: Tensor, index_a: Tensor, b: Tensor, index_b: Tensor) -> Tensor:
+    """``out[p] = a[index_a[p]] . b[index_b[p]]``: ``(P,)`` from fp32 ``a (Ra, W)``,
+    ``b (Rb, W)`` (unit column stride). Native on CPU; torch otherwise."""
+    lib = (
+        native_kernels()
+        if _native_ok(a, b) and a.stride(1) == 1 and b.stride(1) == 1
+        else None
+    )
+    if lib is None:
+        return (a.index_select(0, index_a) * b.index_select(0, index_b)).sum(dim=1)
+    ia, ib = index_a.to(torch.int64).contiguous(), index_b.to(torch.int64).contiguous()
+    out = torch.empty(ia.shape[0], dtype=torch.float32)
+    lib.gpv_pair_dots(a.data_ptr(), a.stride(0), ia.data_ptr(), b.data_ptr(), b.stride(0),
+                      ib.data_ptr(), ia.shape[0], a.shape[1], out.data_ptr(),
+                      torch.get_num_threads())
+    return out
+
+
 def gather_add_relu_f32(
     a0: Tensor, a1: Tensor, index1: Tensor, a2: Tensor, index2: Tensor
 ) -> Tensor:
@@ -836,11 +1187,21 @@ def graph_rows(
     support_unit: Tensor,
     support_num: int,
 ) -> Tensor:
-    """``graph_conv_rows``, on the native kernel when it applies (see above)."""
-    lib = native_kernels() if _native_ok(directions, support_features, support_unit) else None
+    """``graph_conv_rows``, on the native kernel when it applies (see above).
+
+    ``support_features`` may be fp32 or bf16 (bf16 values are widened exactly and the
+    products and maxima taken in fp32); directions, units and the result are fp32.
+    """
+    low = support_features.dtype == torch.bfloat16 and support_features.device.type == "cpu"
+    ok = _native_ok(directions, support_unit) and (low or _native_ok(support_features))
+    lib = native_kernels() if ok else None
     if lib is None:
         return graph_conv_rows(
-            directions, row_index, support_features.contiguous(), support_unit, support_num
+            directions,
+            row_index,
+            support_features.to(directions.dtype).contiguous(),
+            support_unit,
+            support_num,
         )
     if support_features.stride(1) != 1:
         support_features = support_features.contiguous()
@@ -882,12 +1243,12 @@ def graph_conv_rows_native(
     support_num: int,
     lib: ctypes.CDLL,
 ) -> Tensor:
-    """``graph_conv_rows`` with the native kernel; ``support_features`` may be a column slice
-    (rows contiguous, any row stride)."""
+    """``graph_conv_rows`` with the native kernel; ``support_features`` (fp32 or bf16) may be
+    a column slice (rows contiguous, any row stride)."""
     rows, k, _ = directions.shape
     width = support_unit.shape[1]
     out = directions.new_empty(rows, width // support_num)
-    lib.gpv_graph_rows(
+    args = (
         directions.data_ptr(),
         row_index.data_ptr(),
         support_features.data_ptr(),
@@ -900,4 +1261,11 @@ def graph_conv_rows_native(
         support_num,
         torch.get_num_threads(),
     )
+    if support_features.dtype == torch.bfloat16:
+        if lib.gpv_graph_rows_bf16(*args):
+            return out
+        return graph_conv_rows_native(
+            directions, row_index, support_features.float(), support_unit, support_num, lib
+        )
+    lib.gpv_graph_rows(*args)
     return out

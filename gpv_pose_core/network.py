@@ -453,15 +453,19 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 #   heads' second layers so that the (rows, 3072) activations stay in cache.
 # - on CPU in fp32 the surface/graph convolutions and the heads' gather-add-ReLU run as fused C
 #   loops (``gcn3d.native_kernels``, built at first use; torch fallback otherwise), and the
-#   k-nearest selections (kNN, pooling neighbours, nearest pooled vertex) use the native
-#   ``gcn3d.smallest_k`` on the very distance tables the reference ranks with ``torch.topk``
-#   (the same selection; among exactly equal distances the lower index first).
-# ``precision="bf16"`` runs the per-point head products (first and second layers) in
-# bfloat16; the level-2 first-layer term (which carries the folded biases and the one-hot
-# column), kNN, directions and the graph convolutions stay in the network's dtype. The max
-# over points of each second-layer channel is then refined (``_refined_max``): the bf16
-# products only nominate candidate points, whose values are recomputed with an fp32 sum of
-# the first-layer terms and the fp32 second-layer weights.
+#   k-nearest selections (kNN, pooling neighbours, nearest pooled vertex) use ``gcn3d.knn``:
+#   each distance row computed natively in the reference's arithmetic (checked bit for bit
+#   against the torch table once per process) and selected from at once, never a (B, V, V)
+#   table (the same selection as ``torch.topk``; ties go to ``torch.topk``).
+# ``precision="bf16"`` runs the per-point head products (first and second layers), the
+# level-1/2 graph convolutions' ``X @ W + b`` (``_BF16_CONVS``) and the level-2 first-layer
+# product in bfloat16 with fp32 sums around them: the level-2 term's folded biases and
+# one-hot column are added in fp32, and the graph convolutions' neighbour products, maxima
+# and sums are fp32 (``gcn3d.graph_rows`` widens the bf16 features). kNN, directions, conv_0
+# and conv_1 stay in the network's dtype. The max over points of each second-layer channel is
+# then refined (``_refined_max``): the bf16 products only nominate candidate (point, channel)
+# pairs, whose values are recomputed with an fp32 sum of the first-layer terms and one fp32
+# dot product each with the second-layer weights.
 #
 # Where the bf16 pose error comes from (random weights, 6 objects, 3 seeds; each source alone
 # made bf16 while the rest stays fp32, largest angle of r_y / r_x against fp32, degrees):
@@ -475,8 +479,8 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # Refining the max and keeping the level-2 term in fp32 leave, on the same clouds, 0.19 mm
 # and about 0.05 degrees. ``gpv-pose bench`` (seeded random weights, 1 / 5 / 10 objects,
 # poses after rotation calibration) went from 0.82 / 0.68 / 0.44 to 0.44 / 0.30 / 0.40
-# degrees with translation and size within 0.6 mm. The torch CPU
-# matmul has no bf16-in / fp32-out form, so the per-point first-layer products stay rounded.
+# degrees with translation and size within 0.6 mm (before the graph convolutions went bf16).
+# The torch CPU matmul has no bf16-in / fp32-out form, so the bf16 products stay rounded.
 # The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
 
 _HEAD_WIDTH = 1024
@@ -487,9 +491,18 @@ _HEAD_ROWS_PER_CHUNK = 256
 _HEAD_ROWS_PER_CHUNK_BF16 = 2048
 
 
+#: Graph convolutions (0 = conv_1 .. 3 = conv_4) whose ``X @ W + b`` runs in bf16 at
+#: ``precision="bf16"``. conv_1 stays fp32: its output feeds the heads at every point, and in
+#: bf16 it was the largest single error (final rotation vs fp32 on 150 trained-model objects at
+#: 1028 points, largest: conv_2..4 in bf16 0.28 deg, all four 0.42 deg, conv_3..4 0.11 deg).
+_BF16_CONVS = frozenset({1, 2, 3})
+_LOW_CONV = 6  # index of conv_1's weights in _FastWeights.low
+
+
 class _FoldedHead(NamedTuple):
     w2: Tensor  # (1024, 256) x @ w2 + b2, BN folded
     b2: Tensor
+    w2t: Tensor  # (256, 1024) w2 transposed, contiguous (rows for ``gcn3d.pair_dots``)
     w3: Tensor  # (256, 256)
     b3: Tensor
     w4: Tensor  # (256, k)
@@ -508,7 +521,8 @@ class _FastWeights(NamedTuple):
     w4: Tensor  # (512, 3072) on f4
     onehot_bias: Tensor  # (6, 3072) one-hot column + folded bias, per category
     heads: tuple[_FoldedHead, ...]  # rot_green, rot_red, ts
-    low: tuple[Tensor, ...] | None  # bf16 copies: w01p, w23, w4, w2 of each head
+    # bf16 copies: w01p, w23, w4, w2 of each head, then conv_1..4 weights and biases
+    low: tuple[Tensor, ...] | None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -564,7 +578,7 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         w2, b2 = _fold(h.conv2, h.bn2)
         w3, b3 = _fold(h.conv3, h.bn3)
         w4h, b4h = _fold(h.conv4, None)
-        heads.append(_FoldedHead(w2, b2, w3, b3, w4h, b4h))
+        heads.append(_FoldedHead(w2, b2, w2.t().contiguous(), w3, b3, w4h, b4h))
     low_copies = None
     if low:
         bf = torch.bfloat16
@@ -573,6 +587,8 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
             w23.to(bf),
             w4.to(bf),
             *(hd.w2.to(bf) for hd in heads),
+            *(c.weights.to(bf).contiguous() for c in convs),
+            *(c.bias.to(bf).contiguous() for c in convs),
         )
     return _FastWeights(
         key=key,
@@ -600,18 +616,25 @@ def _fast_weights(net: GPVNet, low: bool) -> _FastWeights:
     return built
 
 
-def _level_neighbors(points: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """Squared-distance matrix ``(B, V, V)`` and kNN ``(B, V, k)`` (same as the reference)."""
-    dist = gcn3d._pairwise_sq_dist_self(points)
-    return dist, gcn3d.smallest_k(dist, k + 1)[:, :, 1:]
+def _level_neighbors(points: Tensor, k: int) -> Tensor:
+    """kNN ``(B, V, k)`` of a level, the vertex itself dropped (same as the reference)."""
+    return gcn3d.knn(points, points, k + 1, same=True)[:, :, 1:]
 
 
 def _graph_conv(
     fw: _FastWeights, i: int, directions: Tensor, row_index: Tensor, features: Tensor
 ) -> Tensor:
-    """conv_{i+1} on flattened rows ``(R, Cin) -> (R, C)``."""
-    weights, bias = fw.conv_w[i], fw.conv_b[i]
+    """conv_{i+1} on flattened rows ``(R, Cin) -> (R, C)`` in the network's dtype.
+
+    With bf16 weights (``fw.low``) the product ``X @ W + b`` runs in bf16 (fp32 accumulation,
+    bf16 result); the neighbour products, maxima and sums stay fp32.
+    """
     out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
+    if fw.low is not None and i in _BF16_CONVS:
+        weights, bias = fw.low[_LOW_CONV + i], fw.low[_LOW_CONV + 4 + i]
+        features = features.to(weights.dtype)
+    else:
+        weights, bias = fw.conv_w[i], fw.conv_b[i]
     y = torch.addmm(bias, features, weights)
     act = gcn3d.graph_rows(directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM)
     return act.add_(y[:, :out_c])
@@ -619,17 +642,17 @@ def _graph_conv(
 
 def _nearest(target: Tensor, source: Tensor) -> Tensor:
     """``gcn3d.nearest_indices`` (same distances) with the native selection: ``(B, V1)``."""
-    return gcn3d.smallest_k(gcn3d.cross_sq_dist(target, source), 1)[:, :, 0]
+    return gcn3d.knn(target, source, 1, same=False)[:, :, 0]
 
 
-def _pool_rows(dist: Tensor, keep: Tensor, features: Tensor) -> Tensor:
+def _pool_rows(points: Tensor, keep: Tensor, features: Tensor) -> Tensor:
     """Pooled features ``(B * V', C)`` at the kept vertices: max over their 4 neighbours.
 
-    ``dist (B, V, V)`` level distances, ``keep (V',)``, ``features (B * V, C)``.
+    ``points (B, V, 3)`` the level's vertices, ``keep (V',)``, ``features (B * V, C)``.
     """
-    batch, count, _ = dist.shape
-    nbr = gcn3d.smallest_k(dist, gcn3d.GraphPool.neighbor_num + 1, keep)
-    idx = nbr[:, :, 1:] + torch.arange(batch, device=dist.device).view(batch, 1, 1) * count
+    batch, count, _ = points.shape
+    nbr = gcn3d.knn(points, points, gcn3d.GraphPool.neighbor_num + 1, keep, same=True)
+    idx = nbr[:, :, 1:] + torch.arange(batch, device=points.device).view(batch, 1, 1) * count
     gathered = features.index_select(0, idx.reshape(-1))
     return gathered.view(batch * keep.shape[0], -1, features.shape[1]).amax(dim=1)
 
@@ -655,24 +678,22 @@ _REFINE_ROW_BUCKET = 256
 
 
 def _refined_max(
-    second: Tensor, first: _FirstLayer, head: int, w2: Tensor, batch: int, count: int
+    second: Tensor, first: _FirstLayer, head: int, w2t: Tensor, batch: int, count: int
 ) -> Tensor:
-    """Max over points of a head's second layer, ``(B, C)`` in ``w2``'s dtype (fp32).
+    """Max over points of a head's second layer, ``(B, C)`` in ``w2t``'s dtype (fp32).
 
     ``second (B * N, C)``, the low-precision (bf16) products, only nominates the candidate
     points of each object and channel (within ``_REFINE_RELATIVE`` of its bf16 maximum;
     about 2 per channel and 15 % of the points in all with trained weights). At those points
     the hidden activation is recomputed with its three first-layer terms summed in fp32 (bf16
-    products, no bf16 rounding of the sum), the second layer is taken with the fp32 weights
-    ``w2 (1024, C)``, and the largest candidate value kept. Rounding the second layer's
+    products, no bf16 rounding of the sum), each candidate channel's value is one fp32 dot
+    product with its row of ``w2t (C, 1024)`` (the second layer's weights, transposed), and
+    the largest candidate value kept. Rounding the second layer's
     output before the max, and picking the point from it alone, were the largest bf16 errors
     with trained weights (several mm of translation: many points tie at bf16 resolution).
     """
-    width = w2.shape[1]
-    low = second.view(batch * count, width).to(w2.dtype)
-    best = low.view(batch, count, width).amax(dim=1, keepdim=True)
-    mask = low.view(batch, count, width) >= best - best.abs() * _REFINE_RELATIVE
-    mask = mask.view(batch * count, width)
+    width = w2t.shape[0]
+    mask = gcn3d.max_candidates(second, batch, _REFINE_RELATIVE)  # (B * N, C)
     rows = mask.any(dim=1).nonzero()[:, 0]  # (U,) candidate points of any channel
     cols = slice(head * _HEAD_WIDTH, (head + 1) * _HEAD_WIDTH)
     # The candidate count U changes every call; oneDNN keeps a primitive (and the allocator a
@@ -689,12 +710,18 @@ def _refined_max(
         first.up1.index_select(0, rows),
         first.a2[:, cols],
         first.up2.index_select(0, rows),
-    ).to(w2.dtype)
-    values = (hidden @ w2).masked_fill_(~mask.index_select(0, rows), float("-inf"))  # (U, C)
-    owner = torch.div(rows, count, rounding_mode="floor").view(-1, 1).expand(-1, width)
-    pooled = torch.empty(batch, width, dtype=w2.dtype, device=w2.device)
+    ).to(w2t.dtype)
+    # Only the candidate (point, channel) pairs need the second layer: one dot product each
+    # (about 2 per object and channel) instead of the full (U, C) product.
+    local = torch.full((batch * count,), -1, dtype=torch.int64, device=rows.device)
+    local[rows] = torch.arange(used, device=rows.device)
+    pair_row, pair_col = mask.nonzero().unbind(1)
+    values = gcn3d.pair_dots(hidden, local[pair_row], w2t, pair_col)
+    owner = torch.div(pair_row, count, rounding_mode="floor") * width + pair_col
+    pooled = torch.empty(batch * width, dtype=w2t.dtype, device=w2t.device)
     # Every object and channel has at least its bf16 maximum among the candidates.
-    return pooled.scatter_reduce_(0, owner, values, reduce="amax", include_self=False)
+    pooled.scatter_reduce_(0, owner, values, reduce="amax", include_self=False)
+    return pooled.view(batch, width)
 
 
 def fast_pose(
@@ -713,7 +740,7 @@ def fast_pose(
     count2 = keep2.shape[0]
 
     # Level 0: all points.
-    dist0, idx0 = _level_neighbors(centred, NEIGHBOR_NUM)
+    idx0 = _level_neighbors(centred, NEIGHBOR_NUM)
     dirs0 = gcn3d.neighbor_directions(centred, idx0).reshape(batch * count, NEIGHBOR_NUM, 3)
     rows0 = gcn3d.flat_neighbor_index(idx0)
     f0 = gcn3d.surface_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
@@ -722,9 +749,9 @@ def fast_pose(
 
     # Level 1.
     v1 = centred[:, keep1, :]
-    p1 = _pool_rows(dist0, keep1, f1)
+    p1 = _pool_rows(centred, keep1, f1)
     k1 = min(NEIGHBOR_NUM, count1 // 8)
-    dist1, idx1 = _level_neighbors(v1, k1)
+    idx1 = _level_neighbors(v1, k1)
     dirs1 = gcn3d.neighbor_directions(v1, idx1).reshape(batch * count1, k1, 3)
     rows1 = gcn3d.flat_neighbor_index(idx1)
     f2 = _graph_conv(fw, 1, dirs1, rows1, p1)
@@ -734,9 +761,9 @@ def fast_pose(
 
     # Level 2.
     v2 = v1[:, keep2, :]
-    p2 = _pool_rows(dist1, keep2, f3)
+    p2 = _pool_rows(v1, keep2, f3)
     k2 = min(NEIGHBOR_NUM, count2 // 8)
-    _, idx2 = _level_neighbors(v2, k2)
+    idx2 = _level_neighbors(v2, k2)
     dirs2 = gcn3d.neighbor_directions(v2, idx2).reshape(batch * count2, k2, 3)
     f4 = _graph_conv(fw, 3, dirs2, gcn3d.flat_neighbor_index(idx2), p2)
 
@@ -751,12 +778,12 @@ def fast_pose(
     if low and fw.low is not None:
         bf = torch.bfloat16
         w01p, w23, w4 = fw.low[0], fw.low[1], fw.low[2]
-        w2s = fw.low[3:]
+        w2s = fw.low[3:_LOW_CONV]
         x01p, x23 = x01p.to(bf), x23.to(bf)
         # The level-2 term carries the folded biases and the one-hot column (large values):
-        # rounding it to bf16 was the largest remaining translation error with trained
-        # weights, and at N / 16 rows it is cheap in full precision.
-        w4 = fw.w4
+        # rounding that sum to bf16 was the largest remaining translation error with trained
+        # weights, so only its product is bf16 and the sum stays fp32 (below).
+        w4 = fw.low[2]
     else:
         w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
         w2s = tuple(h.w2 for h in fw.heads)
@@ -764,7 +791,11 @@ def fast_pose(
     # first two terms are bf16 products and A2 is fp32, summed in fp32 and rounded once.
     cdtype = w01p.dtype
     a1 = x23 @ w23  # (B * N1, 3072)
-    a2 = (f4 @ w4).view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
+    if w4.dtype == torch.bfloat16:
+        a2 = (f4.to(torch.bfloat16) @ w4).float()
+    else:
+        a2 = f4 @ w4
+    a2 = a2.view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
     a2 = a2.view(batch * count2, -1)
 
     rows_total = batch * count
@@ -785,7 +816,7 @@ def fast_pose(
     for j, head in enumerate(fw.heads):
         if refine:
             first = _FirstLayer(x01p, w01p, a1, up1, a2, up2)
-            pooled = _refined_max(second[j], first, j, head.w2, batch, count)
+            pooled = _refined_max(second[j], first, j, head.w2t, batch, count)
         else:
             pooled = second[j].view(batch, count, -1).amax(dim=1)
         pooled = pooled.to(points.dtype)

@@ -287,3 +287,91 @@ def test_gather_add_relu_f32_from_bf16_column_slices(native: bool, monkeypatch) 
         ]
     )
     torch.testing.assert_close(got.double(), expected, atol=1e-6, rtol=1e-6)
+
+
+def _need_native() -> None:
+    if gcn3d.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+
+
+@pytest.mark.parametrize("native", [False, True])
+@pytest.mark.parametrize("quantised", [False, True])
+def test_knn_matches_topk_on_the_reference_tables(native: bool, quantised: bool,
+                                                  monkeypatch) -> None:
+    if native:
+        _need_native()
+    else:
+        monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
+    gen = torch.Generator().manual_seed(5)
+    cloud = torch.randn(3, 300, 3, generator=gen) * torch.tensor([0.05, 0.08, 0.03])
+    if quantised:  # a 5 mm grid: many exactly equal distances and duplicate points
+        cloud = torch.round(cloud * 200) / 200
+    other = cloud[:, ::7, :] + 0.001
+    rows = torch.tensor([0, 299, 17, 150])
+    for target, source, same, k, subset in (
+        (cloud, cloud, True, 11, None),
+        (cloud, cloud, True, 5, rows),
+        (cloud, other, False, 1, None),
+        (cloud, other, False, 3, rows),
+    ):
+        table = (gcn3d._pairwise_sq_dist_self(source) if same
+                 else gcn3d.cross_sq_dist(target, source))
+        if subset is not None:
+            table = table[:, subset, :]
+        want = torch.topk(table, k, dim=-1, largest=False)[1]
+        got = gcn3d.knn(target, source, k, subset, same=same)
+        assert got.shape == want.shape
+        # The same neighbour sets, and the same nearest (callers drop it, or take it alone);
+        # the order inside a set of equal distances is torch.topk's own.
+        assert torch.equal(got.sort(dim=-1)[0], want.sort(dim=-1)[0])
+        assert torch.equal(got[..., 0], want[..., 0])
+
+
+def test_knn_native_distances_equal_the_torch_tables() -> None:
+    _need_native()
+    lib = gcn3d.native_kernels()
+    assert lib is not None
+    # The once-per-process check that guards the native kNN passes on this machine (if it
+    # did not, knn would silently build torch tables: correct, but slower).
+    assert gcn3d._native_knn_exact(lib)
+
+
+def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> None:
+    gen = torch.Generator().manual_seed(8)
+    points = cloud.float()
+    index = gcn3d.neighbor_indices(points, 4)
+    dirs = gcn3d.neighbor_directions(points, index).reshape(-1, 4, 3)
+    rows = gcn3d.flat_neighbor_index(index)
+    unit = torch.nn.functional.normalize(torch.randn(3, 7 * 64, generator=gen), dim=0)
+    table = torch.randn(rows.shape[0], 8 * 64, generator=gen).bfloat16()
+    support = table[:, 64:]  # a column slice, as the network passes it
+    got = gcn3d.graph_rows(dirs, rows, support, unit, 7)
+    want = gcn3d.graph_conv_rows(dirs, rows, support.float().contiguous(), unit, 7)
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_max_candidates_and_pair_dots(native: bool, monkeypatch) -> None:
+    if native:
+        _need_native()
+    else:
+        monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
+    values = torch.tensor(
+        [[1.0, -2.0], [0.999, -1.0], [0.5, -1.004],  # cloud 0
+         [-3.0, 4.0], [-2.99, 0.0], [-3.5, 3.99]],  # cloud 1
+    ).bfloat16()
+    mask = gcn3d.max_candidates(values, 2, 2.0**-7)
+    v = values.float()
+    expected = [
+        [bool(v[r, c] >= m - abs(m) * 2.0**-7)
+         for c, m in enumerate(v[(r // 3) * 3 : (r // 3) * 3 + 3].amax(dim=0).tolist())]
+        for r in range(6)
+    ]
+    assert mask.tolist() == expected
+    assert mask[0, 0] and mask[1, 0] and not mask[2, 0] and mask[3, 1] and mask[5, 1]
+    gen = torch.Generator().manual_seed(2)
+    a, b = torch.randn(4, 37, generator=gen), torch.randn(5, 37, generator=gen)
+    ia, ib = torch.tensor([0, 3, 3, 1]), torch.tensor([4, 0, 2, 2])
+    want = torch.stack([a[i] @ b[j] for i, j in zip(ia.tolist(), ib.tolist(), strict=True)])
+    torch.testing.assert_close(gcn3d.pair_dots(a, ia, b, ib), want)
