@@ -51,7 +51,7 @@ __all__ = [
     "native_kernels",
     "native_kernels_status",
     "knn",
-    "max_candidates",
+    "max_candidate_pairs",
     "pair_dots",
     "smallest_k",
 ]
@@ -565,15 +565,19 @@ int gpv_graph_rows_bf16(const float *dirs, const int64_t *index, const uint16_t 
 }
 
 /* Candidates of a max over points: second holds batch clouds of count rows of width bf16
-   values; per cloud and column the maximum m (in fp32), and mask[r * width + c] = 1 where
-   the value is >= m - |m| * rel (computed in fp32), else 0. */
-void gpv_max_candidates_bf16(const uint16_t *second, int64_t batch, int64_t count,
-                             int64_t width, float rel, uint8_t *mask, int threads) {
+   values; per cloud and column the maximum m (in fp32); the (row, column) pairs whose value
+   is >= m - |m| * rel (in fp32) go, in row-major order, to pair_row / pair_col while fewer
+   than capacity. Returns how many pairs there are (the caller retries with more room when
+   that exceeds capacity), or -1 when out of memory. */
+int64_t gpv_max_candidate_pairs(const uint16_t *second, int64_t batch, int64_t count,
+                                int64_t width, float rel, int64_t *pair_row,
+                                int64_t *pair_col, int64_t capacity, int threads) {
+    float *lim = (float *)malloc((size_t)(batch * width) * sizeof(float));
+    if (lim == NULL) return -1;
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t b = 0; b < batch; ++b) {
         const uint16_t *x = second + b * count * width;
-        uint8_t *m = mask + b * count * width;
-        float best[width], lim[width];
+        float *best = lim + b * width;
         for (int64_t c = 0; c < width; ++c) best[c] = -INFINITY;
         for (int64_t r = 0; r < count; ++r) {
             #pragma omp simd
@@ -582,13 +586,21 @@ void gpv_max_candidates_bf16(const uint16_t *second, int64_t batch, int64_t coun
                 best[c] = v > best[c] ? v : best[c];
             }
         }
-        for (int64_t c = 0; c < width; ++c) lim[c] = best[c] - fabsf(best[c]) * rel;
-        for (int64_t r = 0; r < count; ++r) {
-            #pragma omp simd
-            for (int64_t c = 0; c < width; ++c)
-                m[r * width + c] = bf16_to_f32(x[r * width + c]) >= lim[c];
+        for (int64_t c = 0; c < width; ++c) best[c] = best[c] - fabsf(best[c]) * rel;
+    }
+    int64_t total = 0;
+    for (int64_t r = 0; r < batch * count; ++r) {
+        const uint16_t *x = second + r * width;
+        const float *l = lim + (r / count) * width;
+        for (int64_t c = 0; c < width; ++c) {
+            if (bf16_to_f32(x[c]) >= l[c]) {
+                if (total < capacity) { pair_row[total] = r; pair_col[total] = c; }
+                ++total;
+            }
         }
     }
+    free(lim);
+    return total;
 }
 
 /* out[p] = dot(a[ia[p]], b[ib[p]]) over width fp32 values (row strides lda, ldb). */
@@ -856,8 +868,10 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_smallest_k.restype = None
     lib.gpv_knn.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, i64, c_int, ptr, c_int]
     lib.gpv_knn.restype = None
-    lib.gpv_max_candidates_bf16.argtypes = [ptr, i64, i64, i64, ctypes.c_float, ptr, c_int]
-    lib.gpv_max_candidates_bf16.restype = None
+    lib.gpv_max_candidate_pairs.argtypes = [
+        ptr, i64, i64, i64, ctypes.c_float, ptr, ptr, i64, c_int
+    ]
+    lib.gpv_max_candidate_pairs.restype = i64
     lib.gpv_pair_dots.argtypes = [ptr, i64, ptr, ptr, i64, ptr, i64, i64, ptr, c_int]
     lib.gpv_pair_dots.restype = None
     lib.gpv_dist_rows.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, c_int, ptr]
@@ -1087,10 +1101,10 @@ def knn(
     return out.view(batch, -1, k)
 
 
-def max_candidates(values: Tensor, batch: int, rel: float) -> Tensor:
-    """Bool mask ``(B * N, C)`` of the entries of ``values (B * N, C)`` (B clouds of N rows)
-    within ``rel * |max|`` of their cloud and column's maximum (``v >= m - |m| * rel`` in
-    fp32). Native for contiguous bf16 CPU tensors."""
+def max_candidate_pairs(values: Tensor, batch: int, rel: float) -> tuple[Tensor, Tensor]:
+    """The (row, column) pairs of ``values (B * N, C)`` (B clouds of N rows) within
+    ``rel * |max|`` of their cloud and column's maximum (``v >= m - |m| * rel`` in fp32), in
+    row-major order: two ``(P,)`` long tensors. Native for contiguous bf16 CPU tensors."""
     rows, width = values.shape
     lib = (
         native_kernels()
@@ -1098,14 +1112,25 @@ def max_candidates(values: Tensor, batch: int, rel: float) -> Tensor:
         and values.is_contiguous()
         else None
     )
-    if lib is None:
-        v = values.float().view(batch, rows // batch, width)
-        best = v.amax(dim=1, keepdim=True)
-        return (v >= best - best.abs() * rel).view(rows, width)
-    mask = torch.empty(rows, width, dtype=torch.bool)
-    lib.gpv_max_candidates_bf16(values.data_ptr(), batch, rows // batch, width, rel,
-                                mask.data_ptr(), torch.get_num_threads())
-    return mask
+    if lib is not None:
+        capacity = max(4096, rows * width // 16)
+        for _ in range(2):
+            pair_row = torch.empty(capacity, dtype=torch.int64)
+            pair_col = torch.empty(capacity, dtype=torch.int64)
+            total = lib.gpv_max_candidate_pairs(
+                values.data_ptr(), batch, rows // batch, width, rel, pair_row.data_ptr(),
+                pair_col.data_ptr(), capacity, torch.get_num_threads()
+            )
+            if 0 <= total <= capacity:
+                return pair_row[:total], pair_col[:total]
+            if total < 0:
+                break
+            capacity = total
+    v = values.float().view(batch, rows // batch, width)
+    best = v.amax(dim=1, keepdim=True)
+    mask = (v >= best - best.abs() * rel).view(rows, width)
+    pair_row, pair_col = mask.nonzero().unbind(1)
+    return pair_row, pair_col
 
 
 def pair_dots(a: Tensor, index_a: Tensor, b: Tensor, index_b: Tensor) -> Tensor:

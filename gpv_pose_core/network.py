@@ -693,8 +693,9 @@ def _refined_max(
     with trained weights (several mm of translation: many points tie at bf16 resolution).
     """
     width = w2t.shape[0]
-    mask = gcn3d.max_candidates(second, batch, _REFINE_RELATIVE)  # (B * N, C)
-    rows = mask.any(dim=1).nonzero()[:, 0]  # (U,) candidate points of any channel
+    # Candidate (point, channel) pairs, row-major; rows (U,) the candidate points of any channel.
+    pair_row, pair_col = gcn3d.max_candidate_pairs(second, batch, _REFINE_RELATIVE)
+    rows, local = torch.unique_consecutive(pair_row, return_inverse=True)
     cols = slice(head * _HEAD_WIDTH, (head + 1) * _HEAD_WIDTH)
     # The candidate count U changes every call; oneDNN keeps a primitive (and the allocator a
     # block) per product shape, so the bf16 product runs on U rounded up to a bucket of rows
@@ -713,10 +714,7 @@ def _refined_max(
     ).to(w2t.dtype)
     # Only the candidate (point, channel) pairs need the second layer: one dot product each
     # (about 2 per object and channel) instead of the full (U, C) product.
-    local = torch.full((batch * count,), -1, dtype=torch.int64, device=rows.device)
-    local[rows] = torch.arange(used, device=rows.device)
-    pair_row, pair_col = mask.nonzero().unbind(1)
-    values = gcn3d.pair_dots(hidden, local[pair_row], w2t, pair_col)
+    values = gcn3d.pair_dots(hidden, local, w2t, pair_col)
     owner = torch.div(pair_row, count, rounding_mode="floor") * width + pair_col
     pooled = torch.empty(batch * width, dtype=w2t.dtype, device=w2t.device)
     # Every object and channel has at least its bf16 maximum among the candidates.

@@ -352,7 +352,7 @@ def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> Non
 
 
 @pytest.mark.parametrize("native", [False, True])
-def test_max_candidates_and_pair_dots(native: bool, monkeypatch) -> None:
+def test_max_candidate_pairs_and_pair_dots(native: bool, monkeypatch) -> None:
     if native:
         _need_native()
     else:
@@ -361,15 +361,16 @@ def test_max_candidates_and_pair_dots(native: bool, monkeypatch) -> None:
         [[1.0, -2.0], [0.999, -1.0], [0.5, -1.004],  # cloud 0
          [-3.0, 4.0], [-2.99, 0.0], [-3.5, 3.99]],  # cloud 1
     ).bfloat16()
-    mask = gcn3d.max_candidates(values, 2, 2.0**-7)
+    pair_row, pair_col = gcn3d.max_candidate_pairs(values, 2, 2.0**-7)
     v = values.float()
     expected = [
-        [bool(v[r, c] >= m - abs(m) * 2.0**-7)
-         for c, m in enumerate(v[(r // 3) * 3 : (r // 3) * 3 + 3].amax(dim=0).tolist())]
+        (r, c)
         for r in range(6)
+        for c, m in enumerate(v[(r // 3) * 3 : (r // 3) * 3 + 3].amax(dim=0).tolist())
+        if v[r, c] >= m - abs(m) * 2.0**-7
     ]
-    assert mask.tolist() == expected
-    assert mask[0, 0] and mask[1, 0] and not mask[2, 0] and mask[3, 1] and mask[5, 1]
+    assert list(zip(pair_row.tolist(), pair_col.tolist(), strict=True)) == expected
+    assert {(0, 0), (1, 0), (3, 1), (5, 1)} <= set(expected) and (2, 0) not in expected
     gen = torch.Generator().manual_seed(2)
     a, b = torch.randn(4, 37, generator=gen), torch.randn(5, 37, generator=gen)
     ia, ib = torch.tensor([0, 3, 3, 1]), torch.tensor([4, 0, 2, 2])
