@@ -458,11 +458,11 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 #   against the torch table once per process) and selected from at once, never a (B, V, V)
 #   table (the same selection as ``torch.topk``; ties go to ``torch.topk``).
 # ``precision="bf16"`` runs the per-point head products (first and second layers), the
-# level-1/2 graph convolutions' ``X @ W + b`` (``_BF16_CONVS``) and the level-2 first-layer
+# level-2 graph convolution's ``X @ W + b`` (``_BF16_CONVS``) and the level-2 first-layer
 # product in bfloat16 with fp32 sums around them: the level-2 term's folded biases and
-# one-hot column are added in fp32, and the graph convolutions' neighbour products, maxima
-# and sums are fp32 (``gcn3d.graph_rows`` widens the bf16 features). kNN, directions, conv_0
-# and conv_1 stay in the network's dtype. The max over points of each second-layer channel is
+# one-hot column are added in fp32, and the graph convolution's neighbour products, maxima
+# and sums are fp32 (``gcn3d.graph_rows`` widens the bf16 features). kNN, directions and
+# conv_0 .. conv_3 stay in the network's dtype. The max over points of each second-layer channel is
 # then refined (``_refined_max``): the bf16 products only nominate candidate (point, channel)
 # pairs, whose values are recomputed with an fp32 sum of the first-layer terms and one fp32
 # dot product each with the second-layer weights.
@@ -492,10 +492,12 @@ _HEAD_ROWS_PER_CHUNK_BF16 = 2048
 
 
 #: Graph convolutions (0 = conv_1 .. 3 = conv_4) whose ``X @ W + b`` runs in bf16 at
-#: ``precision="bf16"``. conv_1 stays fp32: its output feeds the heads at every point, and in
-#: bf16 it was the largest single error (final rotation vs fp32 on 150 trained-model objects at
-#: 1028 points, largest: conv_2..4 in bf16 0.28 deg, all four 0.42 deg, conv_3..4 0.11 deg).
-_BF16_CONVS = frozenset({1, 2, 3})
+#: ``precision="bf16"``; the others stay fp32. Measured with the packaged model at 1028 points
+#: (final rotation bf16 vs fp32, largest over 150 training objects / on the 5-object bench
+#: scene): conv_4 only 0.14 / 0.07 deg; conv_3-4 0.13 / 0.71; conv_2-4 0.28 / 0.43; all four
+#: 0.42 deg on the objects. Rounding the level-0/1 features moves ill-conditioned objects
+#: past the 0.5 degree budget, so only conv_4 (N / 16 rows, small error) is bf16.
+_BF16_CONVS = frozenset({3})
 _LOW_CONV = 6  # index of conv_1's weights in _FastWeights.low
 
 
