@@ -11,7 +11,9 @@ setup(
     version="0.1.0",
     description="Category-level 6D object pose and size estimation (GPV-Pose) with a ROS 2 node",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={"gpv_pose_core": ["models/*.safetensors", "models/*.json"]},
+    package_data={
+        "gpv_pose_core": ["models/*.safetensors", "models/*.json", "native/*.c"]
+    },
     include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from gpv_pose_core import gcn3d, hardware
+from gpv_pose_core import gcn3d_kernels, hardware
 from gpv_pose_core.network import GPVNet, PoseOutput
 
 __all__ = [
@@ -198,8 +198,8 @@ def _load_average() -> float | None:
 def _native_status(dev: torch.device) -> str:
     if dev.type != "cpu":
         return "not used (device is not the CPU)"
-    gcn3d.native_kernels()
-    return gcn3d.native_kernels_status()
+    gcn3d_kernels.native_kernels()
+    return gcn3d_kernels.native_kernels_status()
 
 
 def report_device(dev: torch.device) -> str:

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gpv_pose_core import gcn3d
+from gpv_pose_core import gcn3d, gcn3d_kernels
 
 __all__ = [
     "NUM_CATEGORIES",
@@ -340,7 +340,7 @@ class GPVNet(nn.Module):
     ``forward_pose`` call in eval mode and dropped whenever ``train()``/``eval()`` is called,
     ``load_state_dict`` runs, or any parameter/buffer changes version, device or dtype (checked
     on every call), so it never goes stale. On CPU in fp32/bf16 it uses small fused C kernels
-    compiled at first use (``gcn3d.native_kernels``; ``GPV_POSE_NATIVE_KERNELS=0`` disables
+    compiled at first use (``gcn3d_kernels.native_kernels``; ``GPV_POSE_NATIVE_KERNELS=0`` disables
     them, and without a C compiler the torch implementation runs).
     """
 
@@ -451,9 +451,10 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 #   + gather2(W4 f4 + W_onehot + b) at N / 16 (every point takes exactly one level-2 row, so
 #   the one-hot column and bias ride along there), evaluated chunk by chunk together with the
 #   heads' second layers so that the (rows, 3072) activations stay in cache.
-# - on CPU in fp32 the surface/graph convolutions and the heads' gather-add-ReLU run as fused C
-#   loops (``gcn3d.native_kernels``, built at first use; torch fallback otherwise), and the
-#   k-nearest selections (kNN, pooling neighbours, nearest pooled vertex) use ``gcn3d.knn``:
+# - on CPU in fp32 the surface/graph convolutions and the heads' gather-add-ReLU run as fused
+#   C loops (``gcn3d_kernels``, built at first use; torch fallback otherwise), and the
+#   k-nearest selections (kNN, pooling neighbours, nearest pooled vertex) use
+#   ``gcn3d_kernels.knn``:
 #   each distance row computed natively in the reference's arithmetic (checked bit for bit
 #   against the torch table once per process) and selected from at once, never a (B, V, V)
 #   table (the same selection as ``torch.topk``; ties go to ``torch.topk``).
@@ -461,7 +462,7 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # level-2 graph convolution's ``X @ W + b`` (``_BF16_CONVS``) and the level-2 first-layer
 # product in bfloat16 with fp32 sums around them: the level-2 term's folded biases and
 # one-hot column are added in fp32, and the graph convolution's neighbour products, maxima
-# and sums are fp32 (``gcn3d.graph_rows`` widens the bf16 features). kNN, directions and
+# and sums are fp32 (``gcn3d_kernels.graph_rows`` widens the bf16 features). kNN, directions and
 # conv_0 .. conv_3 stay in the network's dtype. The max over points of each second-layer channel is
 # then refined (``_refined_max``): the bf16 products only nominate candidate (point, channel)
 # pairs, whose values are recomputed with an fp32 sum of the first-layer terms and one fp32
@@ -504,7 +505,7 @@ _LOW_CONV = 6  # index of conv_1's weights in _FastWeights.low
 class _FoldedHead(NamedTuple):
     w2: Tensor  # (1024, 256) x @ w2 + b2, BN folded
     b2: Tensor
-    w2t: Tensor  # (256, 1024) w2 transposed, contiguous (rows for ``gcn3d.pair_dots``)
+    w2t: Tensor  # (256, 1024) w2 transposed, contiguous (rows for ``gcn3d_kernels.pair_dots``)
     w3: Tensor  # (256, 256)
     b3: Tensor
     w4: Tensor  # (256, k)
@@ -620,7 +621,7 @@ def _fast_weights(net: GPVNet, low: bool) -> _FastWeights:
 
 def _level_neighbors(points: Tensor, k: int) -> Tensor:
     """kNN ``(B, V, k)`` of a level, the vertex itself dropped (same as the reference)."""
-    return gcn3d.knn(points, points, k + 1, same=True)[:, :, 1:]
+    return gcn3d_kernels.knn(points, points, k + 1, same=True)[:, :, 1:]
 
 
 def _graph_conv(
@@ -638,13 +639,15 @@ def _graph_conv(
     else:
         weights, bias = fw.conv_w[i], fw.conv_b[i]
     y = torch.addmm(bias, features, weights)
-    act = gcn3d.graph_rows(directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM)
+    act = gcn3d_kernels.graph_rows(
+        directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM
+    )
     return act.add_(y[:, :out_c])
 
 
 def _nearest(target: Tensor, source: Tensor) -> Tensor:
     """``gcn3d.nearest_indices`` (same distances) with the native selection: ``(B, V1)``."""
-    return gcn3d.knn(target, source, 1, same=False)[:, :, 0]
+    return gcn3d_kernels.knn(target, source, 1, same=False)[:, :, 0]
 
 
 def _pool_rows(points: Tensor, keep: Tensor, features: Tensor) -> Tensor:
@@ -653,7 +656,7 @@ def _pool_rows(points: Tensor, keep: Tensor, features: Tensor) -> Tensor:
     ``points (B, V, 3)`` the level's vertices, ``keep (V',)``, ``features (B * V, C)``.
     """
     batch, count, _ = points.shape
-    nbr = gcn3d.knn(points, points, gcn3d.GraphPool.neighbor_num + 1, keep, same=True)
+    nbr = gcn3d_kernels.knn(points, points, gcn3d.GraphPool.neighbor_num + 1, keep, same=True)
     idx = nbr[:, :, 1:] + torch.arange(batch, device=points.device).view(batch, 1, 1) * count
     gathered = features.index_select(0, idx.reshape(-1))
     return gathered.view(batch * keep.shape[0], -1, features.shape[1]).amax(dim=1)
@@ -696,7 +699,7 @@ def _refined_max(
     """
     width = w2t.shape[0]
     # Candidate (point, channel) pairs, row-major; rows (U,) the candidate points of any channel.
-    pair_row, pair_col = gcn3d.max_candidate_pairs(second, batch, _REFINE_RELATIVE)
+    pair_row, pair_col = gcn3d_kernels.max_candidate_pairs(second, batch, _REFINE_RELATIVE)
     rows, local = torch.unique_consecutive(pair_row, return_inverse=True)
     cols = slice(head * _HEAD_WIDTH, (head + 1) * _HEAD_WIDTH)
     # The candidate count U changes every call; oneDNN keeps a primitive (and the allocator a
@@ -707,7 +710,7 @@ def _refined_max(
     product_rows = rows if padded == used else torch.cat([rows, rows[:1].expand(padded - used)])
     a0 = torch.mm(first.x01p.index_select(0, product_rows),
                   first.w01p[:, cols].contiguous())[:used]
-    hidden = gcn3d.gather_add_relu_f32(
+    hidden = gcn3d_kernels.gather_add_relu_f32(
         a0,
         first.a1[:, cols],
         first.up1.index_select(0, rows),
@@ -716,7 +719,7 @@ def _refined_max(
     ).to(w2t.dtype)
     # Only the candidate (point, channel) pairs need the second layer: one dot product each
     # (about 2 per object and channel) instead of the full (U, C) product.
-    values = gcn3d.pair_dots(hidden, local, w2t, pair_col)
+    values = gcn3d_kernels.pair_dots(hidden, local, w2t, pair_col)
     owner = torch.div(pair_row, count, rounding_mode="floor") * width + pair_col
     pooled = torch.empty(batch * width, dtype=w2t.dtype, device=w2t.device)
     # Every object and channel has at least its bf16 maximum among the candidates.
@@ -743,7 +746,7 @@ def fast_pose(
     idx0 = _level_neighbors(centred, NEIGHBOR_NUM)
     dirs0 = gcn3d.neighbor_directions(centred, idx0).reshape(batch * count, NEIGHBOR_NUM, 3)
     rows0 = gcn3d.flat_neighbor_index(idx0)
-    f0 = gcn3d.surface_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
+    f0 = gcn3d_kernels.surface_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
     f1 = _graph_conv(fw, 0, dirs0, rows0, f0)
     f1 = torch.addcmul(fw.bn_shift[0], f1, fw.bn_scale[0]).clamp_(min=0)
 
@@ -809,7 +812,7 @@ def fast_pose(
         stop = min(start + chunk, rows_total)
         h = hidden[: stop - start]
         a0 = torch.mm(x01p[start:stop], w01p)
-        gcn3d.gather_add_relu(a0, a1, up1[start:stop], a2, up2[start:stop], out=h)
+        gcn3d_kernels.gather_add_relu(a0, a1, up1[start:stop], a2, up2[start:stop], out=h)
         for j, w2 in enumerate(w2s):
             torch.mm(h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH], w2, out=second[j][start:stop])
     outs = []

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gpv_pose_core import bench, gcn3d, hardware
+from gpv_pose_core import bench, gcn3d_kernels, hardware
 
 pytest.importorskip("gpv_pose_core.estimator")
 pytest.importorskip("gpv_pose_core.synth")
@@ -51,7 +51,7 @@ def test_bench_one_iteration_writes_consistent_json(tmp_path: Path, capsys) -> N
     assert data["cpu"] == hardware.cpu_description()
     assert data["weights"] in printed
     assert data["bf16_supported"] == hardware.cpu_supports_amx_bf16()
-    assert data["native_kernels"] == gcn3d.native_kernels_status()
+    assert data["native_kernels"] == gcn3d_kernels.native_kernels_status()
     assert data["load_average_start"] is None or data["load_average_start"] >= 0
     (scene,) = data["scenes"]
     assert scene["objects_requested"] == 1 and scene["objects"] == 1

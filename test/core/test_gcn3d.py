@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from gpv_pose_core import gcn3d
+from gpv_pose_core import gcn3d, gcn3d_kernels
 
 
 def _naive_neighbors(points: torch.Tensor, k: int) -> list[list[list[int]]]:
@@ -132,8 +132,8 @@ def _rows_inputs(cloud: torch.Tensor, k: int, width: int):
 
 @pytest.mark.parametrize("native", [False, True])
 def test_row_kernels_equal_modules(cloud: torch.Tensor, native: bool, monkeypatch) -> None:
-    if native and gcn3d.native_kernels() is None:
-        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if native and gcn3d_kernels.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d_kernels.native_kernels_status()}")
     if not native:
         monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
     torch.manual_seed(2)
@@ -147,9 +147,9 @@ def test_row_kernels_equal_modules(cloud: torch.Tensor, native: bool, monkeypatc
         unit_s = torch.nn.functional.normalize(surf.directions, dim=0)
         unit_c = torch.nn.functional.normalize(conv.directions, dim=0)
         y = feats.reshape(-1, 4) @ conv.weights + conv.bias
-        got_surf = gcn3d.surface_rows(dirs, unit_s, 3)
+        got_surf = gcn3d_kernels.surface_rows(dirs, unit_s, 3)
         # The support part is passed as a strided column slice of y.
-        got_conv = gcn3d.graph_rows(dirs, rows, y[:, 6:], unit_c, 3) + y[:, :6]
+        got_conv = gcn3d_kernels.graph_rows(dirs, rows, y[:, 6:], unit_c, 3) + y[:, :6]
     torch.testing.assert_close(got_surf, expected_surf)
     torch.testing.assert_close(got_conv, expected_conv)
 
@@ -171,7 +171,7 @@ def test_gather_add_relu_matches_indexing(dtype: torch.dtype) -> None:
         ]
     )
     out = torch.empty(37, 40, dtype=dtype)
-    got = gcn3d.gather_add_relu(b0, b1, i1, b2, i2, out=out)
+    got = gcn3d_kernels.gather_add_relu(b0, b1, i1, b2, i2, out=out)
     assert got.data_ptr() == out.data_ptr() and got.dtype == dtype
     tol = {"atol": 1e-6, "rtol": 1e-6} if dtype == torch.float32 else {"atol": 2e-2, "rtol": 1e-2}
     torch.testing.assert_close(got.double(), expected, **tol)
@@ -185,8 +185,8 @@ def test_gather_add_relu_matches_indexing(dtype: torch.dtype) -> None:
 @pytest.mark.parametrize("native", [False, True])
 def test_row_kernels_wide_blocks_and_tail(cloud: torch.Tensor, native: bool, monkeypatch) -> None:
     """Widths over the native kernels' 64-column blocks plus a remainder (3 * 70 = 210)."""
-    if native and gcn3d.native_kernels() is None:
-        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if native and gcn3d_kernels.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d_kernels.native_kernels_status()}")
     if not native:
         monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
     torch.manual_seed(5)
@@ -200,8 +200,8 @@ def test_row_kernels_wide_blocks_and_tail(cloud: torch.Tensor, native: bool, mon
         unit_s = torch.nn.functional.normalize(surf.directions, dim=0)
         unit_c = torch.nn.functional.normalize(conv.directions, dim=0)
         y = feats.reshape(-1, 8) @ conv.weights + conv.bias
-        got_surf = gcn3d.surface_rows(dirs, unit_s, 3)
-        got_conv = gcn3d.graph_rows(dirs, rows, y[:, 70:], unit_c, 3) + y[:, :70]
+        got_surf = gcn3d_kernels.surface_rows(dirs, unit_s, 3)
+        got_conv = gcn3d_kernels.graph_rows(dirs, rows, y[:, 70:], unit_c, 3) + y[:, :70]
     torch.testing.assert_close(got_surf, expected_surf)
     torch.testing.assert_close(got_conv, expected_conv)
 
@@ -216,25 +216,25 @@ def _sorted_smallest(dist: torch.Tensor, k: int) -> list[list[list[int]]]:
 
 @pytest.mark.parametrize("native", [False, True])
 def test_smallest_k_matches_sorting(native: bool, monkeypatch) -> None:
-    if native and gcn3d.native_kernels() is None:
-        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if native and gcn3d_kernels.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d_kernels.native_kernels_status()}")
     if not native:
         monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
     gen = torch.Generator().manual_seed(11)
     dist = torch.rand(3, 40, 57, generator=gen)
     expected = _sorted_smallest(dist, 6)
-    assert gcn3d.smallest_k(dist, 6).tolist() == expected
+    assert gcn3d_kernels.smallest_k(dist, 6).tolist() == expected
     rows = torch.tensor([5, 0, 39, 17])
-    got = gcn3d.smallest_k(dist, 6, rows)
+    got = gcn3d_kernels.smallest_k(dist, 6, rows)
     assert got.shape == (3, 4, 6)
     assert got.tolist() == [[cloud[r] for r in rows.tolist()] for cloud in expected]
     # k = 1 is the argmin.
-    assert gcn3d.smallest_k(dist, 1)[:, :, 0].tolist() == dist.argmin(dim=2).tolist()
+    assert gcn3d_kernels.smallest_k(dist, 1)[:, :, 0].tolist() == dist.argmin(dim=2).tolist()
 
 
 def test_smallest_k_native_ties_and_nan() -> None:
-    if gcn3d.native_kernels() is None:
-        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if gcn3d_kernels.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d_kernels.native_kernels_status()}")
     nan = float("nan")
     dist = torch.tensor(
         [
@@ -246,13 +246,13 @@ def test_smallest_k_native_ties_and_nan() -> None:
             ]
         ]
     )
-    got = gcn3d.smallest_k(dist, 3)
+    got = gcn3d_kernels.smallest_k(dist, 3)
     expected = torch.topk(dist, 3, dim=-1, largest=False)[1]
     assert torch.equal(got[0, :2], expected[0, :2]) and torch.equal(got[0, 3], expected[0, 3])
     assert got[0, 2].tolist() == [2, 4, 0]
     # Too few non-NaN entries: torch.topk (NaN ranked last).
     few = torch.tensor([[[nan, 1.0, nan]]])
-    assert gcn3d.smallest_k(few, 2)[0, 0, 0].item() == 1
+    assert gcn3d_kernels.smallest_k(few, 2)[0, 0, 0].item() == 1
 
 
 def test_cross_sq_dist_matches_explicit(cloud: torch.Tensor) -> None:
@@ -264,8 +264,8 @@ def test_cross_sq_dist_matches_explicit(cloud: torch.Tensor) -> None:
 
 @pytest.mark.parametrize("native", [False, True])
 def test_gather_add_relu_f32_from_bf16_column_slices(native: bool, monkeypatch) -> None:
-    if native and gcn3d.native_kernels() is None:
-        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if native and gcn3d_kernels.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d_kernels.native_kernels_status()}")
     if not native:
         monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
     gen = torch.Generator().manual_seed(13)
@@ -275,7 +275,7 @@ def test_gather_add_relu_f32_from_bf16_column_slices(native: bool, monkeypatch) 
     i1 = torch.randint(0, 4, (9,), generator=gen)
     i2 = torch.randint(0, 3, (9,), generator=gen)
     cols = slice(10, 43)  # strided column slices of wider tables
-    got = gcn3d.gather_add_relu_f32(full0[:, cols], full1[:, cols], i1, full2[:, cols], i2)
+    got = gcn3d_kernels.gather_add_relu_f32(full0[:, cols], full1[:, cols], i1, full2[:, cols], i2)
     assert got.dtype == torch.float32 and got.shape == (9, 33)
     # Independent: per-row float64 sums of the bf16 values (exact in fp32 up to its rounding).
     expected = torch.stack(
@@ -290,8 +290,8 @@ def test_gather_add_relu_f32_from_bf16_column_slices(native: bool, monkeypatch) 
 
 
 def _need_native() -> None:
-    if gcn3d.native_kernels() is None:
-        pytest.skip(f"native kernels: {gcn3d.native_kernels_status()}")
+    if gcn3d_kernels.native_kernels() is None:
+        pytest.skip(f"native kernels: {gcn3d_kernels.native_kernels_status()}")
 
 
 @pytest.mark.parametrize("native", [False, True])
@@ -319,7 +319,7 @@ def test_knn_matches_topk_on_the_reference_tables(native: bool, quantised: bool,
         if subset is not None:
             table = table[:, subset, :]
         want = torch.topk(table, k, dim=-1, largest=False)[1]
-        got = gcn3d.knn(target, source, k, subset, same=same)
+        got = gcn3d_kernels.knn(target, source, k, subset, same=same)
         assert got.shape == want.shape
         # The same neighbour sets, and the same nearest (callers drop it, or take it alone);
         # the order inside a set of equal distances is torch.topk's own.
@@ -329,11 +329,11 @@ def test_knn_matches_topk_on_the_reference_tables(native: bool, quantised: bool,
 
 def test_knn_native_distances_equal_the_torch_tables() -> None:
     _need_native()
-    lib = gcn3d.native_kernels()
+    lib = gcn3d_kernels.native_kernels()
     assert lib is not None
     # The once-per-process check that guards the native kNN passes on this machine (if it
     # did not, knn would silently build torch tables: correct, but slower).
-    assert gcn3d._native_knn_exact(lib)
+    assert gcn3d_kernels._native_knn_exact(lib)
 
 
 def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> None:
@@ -345,7 +345,7 @@ def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> Non
     unit = torch.nn.functional.normalize(torch.randn(3, 7 * 64, generator=gen), dim=0)
     table = torch.randn(rows.shape[0], 8 * 64, generator=gen).bfloat16()
     support = table[:, 64:]  # a column slice, as the network passes it
-    got = gcn3d.graph_rows(dirs, rows, support, unit, 7)
+    got = gcn3d_kernels.graph_rows(dirs, rows, support, unit, 7)
     want = gcn3d.graph_conv_rows(dirs, rows, support.float().contiguous(), unit, 7)
     assert got.dtype == torch.float32
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
@@ -361,7 +361,7 @@ def test_max_candidate_pairs_and_pair_dots(native: bool, monkeypatch) -> None:
         [[1.0, -2.0], [0.999, -1.0], [0.5, -1.004],  # cloud 0
          [-3.0, 4.0], [-2.99, 0.0], [-3.5, 3.99]],  # cloud 1
     ).bfloat16()
-    pair_row, pair_col = gcn3d.max_candidate_pairs(values, 2, 2.0**-7)
+    pair_row, pair_col = gcn3d_kernels.max_candidate_pairs(values, 2, 2.0**-7)
     v = values.float()
     expected = [
         (r, c)
@@ -375,4 +375,4 @@ def test_max_candidate_pairs_and_pair_dots(native: bool, monkeypatch) -> None:
     a, b = torch.randn(4, 37, generator=gen), torch.randn(5, 37, generator=gen)
     ia, ib = torch.tensor([0, 3, 3, 1]), torch.tensor([4, 0, 2, 2])
     want = torch.stack([a[i] @ b[j] for i, j in zip(ia.tolist(), ib.tolist(), strict=True)])
-    torch.testing.assert_close(gcn3d.pair_dots(a, ia, b, ib), want)
+    torch.testing.assert_close(gcn3d_kernels.pair_dots(a, ia, b, ib), want)

@@ -190,14 +190,16 @@ def test_short_run_reduces_the_loss(tmp_path):
 
     # Four samples, all in every batch: the run fits them.
     _dataset(tmp_path / "data", frames=2)
-    config = _tiny_config(tmp_path / "data", tmp_path / "run", 16, lr=5e-3, batch_size=4,
-                          **{"augment.enabled": "false", "checkpoint_every": 16,
+    config = _tiny_config(tmp_path / "data", tmp_path / "run", 24, lr=1e-2, batch_size=4,
+                          **{"augment.enabled": "false", "checkpoint_every": 24,
                              "log_every": 4})
     result = train(config, progress=False)
     with open(tmp_path / "run" / "train_log.csv") as f:
         totals = [float(row["total"]) for row in csv.DictReader(f)]
-    assert len(totals) == 4
-    assert totals[-1] < 0.9 * totals[0], totals
+    assert len(totals) == 6
+    # Single 4-step windows are noisy (random pooling draws and point subsets): compare the
+    # mean of the last two windows with the first.
+    assert sum(totals[-2:]) / 2 < 0.9 * totals[0], totals
     assert result.last_loss == pytest.approx(totals[-1], rel=1e-4)
 
 

@@ -1,0 +1,473 @@
+/* Native row kernels of gpv_pose_core.gcn3d_kernels: compiled at first use (see there) and
+   loaded with ctypes. Every function has a torch fallback with the same results. */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#ifdef __AVX512F__
+#include <immintrin.h>
+#endif
+
+static inline float bf16_to_f32(uint16_t h) {
+    uint32_t u = (uint32_t)h << 16;
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+
+static inline uint16_t f32_to_bf16(float f) {  /* round to nearest even; finite input */
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    u += 0x7FFFu + ((u >> 16) & 1u);
+    return (uint16_t)(u >> 16);
+}
+
+/* out[r] = ReLU(a0[r] + a1[i1[r]] + a2[i2[r]]), rows of `width` values (fp32). */
+void gpv_gather_add_relu_f32(const float *a0, const float *a1, const int64_t *i1,
+                             const float *a2, const int64_t *i2, float *out, int64_t rows,
+                             int64_t width, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const float *x = a0 + r * width, *y = a1 + i1[r] * width, *z = a2 + i2[r] * width;
+        float *o = out + r * width;
+        #pragma omp simd
+        for (int64_t w = 0; w < width; ++w) {
+            float v = x[w] + y[w] + z[w];
+            o[w] = v > 0.0f ? v : 0.0f;
+        }
+    }
+}
+
+#if defined(__AVX512F__) && defined(__AVX512BF16__)
+#include <immintrin.h>
+#define GPV_HAVE_AVX512BF16 1
+static inline __m512 load_bf16x16(const uint16_t *p) {
+    __m256i h = _mm256_loadu_si256((const __m256i *)p);
+    return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+}
+#endif
+
+/* The same with bf16 a0, a1 and out and fp32 a2 (summed in fp32 in the same order, result
+   rounded to nearest even bf16). Where the compiler targets AVX512-BF16, 16 columns at a time
+   with the hardware rounding instruction (the same rounding as f32_to_bf16 for finite
+   values). */
+void gpv_gather_add_relu_bf16(const uint16_t *a0, const uint16_t *a1, const int64_t *i1,
+                              const float *a2, const int64_t *i2, uint16_t *out,
+                              int64_t rows, int64_t width, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const uint16_t *x = a0 + r * width, *y = a1 + i1[r] * width;
+        const float *z = a2 + i2[r] * width;
+        uint16_t *o = out + r * width;
+        int64_t start = 0;
+#ifdef GPV_HAVE_AVX512BF16
+        const __m512 zero = _mm512_setzero_ps();
+        for (; start + 16 <= width; start += 16) {
+            __m512 v = _mm512_add_ps(load_bf16x16(x + start), load_bf16x16(y + start));
+            v = _mm512_max_ps(_mm512_add_ps(v, _mm512_loadu_ps(z + start)), zero);
+            __m256bh packed = _mm512_cvtneps_pbh(v);
+            _mm256_storeu_si256((__m256i *)(o + start), (__m256i)packed);
+        }
+#endif
+        for (int64_t w = start; w < width; ++w) {
+            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + z[w];
+            o[w] = f32_to_bf16(v > 0.0f ? v : 0.0f);
+        }
+    }
+}
+
+/* out[r] = ReLU(a0[r] + a1[i1[r]] + a2[i2[r]]) from bf16 a0, a1 and fp32 a2 rows with row
+   strides ld0, ld1, ld2 (column slices), summed in fp32 left to right and kept in fp32. */
+void gpv_gather_add_relu_bf16_f32(const uint16_t *a0, int64_t ld0, const uint16_t *a1,
+                                  int64_t ld1, const int64_t *i1, const float *a2,
+                                  int64_t ld2, const int64_t *i2, float *out, int64_t rows,
+                                  int64_t width, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const uint16_t *x = a0 + r * ld0, *y = a1 + i1[r] * ld1;
+        const float *z = a2 + i2[r] * ld2;
+        float *o = out + r * width;
+        #pragma omp simd
+        for (int64_t w = 0; w < width; ++w) {
+            float v = bf16_to_f32(x[w]) + bf16_to_f32(y[w]) + z[w];
+            o[w] = v > 0.0f ? v : 0.0f;
+        }
+    }
+}
+
+static inline void finish_row(const float *acc, float *out, int64_t c_num, int64_t s_num,
+                              int relu) {
+    for (int64_t c = 0; c < c_num; ++c) {
+        float total = 0.0f;
+        for (int64_t s = 0; s < s_num; ++s) {
+            float v = acc[s * c_num + c];
+            if (relu && v < 0.0f) v = 0.0f;
+            total += v;
+        }
+        out[c] = total;
+    }
+}
+
+/* Columns are processed in blocks of GPV_WB so that a block's running maxima stay in vector
+   registers across all k neighbours (one load of the gathered row per vector and neighbour). */
+#define GPV_WB 64
+
+static inline void surface_block(const float *d, int64_t k, const float *u0, const float *u1,
+                                 const float *u2, float *acc) {
+    float a[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) a[w] = -INFINITY;
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        #pragma omp simd
+        for (int w = 0; w < GPV_WB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            a[w] = t > a[w] ? t : a[w];
+        }
+    }
+    for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
+}
+
+void gpv_surface_rows(const float *dirs, const float *units, float *out, int64_t rows,
+                      int64_t k, int64_t width, int64_t s_num, int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    const int64_t blocked = width - width % GPV_WB;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
+            surface_block(d, k, u0 + w0, u1 + w0, u2 + w0, acc + w0);
+        for (int64_t w = blocked; w < width; ++w) acc[w] = -INFINITY;
+        for (int64_t j = 0; j < k; ++j) {
+            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+            for (int64_t w = blocked; w < width; ++w) {
+                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+                acc[w] = t > acc[w] ? t : acc[w];
+            }
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 1);
+    }
+}
+
+static inline void graph_block(const float *d, const int64_t *ix, int64_t k,
+                               const float *support, int64_t ld_support, const float *u0,
+                               const float *u1, const float *u2, float *acc) {
+    float a[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) a[w] = -INFINITY;
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        const float *row = support + ix[j] * ld_support;
+        #pragma omp simd
+        for (int w = 0; w < GPV_WB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            t = t > 0.0f ? t : 0.0f;
+            float p = t * row[w];
+            a[w] = p > a[w] ? p : a[w];
+        }
+    }
+    for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
+}
+
+void gpv_graph_rows(const float *dirs, const int64_t *index, const float *support,
+                    int64_t ld_support, const float *units, float *out, int64_t rows,
+                    int64_t k, int64_t width, int64_t s_num, int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    const int64_t blocked = width - width % GPV_WB;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        const int64_t *ix = index + r * k;
+        for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
+            graph_block(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0, u2 + w0,
+                        acc + w0);
+        for (int64_t w = blocked; w < width; ++w) acc[w] = -INFINITY;
+        for (int64_t j = 0; j < k; ++j) {
+            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+            const float *row = support + ix[j] * ld_support;
+            for (int64_t w = blocked; w < width; ++w) {
+                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+                t = t > 0.0f ? t : 0.0f;
+                float p = t * row[w];
+                acc[w] = p > acc[w] ? p : acc[w];
+            }
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 0);
+    }
+}
+
+/* gpv_graph_rows with bf16 support features (widened exactly, products and maxima in fp32):
+   AVX-512 only (16 columns per vector, GPV_WB columns per block); elsewhere the caller
+   widens to fp32 and uses gpv_graph_rows. Returns 0 when not built with AVX-512. */
+int gpv_graph_rows_bf16(const float *dirs, const int64_t *index, const uint16_t *support,
+                        int64_t ld_support, const float *units, float *out, int64_t rows,
+                        int64_t k, int64_t width, int64_t s_num, int threads) {
+#ifdef __AVX512F__
+    if (width % GPV_WB != 0) return 0;
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        const int64_t *ix = index + r * k;
+        for (int64_t w0 = 0; w0 < width; w0 += GPV_WB) {
+            __m512 a0 = _mm512_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
+            const __m512 zero = _mm512_setzero_ps();
+            for (int64_t j = 0; j < k; ++j) {
+                const __m512 d0 = _mm512_set1_ps(d[3 * j]), d1 = _mm512_set1_ps(d[3 * j + 1]);
+                const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
+                const uint16_t *row = support + ix[j] * ld_support + w0;
+#define GPV_BF16_STEP(ACC, OFF)                                                              \
+                {                                                                            \
+                    __m512 t = _mm512_mul_ps(d0, _mm512_loadu_ps(u0 + w0 + OFF));            \
+                    t = _mm512_fmadd_ps(d1, _mm512_loadu_ps(u1 + w0 + OFF), t);              \
+                    t = _mm512_fmadd_ps(d2, _mm512_loadu_ps(u2 + w0 + OFF), t);              \
+                    t = _mm512_max_ps(t, zero);                                              \
+                    __m256i h = _mm256_loadu_si256((const __m256i *)(row + OFF));            \
+                    __m512 f = _mm512_castsi512_ps(                                          \
+                        _mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));                    \
+                    ACC = _mm512_max_ps(ACC, _mm512_mul_ps(t, f));                           \
+                }
+                GPV_BF16_STEP(a0, 0)
+                GPV_BF16_STEP(a1, 16)
+                GPV_BF16_STEP(a2, 32)
+                GPV_BF16_STEP(a3, 48)
+#undef GPV_BF16_STEP
+            }
+            _mm512_storeu_ps(acc + w0, a0);
+            _mm512_storeu_ps(acc + w0 + 16, a1);
+            _mm512_storeu_ps(acc + w0 + 32, a2);
+            _mm512_storeu_ps(acc + w0 + 48, a3);
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 0);
+    }
+    return 1;
+#else
+    (void)dirs; (void)index; (void)support; (void)ld_support; (void)units; (void)out;
+    (void)rows; (void)k; (void)width; (void)s_num; (void)threads;
+    return 0;
+#endif
+}
+
+/* Candidates of a max over points: second holds batch clouds of count rows of width bf16
+   values; per cloud and column the maximum m (in fp32); the (row, column) pairs whose value
+   is >= m - |m| * rel (in fp32) go, in row-major order, to pair_row / pair_col while fewer
+   than capacity. Returns how many pairs there are (the caller retries with more room when
+   that exceeds capacity), or -1 when out of memory. */
+int64_t gpv_max_candidate_pairs(const uint16_t *second, int64_t batch, int64_t count,
+                                int64_t width, float rel, int64_t *pair_row,
+                                int64_t *pair_col, int64_t capacity, int threads) {
+    float *lim = (float *)malloc((size_t)(batch * width) * sizeof(float));
+    if (lim == NULL) return -1;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t b = 0; b < batch; ++b) {
+        const uint16_t *x = second + b * count * width;
+        float *best = lim + b * width;
+        for (int64_t c = 0; c < width; ++c) best[c] = -INFINITY;
+        for (int64_t r = 0; r < count; ++r) {
+            #pragma omp simd
+            for (int64_t c = 0; c < width; ++c) {
+                const float v = bf16_to_f32(x[r * width + c]);
+                best[c] = v > best[c] ? v : best[c];
+            }
+        }
+        for (int64_t c = 0; c < width; ++c) best[c] = best[c] - fabsf(best[c]) * rel;
+    }
+    int64_t total = 0;
+    for (int64_t r = 0; r < batch * count; ++r) {
+        const uint16_t *x = second + r * width;
+        const float *l = lim + (r / count) * width;
+        for (int64_t c = 0; c < width; ++c) {
+            if (bf16_to_f32(x[c]) >= l[c]) {
+                if (total < capacity) { pair_row[total] = r; pair_col[total] = c; }
+                ++total;
+            }
+        }
+    }
+    free(lim);
+    return total;
+}
+
+/* out[p] = dot(a[ia[p]], b[ib[p]]) over width fp32 values (row strides lda, ldb). */
+void gpv_pair_dots(const float *a, int64_t lda, const int64_t *ia, const float *b,
+                   int64_t ldb, const int64_t *ib, int64_t pairs, int64_t width, float *out,
+                   int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t p = 0; p < pairs; ++p) {
+        const float *x = a + ia[p] * lda, *y = b + ib[p] * ldb;
+        float total = 0.0f;
+        #pragma omp simd reduction(+:total)
+        for (int64_t w = 0; w < width; ++w) total += x[w] * y[w];
+        out[p] = total;
+    }
+}
+
+/* The k smallest entries of selected rows of a distance table, nearest first.
+   dist: rows of n floats (row stride ld); sel[r] = row of dist to scan; out[r * k ...] gets
+   the column indices. Blocks of 16 columns are first compared with the current k-th value at
+   once; most blocks need no insertion. Only values strictly below the current k-th enter, so
+   NaN and +inf never do.
+   Rows whose answer could depend on how equal distances are ordered (another entry equal to
+   the k-th, or the two nearest equal: callers drop the first) and rows that could not be
+   filled get out[r * k + k - 1] = -1: the caller answers those rows with torch.topk, so the
+   selection is always the one torch.topk makes. */
+static inline void insert_sorted(float *best, int64_t *idx, int64_t k, float v, int64_t c) {
+    int64_t p = k - 1;
+    while (p > 0 && best[p - 1] > v) {
+        best[p] = best[p - 1];
+        idx[p] = idx[p - 1];
+        --p;
+    }
+    best[p] = v;
+    idx[p] = c;
+}
+
+/* The k smallest of row[0 .. n) into idx (nearest first); returns 0 where the answer could
+   depend on how equal distances are ordered, or the row could not be filled (see above). */
+#define GPV_LANES 32
+
+static inline int select_k(const float *row, int64_t n, int64_t k, int64_t *idx) {
+    float best[k];
+    for (int64_t i = 0; i < k; ++i) { best[i] = INFINITY; idx[i] = -1; }
+    /* Bound: the k-th smallest of the GPV_LANES column minima of the row read as
+       (n / GPV_LANES, GPV_LANES) (distinct entries, so at least k entries are <= it and
+       every one of the k smallest is too). Entries above the bound are skipped; the rest
+       are visited in column order exactly as without the bound, so the selection is the
+       same, with few scalar steps. */
+    float bound = INFINITY;
+    if (k <= GPV_LANES && n >= 4 * GPV_LANES) {
+        float lane[GPV_LANES];
+        for (int w = 0; w < GPV_LANES; ++w) lane[w] = row[w];
+        for (int64_t c = GPV_LANES; c + GPV_LANES <= n; c += GPV_LANES) {
+            #pragma omp simd
+            for (int w = 0; w < GPV_LANES; ++w)
+                lane[w] = row[c + w] < lane[w] ? row[c + w] : lane[w];
+        }
+        float mins[k];
+        for (int64_t i = 0; i < k; ++i) mins[i] = INFINITY;
+        for (int w = 0; w < GPV_LANES; ++w) {
+            const float m = lane[w];
+            if (m < mins[k - 1]) {
+                int64_t q = k - 1;
+                while (q > 0 && mins[q - 1] > m) { mins[q] = mins[q - 1]; --q; }
+                mins[q] = m;
+            }
+        }
+        if (mins[k - 1] == mins[k - 1]) bound = mins[k - 1];  /* NaN: no bound */
+    }
+    float worst = INFINITY;
+    int64_t c0 = 0;
+#ifdef __AVX512F__
+    const __m512 vbound = _mm512_set1_ps(bound);
+    for (; c0 + 16 <= n; c0 += 16) {
+        const __m512 v = _mm512_loadu_ps(row + c0);
+        unsigned m = _mm512_cmp_ps_mask(v, vbound, _CMP_LE_OQ) &
+                     _mm512_cmp_ps_mask(v, _mm512_set1_ps(worst), _CMP_LT_OQ);
+        while (m) {
+            const int w = __builtin_ctz(m);
+            m &= m - 1;
+            const float x = row[c0 + w];
+            if (x < worst) {
+                insert_sorted(best, idx, k, x, c0 + w);
+                worst = best[k - 1];
+            }
+        }
+    }
+#else
+    for (; c0 + 16 <= n; c0 += 16) {
+        int any = 0;
+        #pragma omp simd reduction(|:any)
+        for (int w = 0; w < 16; ++w) any |= (row[c0 + w] < worst) & (row[c0 + w] <= bound);
+        if (!any) continue;
+        for (int w = 0; w < 16; ++w) {
+            const float v = row[c0 + w];
+            if (v < worst) {
+                insert_sorted(best, idx, k, v, c0 + w);
+                worst = best[k - 1];
+            }
+        }
+    }
+#endif
+    for (; c0 < n; ++c0) {
+        const float v = row[c0];
+        if (v < worst) {
+            insert_sorted(best, idx, k, v, c0);
+            worst = best[k - 1];
+        }
+    }
+    int64_t within = 0;
+    #pragma omp simd reduction(+:within)
+    for (int64_t c = 0; c < n; ++c) within += row[c] <= worst;
+    return !(within != k || (k > 1 && best[0] == best[1]));
+}
+
+void gpv_smallest_k(const float *dist, int64_t ld, const int64_t *sel, int64_t rows,
+                    int64_t n, int64_t k, int64_t *out, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        int64_t *idx = out + r * k;
+        if (!select_k(dist + sel[r] * ld, n, k, idx)) idx[k - 1] = -1;
+    }
+}
+
+/* Squared distances from target row `flat` (flat index b * n_target + i into target
+   (B * n_target, 3)) to the n_source points of cloud b (source_soa: per cloud 3 rows x, y, z
+   of n_source values), in the reference's arithmetic: inner = fma(t2, s2, fma(t1, s1,
+   t0 * s0)) (the order torch.bmm takes for 3-term products; the caller checks it once with
+   gpv_dist_rows); self_mode: (-2 * inner + s_sq[j]) + t_sq[i], else (s_sq[j] + t_sq[i]) -
+   2 * inner. Doubling is exact, so contraction to an FMA cannot change either sum. */
+static inline void dist_row(const float *target, const float *t_sq, int64_t flat,
+                            int64_t n_target, const float *source_soa, const float *s_sq,
+                            int64_t n_source, int self_mode, float *row) {
+    const int64_t b = flat / n_target;
+    const float t0 = target[3 * flat], t1 = target[3 * flat + 1], t2 = target[3 * flat + 2];
+    const float tq = t_sq[flat];
+    const float *sx = source_soa + b * 3 * n_source, *sy = sx + n_source, *sz = sy + n_source;
+    const float *sq = s_sq + b * n_source;
+    if (self_mode) {
+        #pragma omp simd
+        for (int64_t j = 0; j < n_source; ++j) {
+            const float inner = fmaf(t2, sz[j], fmaf(t1, sy[j], t0 * sx[j]));
+            row[j] = (-2.0f * inner + sq[j]) + tq;
+        }
+    } else {
+        #pragma omp simd
+        for (int64_t j = 0; j < n_source; ++j) {
+            const float inner = fmaf(t2, sz[j], fmaf(t1, sy[j], t0 * sx[j]));
+            row[j] = (sq[j] + tq) - 2.0f * inner;
+        }
+    }
+}
+
+/* The distance rows of sel into out (rows x n_source): lets the caller check once that they
+   equal the torch tables bit for bit before trusting gpv_knn. */
+void gpv_dist_rows(const float *target, const float *t_sq, const int64_t *sel, int64_t rows,
+                   int64_t n_target, const float *source_soa, const float *s_sq,
+                   int64_t n_source, int self_mode, float *out) {
+    for (int64_t r = 0; r < rows; ++r)
+        dist_row(target, t_sq, sel[r], n_target, source_soa, s_sq, n_source, self_mode,
+                 out + r * n_source);
+}
+
+/* Fused distances + selection (gpv_smallest_k on dist_row): the (B, V, V) distance table
+   is never written to memory. */
+void gpv_knn(const float *target, const float *t_sq, const int64_t *sel, int64_t rows,
+             int64_t n_target, const float *source_soa, const float *s_sq, int64_t n_source,
+             int64_t k, int self_mode, int64_t *out, int threads) {
+    #pragma omp parallel num_threads(threads)
+    {
+        float *row = (float *)malloc((size_t)n_source * sizeof(float));
+        #pragma omp for schedule(static)
+        for (int64_t r = 0; r < rows; ++r) {
+            int64_t *idx = out + r * k;
+            if (row == NULL) { idx[k - 1] = -1; continue; }
+            dist_row(target, t_sq, sel[r], n_target, source_soa, s_sq, n_source, self_mode,
+                     row);
+            if (!select_k(row, n_source, k, idx)) idx[k - 1] = -1;
+        }
+        free(row);
+    }
+}
