@@ -27,15 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from gpv_pose_ros.replay import (
+from gpv_pose_ros.replay_errors import (
     ErrorSummary,
-    FrameRecord,
-    ObjectRecord,
     evaluation_text,
     percentile_text,
     rotation_error_deg,
-    write_json_lines,
 )
+from gpv_pose_ros.replay_records import FrameRecord, ObjectRecord, write_json_lines
 
 DEFAULT_OUT = Path("demo_output")
 
@@ -147,7 +145,9 @@ def run_demo(
     """
     from gpv_pose_ros.bag_io import BagWriter
     from gpv_pose_ros.node_bench import NodeProcess
-    from gpv_pose_ros.replay import InputTopics, LiveReplayError, read_ground_truth, replay_live
+    from gpv_pose_ros.replay import read_ground_truth
+    from gpv_pose_ros.replay_live import LiveReplayError, replay_live
+    from gpv_pose_ros.replay_records import InputTopics
     from gpv_pose_ros.synth_bag import write_synth_bag
 
     model = resolve_checkpoint(checkpoint)

@@ -63,9 +63,9 @@ def _scene(seed: int, objects: int) -> Any:
 
 
 def ground_truth_records(scene: Any) -> list[Any]:
-    """The true poses of a synthetic scene as :class:`gpv_pose_ros.replay.ObjectRecord`."""
+    """The true poses of a synthetic scene as :class:`gpv_pose_ros.replay_records.ObjectRecord`."""
     from gpv_pose_core.categories import category_by_id
-    from gpv_pose_ros.replay import ObjectRecord
+    from gpv_pose_ros.replay_records import ObjectRecord
 
     return [
         ObjectRecord(
@@ -83,9 +83,10 @@ def ground_truth_records(scene: Any) -> list[Any]:
 def ground_truth_markers(records: list[Any], header: Any) -> Any:
     """MarkerArray of true poses (marker convention above, via msg_adapters.markers).
 
-    Mug CUBE markers get ``text = "handle_visible: 0|1"`` (:data:`replay.HANDLE_TEXT_PREFIX`).
+    Mug CUBE markers get ``text = "handle_visible: 0|1"``
+    (:data:`replay_records.HANDLE_TEXT_PREFIX`).
     """
-    from gpv_pose_ros.replay import HANDLE_TEXT_PREFIX
+    from gpv_pose_ros.replay_records import HANDLE_TEXT_PREFIX
     from msg_adapters.markers import object_poses_to_marker_array
 
     markers = object_poses_to_marker_array(records, header)

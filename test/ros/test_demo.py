@@ -16,7 +16,8 @@ from gpv_pose_core.network import GPVNet
 from gpv_pose_ros import demo
 from gpv_pose_ros.bag_io import BagReader, message_to_cdr
 from gpv_pose_ros.node_bench import use_large_message_dds_profile
-from gpv_pose_ros.replay import FrameRecord, ObjectRecord, ReceivedMessage
+from gpv_pose_ros.replay_live import ReceivedMessage
+from gpv_pose_ros.replay_records import FrameRecord, ObjectRecord
 
 # Fast DDS reads its profile once per process, at the first participant: set it at collection,
 # before any test of any module creates one, so 640x480 images reach best-effort readers.

@@ -14,9 +14,18 @@ import torch
 from gpv_pose_core.categories import category_by_name
 from gpv_pose_core.checkpoints import save_checkpoint
 from gpv_pose_core.network import GPVNet
-from gpv_pose_ros import replay, synth_bag
+from gpv_pose_ros import replay, replay_live, synth_bag
 from gpv_pose_ros.bag_io import BagReader, cdr_header
 from gpv_pose_ros.node_bench import use_large_message_dds_profile
+from gpv_pose_ros.replay_errors import (
+    ErrorSummary,
+    match_frame,
+    nocs_metrics_text,
+    nocs_result_entry,
+    rotation_error_deg,
+)
+from gpv_pose_ros.replay_live import DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, ReceivedMessage
+from gpv_pose_ros.replay_records import FrameRecord, InputTopics, ObjectRecord, frame_to_json_line
 
 # Fast DDS reads its profile once per process, at the first participant: set it at collection,
 # before any test of any module creates one, so 640x480 images reach best-effort readers.
@@ -138,7 +147,7 @@ def test_missing_topic_is_reported(small_bag, capsys):
 
 def test_synchronised_frames_pair_by_stamp(small_bag):
     _, bag, _ = small_bag
-    frames = replay.synchronised_frames(bag, replay.InputTopics())
+    frames = replay.synchronised_frames(bag, InputTopics())
     assert [f.stamp_ns for f in frames] == sorted(_bag_frames(bag))
     for f in frames:
         assert cdr_header(f.depth_raw)[0] == cdr_header(f.labels_raw)[0] == f.stamp_ns
@@ -158,17 +167,17 @@ def test_rotation_error_symmetry_rule():
     spin = _rot_y(math.radians(70))
     tilt = _rot_x(math.radians(20))
     for name in ("bottle", "bowl", "can"):
-        assert replay.rotation_error_deg(spin, np.eye(3), name) == pytest.approx(0.0, abs=1e-6)
-        assert replay.rotation_error_deg(tilt, np.eye(3), name) == pytest.approx(20.0)
-    assert replay.rotation_error_deg(spin, np.eye(3), "camera") == pytest.approx(70.0)
-    assert replay.rotation_error_deg(spin, np.eye(3), "mug", True) == pytest.approx(70.0)
-    assert replay.rotation_error_deg(spin, np.eye(3), "mug", None) == pytest.approx(70.0)
-    assert replay.rotation_error_deg(spin, np.eye(3), "mug", False) == pytest.approx(0.0, abs=1e-6)
+        assert rotation_error_deg(spin, np.eye(3), name) == pytest.approx(0.0, abs=1e-6)
+        assert rotation_error_deg(tilt, np.eye(3), name) == pytest.approx(20.0)
+    assert rotation_error_deg(spin, np.eye(3), "camera") == pytest.approx(70.0)
+    assert rotation_error_deg(spin, np.eye(3), "mug", True) == pytest.approx(70.0)
+    assert rotation_error_deg(spin, np.eye(3), "mug", None) == pytest.approx(70.0)
+    assert rotation_error_deg(spin, np.eye(3), "mug", False) == pytest.approx(0.0, abs=1e-6)
 
 
 def _rec(category, label, t=(0, 0, 1), size=(0.1, 0.1, 0.1), rot=None, handle=None):
-    return replay.ObjectRecord(category, label, np.eye(3) if rot is None else rot,
-                               np.array(t, float), np.array(size, float), handle)
+    return ObjectRecord(category, label, np.eye(3) if rot is None else rot,
+                        np.array(t, float), np.array(size, float), handle)
 
 
 def test_match_frame_and_summary():
@@ -178,14 +187,14 @@ def test_match_frame_and_summary():
         _rec("camera", 3001, t=(0, 0.04, 1), size=(0.12, 0.1, 0.1), rot=_rot_x(0.1)),
         _rec("bowl", 2001),  # no such ground truth
     ]
-    errors, missed, extra = replay.match_frame(predicted, truth)
+    errors, missed, extra = match_frame(predicted, truth)
     assert (missed, extra) == (1, 1)
     by_cat = {e.category: e for e in errors}
     assert by_cat["mug"].rotation_deg == pytest.approx(0.0, abs=1e-6)
     assert by_cat["mug"].translation_cm == pytest.approx(3.0)
     assert by_cat["camera"].rotation_deg == pytest.approx(math.degrees(0.1))
     assert by_cat["camera"].size_cm == pytest.approx(2.0 / 3.0)
-    summary = replay.ErrorSummary()
+    summary = ErrorSummary()
     summary.add(predicted, truth)
     table = summary.per_category()
     assert table["all"]["count"] == 2
@@ -194,8 +203,8 @@ def test_match_frame_and_summary():
 
 
 def test_json_line_format():
-    frame = replay.FrameRecord(1_700_000_000_250_000_000, "cam", [_rec("can", 4002, t=(1, 2, 3))])
-    record = json.loads(replay.frame_to_json_line(frame))
+    frame = FrameRecord(1_700_000_000_250_000_000, "cam", [_rec("can", 4002, t=(1, 2, 3))])
+    record = json.loads(frame_to_json_line(frame))
     assert record == {
         "stamp": pytest.approx(1_700_000_000.25),
         "frame_id": "cam",
@@ -294,12 +303,12 @@ def test_sync_with_sparse_late_camera_info_and_jittered_labels(tmp_path):
                 bag.write("/depth/camera_info", make_camera_info(np.diag([5.0, 5.0, 1.0]), 4, 4,
                                                                  head), stamp + 20_000_000)
     problems: list[str] = []
-    frames = replay.synchronised_frames(path, replay.InputTopics(), 0.02, problems)
+    frames = replay.synchronised_frames(path, InputTopics(), 0.02, problems)
     assert [f.stamp_ns for f in frames] == [base + i * 100_000_000 for i in range(4)]
     assert problems == []
     assert [cdr_header(f.labels_raw)[0] - f.stamp_ns for f in frames] == [5_000_000] * 4
     # with a slop below the 5 ms offset nothing pairs
-    assert replay.synchronised_frames(path, replay.InputTopics(), 0.001) == []
+    assert replay.synchronised_frames(path, InputTopics(), 0.001) == []
 
 
 def test_settle_ends_when_answers_stop_despite_periodic_diagnostics():
@@ -316,27 +325,27 @@ def test_settle_ends_when_answers_stop_despite_periodic_diagnostics():
     lock = threading.Lock()
     answer = PoseArray()
     answer.header.stamp = ns_to_stamp(10)
-    received.append(replay.ReceivedMessage("/gpv_pose/poses", "geometry_msgs/msg/PoseArray",
-                                           0, time.monotonic(), message_to_cdr(answer)))
+    received.append(ReceivedMessage("/gpv_pose/poses", "geometry_msgs/msg/PoseArray",
+                                    0, time.monotonic(), message_to_cdr(answer)))
     stop = threading.Event()
 
     def diagnostics():
         while not stop.is_set():
             with lock:
-                received.append(replay.ReceivedMessage(
-                    replay.DIAGNOSTICS_TOPIC, replay.DIAGNOSTICS_TYPE, 0, time.monotonic(), b""))
+                received.append(ReceivedMessage(
+                    DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, 0, time.monotonic(), b""))
             time.sleep(0.05)
 
     thread = threading.Thread(target=diagnostics, daemon=True)
     thread.start()
     start = time.monotonic()
-    replay._settle(received, lock, {10, 20}, settle_s=0.5, node_alive=None)
+    replay_live._settle(received, lock, {10, 20}, settle_s=0.5, node_alive=None)
     waited = time.monotonic() - start
     stop.set()
     thread.join()
     assert 0.4 < waited < 3.0
     start = time.monotonic()
-    replay._settle(received, lock, {10}, settle_s=5.0, node_alive=None)  # all answered
+    replay_live._settle(received, lock, {10}, settle_s=5.0, node_alive=None)  # all answered
     assert time.monotonic() - start < 1.0
 
 
@@ -388,14 +397,14 @@ def test_nocs_entries_of_perfect_predictions_score_100():
     spin = _rot_y(0.4) @ _rot_x(0.2)
     truth = [_rec("camera", 3001, t=(0.1, 0.0, 0.7), size=(0.1, 0.12, 0.15), rot=spin),
              _rec("mug", 6001, t=(-0.1, 0.05, 0.9), size=(0.14, 0.09, 0.11), handle=False)]
-    perfect = evaluate_results([replay.nocs_result_entry(truth, truth)])
+    perfect = evaluate_results([nocs_result_entry(truth, truth)])
     for name in ("camera", "mug"):
         for key in ("iou25", "iou50", "iou75", "5deg2cm", "5deg5cm", "10deg10cm"):
             assert perfect[name][key] == pytest.approx(100.0), (name, key)
-    shifted = [replay.ObjectRecord(t.category, t.instance_label, t.rotation,
-                                   t.translation + np.array([0.03, 0.0, 0.0]), t.size)
+    shifted = [ObjectRecord(t.category, t.instance_label, t.rotation,
+                            t.translation + np.array([0.03, 0.0, 0.0]), t.size)
                for t in truth]
-    scores = evaluate_results([replay.nocs_result_entry(shifted, truth)])
+    scores = evaluate_results([nocs_result_entry(shifted, truth)])
     assert scores["camera"]["5deg2cm"] == pytest.approx(0.0)
     assert scores["camera"]["5deg5cm"] == pytest.approx(100.0)
-    assert "100.0" in replay.nocs_metrics_text([replay.nocs_result_entry(truth, truth)])
+    assert "100.0" in nocs_metrics_text([nocs_result_entry(truth, truth)])

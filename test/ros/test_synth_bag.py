@@ -11,7 +11,7 @@ from gpv_pose_core.categories import category_by_id
 from gpv_pose_core.synth import SceneConfig, generate_scene
 from gpv_pose_ros import synth_bag
 from gpv_pose_ros.bag_io import BagError, BagReader, stamp_to_ns
-from gpv_pose_ros.replay import HANDLE_TEXT_PREFIX, records_from_markers
+from gpv_pose_ros.replay_records import HANDLE_TEXT_PREFIX, records_from_markers
 
 SEED = 11
 FRAMES = 2
