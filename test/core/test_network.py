@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -308,3 +309,43 @@ def test_forward_pose_in_training_mode_matches_forward() -> None:
         full = again(points, cats)
     for field in POSE_FIELDS:
         torch.testing.assert_close(getattr(fast, field), getattr(full, field), msg=field)
+
+
+def _golden() -> dict:
+    import json
+
+    path = Path(__file__).resolve().parents[1] / "data" / "authors_forward_golden.json"
+    return json.loads(path.read_text())
+
+
+@pytest.mark.parametrize("case_index", [0, 1])
+def test_forward_reproduces_the_authors_network_outputs(case_index: int) -> None:
+    """Same weights, inputs and seed as a run of the authors' own PoseNet9D (golden file)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from golden_weights import golden_points, golden_state_dict
+
+    case = _golden()["cases"][case_index]
+    model = GPVNet().eval()
+    model.load_state_dict(golden_state_dict(), strict=True)
+    points, cats = golden_points(case)
+    with torch.inference_mode():
+        torch.manual_seed(case["forward_seed"])
+        full = model(points, cats)
+        torch.manual_seed(case["forward_seed"])
+        fast = model.forward_pose(points, cats)
+    for name in ("rot_y", "rot_x", "conf_y", "conf_x", "translation", "size_residual"):
+        want = torch.tensor(case[name])
+        # Float tolerance only: the golden run used 2 threads (other thread counts sum in
+        # another order; unit vectors from small raw outputs amplify that to ~1e-5).
+        torch.testing.assert_close(getattr(full, name), want, rtol=1e-4, atol=1e-5, msg=name)
+        torch.testing.assert_close(getattr(fast, name), want, rtol=1e-4, atol=1e-5, msg=name)
+    at = case["point_index"]
+    for name in ("recon", "face_normal", "face_distance", "face_confidence"):
+        got = getattr(full, name).reshape(points.shape[0], points.shape[1], -1).double()
+        torch.testing.assert_close(got.sum(dim=(1, 2)), torch.tensor(case[name + "_sum"],
+                                   dtype=torch.float64), rtol=1e-5, atol=1e-4, msg=name)
+        torch.testing.assert_close(got.abs().sum(dim=(1, 2)),
+                                   torch.tensor(case[name + "_abs_sum"], dtype=torch.float64),
+                                   rtol=1e-5, atol=1e-4, msg=name)
+        torch.testing.assert_close(got[:, at, :].float(), torch.tensor(case[name + "_at"]),
+                                   rtol=1e-4, atol=1e-4, msg=name)
