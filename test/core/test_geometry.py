@@ -268,3 +268,23 @@ def test_recover_pose_never_returns_a_non_positive_size() -> None:
     out = _pose_output(y, x, conf, conf, torch.zeros(2, 3), torch.full((2, 3), -1.0))
     pose = recover_pose(out, torch.tensor([0, 4]), torch.from_numpy(mean_sizes_m()))
     np.testing.assert_allclose(pose.size.numpy(), MIN_SIZE_M)
+
+
+def test_calibration_reproduces_the_authors_rotation_code() -> None:
+    """Golden rotations of the authors' own calibration (their public ``get_vertical_rot_vec``
+    then ``get_rot_mat_y_first``, float64; symmetric cases with their x confidence zeroed),
+    produced once outside this repository."""
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "data" / "authors_rotation_golden.json"
+    cases = json.loads(path.read_text())["cases"]
+    rot_y = torch.tensor([c["rot_y"] for c in cases], dtype=torch.float64)
+    rot_x = torch.tensor([c["rot_x"] for c in cases], dtype=torch.float64)
+    conf_y = torch.tensor([c["conf_y"] for c in cases], dtype=torch.float64)
+    conf_x = torch.tensor([c["conf_x"] for c in cases], dtype=torch.float64)
+    y_only = torch.tensor([c["y_only"] for c in cases])
+    want = torch.tensor([c["rotation"] for c in cases], dtype=torch.float64)
+    assert 0 < int(y_only.sum()) < len(cases)
+    got = calibrate_rotation(rot_y, rot_x, conf_y, conf_x, y_only)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-7)
