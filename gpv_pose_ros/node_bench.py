@@ -43,40 +43,6 @@ import numpy as np
 _PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 
 
-#: Fast DDS profile with 16 MiB shared-memory segments. With Fast DDS's default 512 KiB segments a
-#: 640x480 16-bit image (600 KiB) cannot go through shared memory; it falls back to fragmented
-#: UDP, where best-effort readers (the node's default ``sensor_data`` QoS) lose every image here.
-#: The package ships the same profile as ``config/fastdds_large_data.xml``; this copy is used
-#: only where that file cannot be found.
-FASTDDS_LARGE_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <profiles>
-    <transport_descriptors>
-      <transport_descriptor>
-        <transport_id>gpv_pose_shm</transport_id>
-        <type>SHM</type>
-        <segment_size>16777216</segment_size>
-        <maxMessageSize>4194304</maxMessageSize>
-      </transport_descriptor>
-      <transport_descriptor>
-        <transport_id>gpv_pose_udp</transport_id>
-        <type>UDPv4</type>
-        <sendBufferSize>4194304</sendBufferSize>
-        <receiveBufferSize>4194304</receiveBufferSize>
-      </transport_descriptor>
-    </transport_descriptors>
-    <participant profile_name="gpv_pose_large_shm" is_default_profile="true">
-      <rtps>
-        <userTransports>
-          <transport_id>gpv_pose_shm</transport_id>
-          <transport_id>gpv_pose_udp</transport_id>
-        </userTransports>
-        <useBuiltinTransports>false</useBuiltinTransports>
-      </rtps>
-    </participant>
-  </profiles>
-</dds>
-"""
 _PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 _SHIPPED_PROFILE = "fastdds_large_data.xml"
 
@@ -85,35 +51,58 @@ def large_message_dds_env(env: Mapping[str, str] | None = None) -> dict[str, str
     """``env`` (default ``os.environ``) plus a Fast DDS profile for large images.
 
     Sets ``FASTRTPS_DEFAULT_PROFILES_FILE`` to the package's ``config/fastdds_large_data.xml``
-    (source checkout or installed share directory), else to :data:`FASTDDS_LARGE_SHM_PROFILE`
-    written once to the temporary directory -- unless the user already chose a profile or
-    another RMW.
+    (16 MiB shared-memory segments: with Fast DDS's default 512 KiB segments a 640x480 16-bit
+    image falls back to fragmented UDP, where best-effort readers lose every image here) --
+    unless the user already chose a profile or another RMW.
+
+    Raises:
+        FileNotFoundError: no installed copy of the profile was found (see
+            :func:`large_message_profile_path`).
     """
     out = dict(os.environ if env is None else env)
     rmw = out.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     if _PROFILE_ENV in out or "FASTDDS_DEFAULT_PROFILES_FILE" in out or "fastrtps" not in rmw:
         return out
-    out[_PROFILE_ENV] = str(large_message_profile_path())
+    out[_PROFILE_ENV] = str(large_message_profile_path(out))
     return out
 
 
-def large_message_profile_path() -> Path:
-    """The Fast DDS large-image profile file (shipped one if found, else a written copy)."""
-    for shipped in (_PACKAGE_ROOT / "config" / _SHIPPED_PROFILE,
-                    Path(sys.prefix) / "share" / "gpv_pose" / "config" / _SHIPPED_PROFILE):
+def profile_search_paths(env: Mapping[str, str] | None = None) -> list[Path]:
+    """Where ``config/fastdds_large_data.xml`` is looked for, in order: this source checkout,
+    the Python prefix's ``share/gpv_pose`` (pip installs) and every ``AMENT_PREFIX_PATH``
+    prefix's ``share/gpv_pose`` (colcon installs)."""
+    env = os.environ if env is None else env
+    shares = [Path(sys.prefix) / "share" / "gpv_pose"]
+    shares += [Path(prefix) / "share" / "gpv_pose"
+               for prefix in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if prefix]
+    return [_PACKAGE_ROOT / "config" / _SHIPPED_PROFILE] + [
+        share / "config" / _SHIPPED_PROFILE for share in shares
+    ]
+
+
+def large_message_profile_path(env: Mapping[str, str] | None = None) -> Path:
+    """The shipped Fast DDS large-image profile (first of :func:`profile_search_paths`)."""
+    candidates = profile_search_paths(env)
+    for shipped in candidates:
         if shipped.is_file():
             return shipped
-    path = Path(tempfile.gettempdir()) / "gpv_pose_fastdds_large_shm.xml"
-    if not path.exists() or path.read_text() != FASTDDS_LARGE_SHM_PROFILE:
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(FASTDDS_LARGE_SHM_PROFILE)
-        tmp.replace(path)
-    return path
+    raise FileNotFoundError(
+        f"the Fast DDS profile {_SHIPPED_PROFILE} was not found in "
+        f"{', '.join(str(c) for c in candidates)}: reinstall gpv_pose, or point "
+        "FASTRTPS_DEFAULT_PROFILES_FILE at a profile with large shared-memory segments"
+    )
 
 
 def use_large_message_dds_profile() -> None:
-    """Apply :func:`large_message_dds_env` to this process (call before ``rclpy.init``)."""
-    os.environ.update(large_message_dds_env())
+    """Apply :func:`large_message_dds_env` to this process (call before ``rclpy.init``).
+
+    Without an installed profile this warns on stderr and leaves the environment as it is
+    (640x480 images may then be lost between processes).
+    """
+    try:
+        os.environ.update(large_message_dds_env())
+    except FileNotFoundError as err:
+        print(f"gpv-pose: warning: {err}", file=sys.stderr)
 
 
 class NodeProcessError(RuntimeError):

@@ -49,11 +49,24 @@ def test_dds_profile_env_respects_user_choice(tmp_path):
     env = node_bench.large_message_dds_env({"PATH": "/bin"})
     profile = env["FASTRTPS_DEFAULT_PROFILES_FILE"]
     assert "<segment_size>16777216</segment_size>" in open(profile).read()
-    assert "<segment_size>16777216</segment_size>" in node_bench.FASTDDS_LARGE_SHM_PROFILE
     mine = {"FASTRTPS_DEFAULT_PROFILES_FILE": str(tmp_path / "mine.xml")}
     assert node_bench.large_message_dds_env(mine) == mine
     cyclone = {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
     assert node_bench.large_message_dds_env(cyclone) == cyclone
+
+
+def test_dds_profile_found_in_an_ament_prefix_or_a_clear_error(tmp_path, monkeypatch):
+    share = tmp_path / "prefix" / "share" / "gpv_pose" / "config"
+    share.mkdir(parents=True)
+    (share / "fastdds_large_data.xml").write_text("<profiles/>")
+    monkeypatch.setattr(node_bench, "_PACKAGE_ROOT", tmp_path / "no_checkout")
+    monkeypatch.setattr(node_bench.sys, "prefix", str(tmp_path / "no_env"))
+    env = {"AMENT_PREFIX_PATH": f"{tmp_path / 'other'}{os.pathsep}{tmp_path / 'prefix'}"}
+    assert node_bench.large_message_profile_path(env) == share / "fastdds_large_data.xml"
+    assert node_bench.large_message_dds_env(env)["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(
+        share / "fastdds_large_data.xml")
+    with pytest.raises(FileNotFoundError, match="FASTRTPS_DEFAULT_PROFILES_FILE"):
+        node_bench.large_message_profile_path({})
 
 
 def test_node_process_reports_a_failed_start(tmp_path):
