@@ -590,8 +590,11 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
             w23.to(bf),
             w4.to(bf),
             *(hd.w2.to(bf) for hd in heads),
-            *(c.weights.to(bf).contiguous() for c in convs),
-            *(c.bias.to(bf).contiguous() for c in convs),
+            # conv_1..4 (bf16 only those in _BF16_CONVS; the others are not used from here)
+            *(c.weights.to(bf).contiguous() if i in _BF16_CONVS else c.weights
+              for i, c in enumerate(convs)),
+            *(c.bias.to(bf).contiguous() if i in _BF16_CONVS else c.bias
+              for i, c in enumerate(convs)),
         )
     return _FastWeights(
         key=key,

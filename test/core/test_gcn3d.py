@@ -376,3 +376,19 @@ def test_max_candidate_pairs_and_pair_dots(native: bool, monkeypatch) -> None:
     ia, ib = torch.tensor([0, 3, 3, 1]), torch.tensor([4, 0, 2, 2])
     want = torch.stack([a[i] @ b[j] for i, j in zip(ia.tolist(), ib.tolist(), strict=True)])
     torch.testing.assert_close(gcn3d_kernels.pair_dots(a, ia, b, ib), want)
+
+
+def test_smallest_k_native_bound_path_with_nan_and_inf() -> None:
+    """Rows long enough for the column-minima bound (>= 128 entries), with NaN and inf."""
+    _need_native()
+    gen = torch.Generator().manual_seed(21)
+    dist = torch.rand(2, 6, 301, generator=gen)
+    dist[0, 0, :40] = float("nan")  # NaN in the first lanes (the bound's starting values)
+    dist[0, 1, ::3] = float("nan")
+    dist[1, 2, 5:290] = float("inf")  # only 16 finite entries
+    dist[1, 3] = torch.linspace(1.0, 0.0, 301)  # strictly decreasing: every entry improves
+    for k in (1, 5, 11, 32, 40):
+        got = gcn3d_kernels.smallest_k(dist, k)
+        want = torch.topk(dist, k, dim=-1, largest=False)[1]
+        assert torch.equal(got.sort(dim=-1)[0], want.sort(dim=-1)[0]), k
+        assert torch.equal(got[..., 0], want[..., 0]), k
