@@ -274,3 +274,35 @@ def test_init_checkpoint_starts_from_given_weights(tmp_path):
         if "running_" in key or "num_batches" in key:
             continue
         torch.testing.assert_close(got[key], value, msg=key)
+
+
+def test_ddp_under_torchrun_on_cpu(tmp_path):
+    """Two ranks (gloo, CPU) under torchrun: both finish, rank 0 alone writes the run folder."""
+    import socket
+    import subprocess
+    import sys
+
+    _dataset(tmp_path / "data")
+    with socket.socket() as sock:  # a free local port for the rendezvous
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+        "--master_addr", "127.0.0.1", "--master_port", str(port),
+        "-m", "gpv_pose_ros.cli", "train",
+        "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--steps", "4",
+        "--batch-size", "2", "--num-points", "128", "--threads", "1", "--no-progress",
+        "--checkpoint-every", "2", "--log-every", "1",
+        "--set", "cache_points=128", "--set", "min_points=20",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert proc.stdout.count("finished at step 4") == 2  # one line per rank
+    run = tmp_path / "run"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "step_0000002.safetensors", "step_0000004.safetensors"]
+    with open(run / "train_log.csv") as f:
+        assert [int(row["step"]) for row in csv.DictReader(f)] == [1, 2, 3, 4]
+    from gpv_pose_core.checkpoints import load_network
+
+    load_network(run / "latest.safetensors")  # a complete, loadable model
