@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gpv_pose_core.gcn3d_grad import neighbor_max
+
 __all__ = [
     "neighbor_indices",
     "nearest_indices",
@@ -134,12 +136,11 @@ class SurfaceConv(nn.Module):
 
     def forward(self, index: Tensor, points: Tensor) -> Tensor:
         """Args: index ``(B, N, K)``, points ``(B, N, 3)``. Returns ``(B, N, kernel_num)``."""
-        batch, count, k = index.shape
+        batch, count, _ = index.shape
         dirs = neighbor_directions(points, index)
         support = F.normalize(self.directions, dim=0)
-        theta = F.relu(dirs @ support)
-        theta = theta.reshape(batch, count, k, self.support_num, self.kernel_num)
-        return theta.max(dim=2)[0].sum(dim=2)
+        best = neighbor_max(dirs, support)  # (B, N, S * kernel_num)
+        return best.view(batch, count, self.support_num, self.kernel_num).sum(dim=2)
 
 
 class GraphConv(nn.Module):
@@ -171,15 +172,13 @@ class GraphConv(nn.Module):
 
         Returns ``(B, N, out_channel)``.
         """
-        batch, count, k = index.shape
+        batch, count, _ = index.shape
         dirs = neighbor_directions(points, index)
         support = F.normalize(self.directions, dim=0)
-        theta = F.relu(dirs @ support)
         out = features @ self.weights + self.bias
         centre = out[:, :, : self.out_channel]
-        support_feat = gather_rows(out[:, :, self.out_channel :], index)
-        act = (theta * support_feat).reshape(batch, count, k, self.support_num, self.out_channel)
-        return centre + act.max(dim=2)[0].sum(dim=2)
+        best = neighbor_max(dirs, support, out[:, :, self.out_channel :], index)
+        return centre + best.view(batch, count, self.support_num, self.out_channel).sum(dim=2)
 
 
 class GraphPool(nn.Module):

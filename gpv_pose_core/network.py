@@ -119,6 +119,64 @@ class PoseHead(nn.Module):
         x = self.drop1(x)
         return self.conv4(x).squeeze(2)
 
+    def forward_after_conv1(self, first: Tensor) -> Tensor:
+        """The head from ``conv1``'s output on, in row layout.
+
+        Args:
+            first: ``(B, N, 1024)`` the first 1x1 convolution's output (before ``bn1``).
+
+        Returns ``(B, out_channels)``, what ``forward`` returns for the same input: BatchNorm
+        over the ``B * N`` rows takes the same statistics as over ``(B, C, N)``.
+        """
+        batch, count, width = first.shape
+        x = F.relu(self.bn1(first.reshape(batch * count, width)))
+        x = F.relu(self.bn2(_pointwise(self.conv2, x)))
+        x = x.view(batch, count, -1).max(dim=1)[0]
+        x = F.relu(self.bn3(_pointwise(self.conv3, x)))
+        x = self.drop1(x)
+        return _pointwise(self.conv4, x)
+
+
+def _pointwise(conv: nn.Conv1d, rows: Tensor) -> Tensor:
+    """A 1x1 ``Conv1d`` applied to rows ``(R, Cin) -> (R, Cout)`` (a matrix product)."""
+    return F.linear(rows, conv.weight[:, :, 0], conv.bias)
+
+
+def _pointwise_layers(layers: nn.Sequential, rows: Tensor, start: int = 0) -> Tensor:
+    """Conv1d(1x1) / BatchNorm1d / ReLU layers from ``start`` on, applied to rows ``(R, C)``."""
+    for layer in list(layers)[start:]:
+        rows = _pointwise(layer, rows) if isinstance(layer, nn.Conv1d) else layer(rows)
+    return rows
+
+
+def factored_first_layer(
+    conv: nn.Conv1d, enc: EncoderFeatures, category_index: Tensor, centred: Tensor | None = None
+) -> Tensor:
+    """A 1x1 convolution over the per-point feature (``FaceRecon.point_features``, plus the
+    centred points for ``ts``), ``(B, N, Cout)``, computed from the feature's parts.
+
+    The level-1 (f2, f3) and level-2 (f4) parts are copies of a pooled vertex's features, so
+    their products are taken at the N / 4 and N / 16 vertices and then gathered to the points;
+    the one-hot part is one weight column per object. The same sums as the convolution over
+    the concatenated feature, in another order (float rounding), at about a third of the
+    multiply-adds, forward and backward.
+    """
+    weight = conv.weight[:, :, 0]  # (Cout, Cin)
+    w01 = weight[:, :256]
+    w23 = weight[:, 256:768]
+    w4 = weight[:, 768:1280]
+    w_onehot = weight[:, 1280:_FEATURE_CHANNELS]
+    out = torch.cat([enc.f0, enc.f1], dim=2) @ w01.t()
+    out = out + gcn3d.gather_rows(torch.cat([enc.f2, enc.f3], dim=2) @ w23.t(), enc.nearest_1)
+    out = out + gcn3d.gather_rows(enc.f4 @ w4.t(), enc.nearest_2)
+    per_object = w_onehot.t().index_select(0, category_index.long())  # (B, Cout)
+    if conv.bias is not None:
+        per_object = per_object + conv.bias
+    out = out + per_object.unsqueeze(1)
+    if centred is not None:
+        out = out + centred @ weight[:, _FEATURE_CHANNELS:].t()
+    return out
+
 
 def _one_hot(category_index: Tensor, dtype: torch.dtype) -> Tensor:
     return F.one_hot(category_index.long(), NUM_CATEGORIES).to(dtype)
@@ -231,27 +289,40 @@ class FaceRecon(nn.Module):
             dim=2,
         )
 
-    def forward(self, points: Tensor, category_index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(
+        self, points: Tensor, category_index: Tensor
+    ) -> tuple[Tensor, Tensor, EncoderFeatures]:
         """Args: centred points ``(B, N, 3)``, category index ``(B,)``.
 
-        Returns recon ``(B, N, 3)`` (centred), raw face output ``(B, N, 30)`` and the per-point
-        feature ``(B, N, 1286)``.
+        Returns recon ``(B, N, 3)`` (centred), raw face output ``(B, N, 30)`` and the encoder
+        features (the per-point feature is ``point_features`` of them).
         """
         enc = self.encode(points)
-        feat = self.point_features(enc, category_index)
-        global_feat = enc.f4.max(dim=1)[0]
-        h = self.conv1d_block(feat.transpose(1, 2))
-        recon = self.recon_head(h)
-        face_in = torch.cat(
-            [
-                global_feat.unsqueeze(2).expand(-1, -1, points.shape[1]),
-                h,
-                points.transpose(1, 2),
-            ],
-            dim=1,
-        )
-        face = self.face_head(face_in)
-        return recon.transpose(1, 2), face.transpose(1, 2), feat
+        return (*self.heads(enc, points, category_index), enc)
+
+    def heads(
+        self, enc: EncoderFeatures, points: Tensor, category_index: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Reconstruction ``(B, N, 3)`` (centred) and raw face output ``(B, N, 30)``.
+
+        The authors' Conv1d stacks, run on ``(B * N, C)`` rows: the first layer from the
+        feature's parts (``factored_first_layer``), and the face head's first layer with the
+        global feature's product taken once per object.
+        """
+        batch, count, _ = points.shape
+        first = factored_first_layer(self.conv1d_block[0], enc, category_index)
+        h = _pointwise_layers(self.conv1d_block, first.reshape(batch * count, -1), start=1)
+        recon = _pointwise_layers(self.recon_head, h)
+        face_conv = self.face_head[0]
+        weight = face_conv.weight[:, :, 0]  # (512, 512 + 256 + 3): global, h, points
+        global_feat = enc.f4.max(dim=1)[0]  # (B, 512)
+        per_object = global_feat @ weight[:, :512].t()
+        if face_conv.bias is not None:
+            per_object = per_object + face_conv.bias
+        face_first = (h @ weight[:, 512:768].t()).view(batch, count, -1)
+        face_first = face_first + points @ weight[:, 768:].t() + per_object.unsqueeze(1)
+        face = _pointwise_layers(self.face_head, face_first.reshape(batch * count, -1), start=1)
+        return recon.view(batch, count, 3), face.view(batch, count, -1)
 
 
 class PoseNet(nn.Module):
@@ -264,18 +335,33 @@ class PoseNet(nn.Module):
         self.face_recon = FaceRecon()
         self.ts = PoseHead(_FEATURE_CHANNELS + 3, 6)
 
+    def pose_heads(
+        self, enc: EncoderFeatures, centred: Tensor, category_index: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Raw outputs ``(B, 4), (B, 4), (B, 6)`` of ``rot_green``, ``rot_red`` and ``ts`` on the
+        per-point feature of ``enc`` (``ts`` also sees the centred points ``(B, N, 3)``), with
+        their first layers from the feature's parts (``factored_first_layer``)."""
+        return (
+            self.rot_green.forward_after_conv1(
+                factored_first_layer(self.rot_green.conv1, enc, category_index)
+            ),
+            self.rot_red.forward_after_conv1(
+                factored_first_layer(self.rot_red.conv1, enc, category_index)
+            ),
+            self.ts.forward_after_conv1(
+                factored_first_layer(self.ts.conv1, enc, category_index, centred)
+            ),
+        )
+
     def forward(self, points: Tensor, category_index: Tensor) -> GPVOutput:
         """Full forward; see ``GPVNet.forward``."""
         batch, count, _ = points.shape
         mean = points.mean(dim=1, keepdim=True)
         centred = points - mean
-        recon, face, feat = self.face_recon(centred, category_index)
+        recon, face, enc = self.face_recon(centred, category_index)
         face_normal = face[:, :, :18].reshape(batch, count, 6, 3)
         face_normal = face_normal / torch.norm(face_normal, dim=-1, keepdim=True)
-        feat_t = feat.transpose(1, 2)
-        green = self.rot_green(feat_t)
-        red = self.rot_red(feat_t)
-        ts = self.ts(torch.cat([feat, centred], dim=2).transpose(1, 2))
+        green, red, ts = self.pose_heads(enc, centred, category_index)
         return GPVOutput(
             *_pose_from_head_outputs(green, red, ts, mean[:, 0, :]),
             recon=recon + mean,
@@ -428,11 +514,7 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
     mean = points.mean(dim=1, keepdim=True)
     centred = points - mean
     enc = posenet.face_recon.encode(centred)
-    feat = FaceRecon.point_features(enc, category_index)
-    feat_t = feat.transpose(1, 2)
-    green = posenet.rot_green(feat_t)
-    red = posenet.rot_red(feat_t)
-    ts = posenet.ts(torch.cat([feat, centred], dim=2).transpose(1, 2))
+    green, red, ts = posenet.pose_heads(enc, centred, category_index)
     return _pose_from_head_outputs(green, red, ts, mean[:, 0, :])
 
 
