@@ -46,13 +46,21 @@ class _NeighborMax(torch.autograd.Function):
             feature_rows = support_features.reshape(batch * vertices, width)
             offsets = torch.arange(batch, device=index.device).view(batch, 1, 1) * vertices
             flat_index = (index + offsets).reshape(rows, k)
-        best = dirs.new_empty(rows, width)
-        arg = torch.empty(rows, width, dtype=torch.long, device=dirs.device)
-        theta_won = dirs.new_empty(rows, width)
-        feature_won = None if feature_rows is None else dirs.new_empty(rows, width)
+        from gpv_pose_core.gcn3d_kernels import neighbor_argmax  # (gcn3d_kernels imports gcn3d)
+
+        native = neighbor_argmax(dirs, flat_index, feature_rows, support_unit)
+        if native is not None:
+            best, arg, theta_won, feature_won = native
+            rows_done = rows
+        else:
+            best = dirs.new_empty(rows, width)
+            arg = torch.empty(rows, width, dtype=torch.long, device=dirs.device)
+            theta_won = dirs.new_empty(rows, width)
+            feature_won = None if feature_rows is None else dirs.new_empty(rows, width)
+            rows_done = 0
         step = max(1, _CHUNK_ELEMENTS // max(k * width, 1))
         # Row chunks keep the (rows, K, W) intermediates in cache (they are never stored).
-        for lo in range(0, rows, step):
+        for lo in range(rows_done, rows, step):
             hi = min(lo + step, rows)
             theta = torch.relu(dirs[lo:hi] @ support_unit)  # (c, K, W)
             if feature_rows is None:

@@ -37,6 +37,7 @@ __all__ = [
     "knn",
     "max_candidate_pairs",
     "native_kernels",
+    "neighbor_argmax",
     "native_kernels_status",
     "pair_dots",
     "smallest_k",
@@ -130,6 +131,10 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_graph_rows.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_graph_rows.restype = None
     lib.gpv_graph_rows_bf16.argtypes = lib.gpv_graph_rows.argtypes
+    lib.gpv_neighbor_argmax.argtypes = [
+        ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
+    ]
+    lib.gpv_neighbor_argmax.restype = None
     lib.gpv_graph_rows_bf16.restype = c_int
     lib.gpv_gather_add_relu_bf16_f32.argtypes = [
         ptr, i64, ptr, i64, ptr, ptr, i64, ptr, ptr, i64, i64, c_int
@@ -565,3 +570,65 @@ def graph_conv_rows_native(
         )
     lib.gpv_graph_rows(*args)
     return out
+
+
+def neighbor_argmax(
+    directions: Tensor,
+    row_index: Tensor | None,
+    support_features: Tensor | None,
+    support_unit: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None] | None:
+    """The neighbour maximum per column with its winner, natively; None where the native
+    kernels do not apply (then ``gcn3d_grad`` computes it with torch).
+
+    Args:
+        directions: ``(R, K, 3)`` unit neighbour directions.
+        row_index: ``(R, K)`` long rows of ``support_features`` (None: surface convolution).
+        support_features: ``(R', W)`` (rows contiguous, any row stride) or None.
+        support_unit: ``(3, W)``.
+
+    Returns:
+        ``best (R, W)`` = max over k of ``ReLU(d_k . u) * f[row_k]`` (or ``ReLU(d_k . u)``),
+        ``arg (R, W)`` long, the first k reaching it, and the winner's ReLU value and feature
+        (None without features), all fp32.
+    """
+    tensors = [directions, support_unit] + ([] if support_features is None else [support_features])
+    lib = native_kernels() if _native_ok(*tensors) else None
+    if lib is None:
+        return None
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    directions = directions.detach().contiguous()
+    support_unit = support_unit.detach().contiguous()
+    best = torch.empty(rows, width, dtype=torch.float32)
+    arg = torch.empty(rows, width, dtype=torch.int64)
+    theta_won = torch.empty(rows, width, dtype=torch.float32)
+    feat_won = None
+    index_ptr = features_ptr = feat_won_ptr = None
+    ld = 0
+    if support_features is not None:
+        if row_index is None:
+            raise ValueError("neighbor_argmax needs row_index with support_features")
+        support_features = support_features.detach()
+        if support_features.stride(1) != 1:
+            support_features = support_features.contiguous()
+        row_index = row_index.to(torch.int64).contiguous()
+        feat_won = torch.empty(rows, width, dtype=torch.float32)
+        index_ptr, features_ptr = row_index.data_ptr(), support_features.data_ptr()
+        feat_won_ptr, ld = feat_won.data_ptr(), support_features.stride(0)
+    lib.gpv_neighbor_argmax(
+        directions.data_ptr(),
+        index_ptr,
+        features_ptr,
+        ld,
+        support_unit.data_ptr(),
+        best.data_ptr(),
+        arg.data_ptr(),
+        theta_won.data_ptr(),
+        feat_won_ptr,
+        rows,
+        k,
+        width,
+        torch.get_num_threads(),
+    )
+    return best, arg, theta_won, feat_won

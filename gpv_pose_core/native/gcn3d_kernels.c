@@ -198,6 +198,75 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
     }
 }
 
+/* The neighbour maximum per column with its winner, for training (gcn3d_grad): for each row r
+   and column w, best = max_j v_j with v_j = ReLU(d_j . u_w) * support[index_j, w] (or
+   ReLU(d_j . u_w) when index is NULL), the first j reaching it (arg), and the winner's ReLU value
+   and feature (theta_won, feat_won; feat_won unused when index is NULL). */
+static inline void argmax_block(const float *d, const int64_t *ix, int64_t k,
+                                const float *support, int64_t ld_support, const float *u0,
+                                const float *u1, const float *u2, float *best, int64_t *arg,
+                                float *theta_won, float *feat_won) {
+    float a[GPV_WB], tw[GPV_WB], fw[GPV_WB];
+    int32_t ai[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) { a[w] = -INFINITY; tw[w] = 0.0f; fw[w] = 0.0f; ai[w] = 0; }
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        const float *row = ix ? support + ix[j] * ld_support : NULL;
+        const int32_t jj = (int32_t)j;
+        #pragma omp simd
+        for (int w = 0; w < GPV_WB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            t = t > 0.0f ? t : 0.0f;
+            float f = row ? row[w] : 1.0f;
+            float p = row ? t * f : t;
+            int win = p > a[w];
+            a[w] = win ? p : a[w];
+            tw[w] = win ? t : tw[w];
+            fw[w] = win ? f : fw[w];
+            ai[w] = win ? jj : ai[w];
+        }
+    }
+    for (int w = 0; w < GPV_WB; ++w) {
+        best[w] = a[w];
+        arg[w] = ai[w];
+        theta_won[w] = tw[w];
+        if (feat_won) feat_won[w] = fw[w];
+    }
+}
+
+void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *support,
+                         int64_t ld_support, const float *units, float *best, int64_t *arg,
+                         float *theta_won, float *feat_won, int64_t rows, int64_t k,
+                         int64_t width, int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t blocked = width - width % GPV_WB;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const float *d = dirs + r * k * 3;
+        const int64_t *ix = index ? index + r * k : NULL;
+        const int64_t o = r * width;
+        for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
+            argmax_block(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0, u2 + w0,
+                         best + o + w0, arg + o + w0, theta_won + o + w0,
+                         feat_won ? feat_won + o + w0 : NULL);
+        for (int64_t w = blocked; w < width; ++w) {
+            float a = -INFINITY, tw = 0.0f, fw = 0.0f;
+            int64_t ai = 0;
+            for (int64_t j = 0; j < k; ++j) {
+                float t = d[3 * j] * u0[w] + d[3 * j + 1] * u1[w] + d[3 * j + 2] * u2[w];
+                t = t > 0.0f ? t : 0.0f;
+                float f = ix ? support[ix[j] * ld_support + w] : 1.0f;
+                float p = ix ? t * f : t;
+                if (p > a) { a = p; tw = t; fw = f; ai = j; }
+            }
+            best[o + w] = a;
+            arg[o + w] = ai;
+            theta_won[o + w] = tw;
+            if (feat_won) feat_won[o + w] = fw;
+        }
+    }
+}
+
 /* gpv_graph_rows with bf16 support features (widened exactly, products and maxima in fp32):
    AVX-512 only (16 columns per vector, GPV_WB columns per block); elsewhere the caller
    widens to fp32 and uses gpv_graph_rows. Returns 0 when not built with AVX-512. */

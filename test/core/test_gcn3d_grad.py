@@ -81,3 +81,29 @@ def test_needs_features_and_index_together() -> None:
     dirs, unit, feats, _ = _inputs(1, True)
     with pytest.raises(ValueError, match="both"):
         neighbor_max(dirs, unit, feats, None)
+
+
+@pytest.mark.parametrize("with_features", [True, False])
+@pytest.mark.parametrize("width", [5, 64, 130])
+def test_native_fp32_path_matches_plain_autograd(with_features: bool, width: int) -> None:
+    from gpv_pose_core.gcn3d_kernels import native_kernels
+
+    if native_kernels() is None:
+        pytest.skip("native kernels unavailable here (no C compiler); the torch path is tested")
+    gen = torch.Generator().manual_seed(width)
+    batch, count, rows, k = 3, 40, 50, 10
+    dirs = F.normalize(torch.randn(batch, count, k, 3, generator=gen), dim=-1)
+    unit = F.normalize(torch.randn(3, width, generator=gen), dim=0).requires_grad_(True)
+    table = torch.randn(batch, rows, width + 3, generator=gen).requires_grad_(True)
+    # A column slice, as GraphConv passes it (row stride != width).
+    feats = table[:, :, 3:] if with_features else None
+    index = torch.randint(0, rows, (batch, count, k), generator=gen) if with_features else None
+    weight = torch.randn(batch, count, width, generator=gen)
+    ours = neighbor_max(dirs, unit, feats, index)
+    ref = _plain(dirs, unit, feats, index)
+    torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-6)
+    leaves = [unit] + ([table] if with_features else [])
+    got = torch.autograd.grad((ours * weight).sum(), leaves)
+    want = torch.autograd.grad((ref * weight).sum(), leaves)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
