@@ -206,32 +206,49 @@ static inline void argmax_block(const float *d, const int64_t *ix, int64_t k,
                                 const float *support, int64_t ld_support, const float *u0,
                                 const float *u1, const float *u2, float *best, int64_t *arg,
                                 float *theta_won, float *feat_won) {
-    float a[GPV_WB], tw[GPV_WB], fw[GPV_WB];
-    int32_t ai[GPV_WB];
-    for (int w = 0; w < GPV_WB; ++w) { a[w] = -INFINITY; tw[w] = 0.0f; fw[w] = 0.0f; ai[w] = 0; }
-    for (int64_t j = 0; j < k; ++j) {
-        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-        const float *row = ix ? support + ix[j] * ld_support : NULL;
-        const int32_t jj = (int32_t)j;
-        #pragma omp simd
-        for (int w = 0; w < GPV_WB; ++w) {
-            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
-            t = t > 0.0f ? t : 0.0f;
-            float f = row ? row[w] : 1.0f;
-            float p = row ? t * f : t;
-            int win = p > a[w];
-            a[w] = win ? p : a[w];
-            tw[w] = win ? t : tw[w];
-            fw[w] = win ? f : fw[w];
-            ai[w] = win ? jj : ai[w];
+    /* Branch-free blends on float lanes (the winner's k kept as a float: exact below 2^24). */
+    float a[GPV_WB], tw[GPV_WB], fw[GPV_WB], af[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) { a[w] = -INFINITY; tw[w] = 0.0f; fw[w] = 0.0f; af[w] = 0.0f; }
+    if (ix) {
+        for (int64_t j = 0; j < k; ++j) {
+            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+            const float *row = support + ix[j] * ld_support;
+            const float jf = (float)j;
+            #pragma omp simd
+            for (int w = 0; w < GPV_WB; ++w) {
+                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+                t = t > 0.0f ? t : 0.0f;
+                const float f = row[w];
+                const float p = t * f;
+                const int win = p > a[w];
+                a[w] = win ? p : a[w];
+                tw[w] = win ? t : tw[w];
+                fw[w] = win ? f : fw[w];
+                af[w] = win ? jf : af[w];
+            }
         }
+    } else {
+        for (int64_t j = 0; j < k; ++j) {
+            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+            const float jf = (float)j;
+            #pragma omp simd
+            for (int w = 0; w < GPV_WB; ++w) {
+                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+                t = t > 0.0f ? t : 0.0f;
+                const int win = t > a[w];
+                a[w] = win ? t : a[w];
+                af[w] = win ? jf : af[w];
+            }
+        }
+        for (int w = 0; w < GPV_WB; ++w) tw[w] = a[w];
     }
     for (int w = 0; w < GPV_WB; ++w) {
         best[w] = a[w];
-        arg[w] = ai[w];
+        arg[w] = (int64_t)af[w];
         theta_won[w] = tw[w];
-        if (feat_won) feat_won[w] = fw[w];
     }
+    if (feat_won)
+        for (int w = 0; w < GPV_WB; ++w) feat_won[w] = fw[w];
 }
 
 void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *support,
