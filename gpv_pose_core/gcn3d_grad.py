@@ -85,10 +85,27 @@ class _NeighborMax(torch.autograd.Function):
         batch, count, k, width = ctx.shape
         need_dirs, need_unit, need_features, _ = ctx.needs_input_grad
         grad = grad.reshape(batch * count, width)
+        grad_dirs = grad_unit = grad_features = None
+        feature_shape = ctx.feature_shape
+        if arg.dtype == torch.uint8 and (need_unit or need_features):
+            # The forward ran natively: so does this (threads own column blocks).
+            from gpv_pose_core.gcn3d_kernels import neighbor_argmax_backward
+
+            grad_unit, grad_features = neighbor_argmax_backward(
+                grad.float(), dirs.contiguous(), flat_index, arg, theta_won, feature_won,
+                None if feature_shape is None else feature_shape[0] * feature_shape[1],
+            )
+            if grad_features is not None:
+                grad_features = grad_features.view(feature_shape)
+            if not need_unit:
+                grad_unit = None
+            if not need_features:
+                grad_features = None
+            need_unit = need_features = False
+        arg = arg.long()
         # d best / d theta at the winner, then through the ReLU (zero where it clipped).
         grad_theta = grad if feature_won is None else grad * feature_won
         grad_theta = grad_theta * (theta_won > 0)
-        grad_dirs = grad_unit = grad_features = None
         if need_unit:
             # d theta / d u_j = the winner's direction: sum over rows of grad * that direction.
             grad_unit = torch.stack(
@@ -98,9 +115,8 @@ class _NeighborMax(torch.autograd.Function):
             per_neighbor = grad.new_zeros(batch * count, k, width)
             per_neighbor.scatter_(1, arg.unsqueeze(1), grad_theta.unsqueeze(1))
             grad_dirs = (per_neighbor @ support_unit.t()).view(batch, count, k, 3)
-        if need_features and ctx.feature_shape is not None:
+        if need_features and feature_shape is not None:
             winner_rows = flat_index.gather(1, arg)  # (rows, W): feature row of each winner
-            feature_shape = ctx.feature_shape
             grad_features = grad.new_zeros(feature_shape[0] * feature_shape[1], width)
             grad_features.scatter_add_(0, winner_rows, grad * theta_won)
             grad_features = grad_features.view(feature_shape)

@@ -38,6 +38,7 @@ __all__ = [
     "max_candidate_pairs",
     "native_kernels",
     "neighbor_argmax",
+    "neighbor_argmax_backward",
     "native_kernels_status",
     "pair_dots",
     "smallest_k",
@@ -135,6 +136,10 @@ def _build_native() -> ctypes.CDLL:
         ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
     ]
     lib.gpv_neighbor_argmax.restype = None
+    lib.gpv_neighbor_argmax_backward.argtypes = [
+        ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
+    ]
+    lib.gpv_neighbor_argmax_backward.restype = None
     lib.gpv_graph_rows_bf16.restype = c_int
     lib.gpv_gather_add_relu_bf16_f32.argtypes = [
         ptr, i64, ptr, i64, ptr, ptr, i64, ptr, ptr, i64, i64, c_int
@@ -582,18 +587,18 @@ def neighbor_argmax(
     kernels do not apply (then ``gcn3d_grad`` computes it with torch).
 
     Args:
-        directions: ``(R, K, 3)`` unit neighbour directions.
+        directions: ``(R, K, 3)`` unit neighbour directions, K <= 255.
         row_index: ``(R, K)`` long rows of ``support_features`` (None: surface convolution).
         support_features: ``(R', W)`` (rows contiguous, any row stride) or None.
         support_unit: ``(3, W)``.
 
     Returns:
         ``best (R, W)`` = max over k of ``ReLU(d_k . u) * f[row_k]`` (or ``ReLU(d_k . u)``),
-        ``arg (R, W)`` long, the first k reaching it, and the winner's ReLU value and feature
-        (None without features), all fp32.
+        ``arg (R, W)`` uint8, the first k reaching it, and the winner's ReLU value (``best``
+        itself without features) and feature (None without features), fp32.
     """
     tensors = [directions, support_unit] + ([] if support_features is None else [support_features])
-    lib = native_kernels() if _native_ok(*tensors) else None
+    lib = native_kernels() if _native_ok(*tensors) and directions.shape[1] <= 255 else None
     if lib is None:
         return None
     rows, k, _ = directions.shape
@@ -601,10 +606,9 @@ def neighbor_argmax(
     directions = directions.detach().contiguous()
     support_unit = support_unit.detach().contiguous()
     best = torch.empty(rows, width, dtype=torch.float32)
-    arg = torch.empty(rows, width, dtype=torch.int64)
-    theta_won = torch.empty(rows, width, dtype=torch.float32)
-    feat_won = None
-    index_ptr = features_ptr = feat_won_ptr = None
+    arg = torch.empty(rows, width, dtype=torch.uint8)
+    theta_won, feat_won = best, None
+    index_ptr = features_ptr = theta_ptr = feat_won_ptr = None
     ld = 0
     if support_features is not None:
         if row_index is None:
@@ -613,9 +617,11 @@ def neighbor_argmax(
         if support_features.stride(1) != 1:
             support_features = support_features.contiguous()
         row_index = row_index.to(torch.int64).contiguous()
+        theta_won = torch.empty(rows, width, dtype=torch.float32)
         feat_won = torch.empty(rows, width, dtype=torch.float32)
         index_ptr, features_ptr = row_index.data_ptr(), support_features.data_ptr()
-        feat_won_ptr, ld = feat_won.data_ptr(), support_features.stride(0)
+        theta_ptr, feat_won_ptr = theta_won.data_ptr(), feat_won.data_ptr()
+        ld = support_features.stride(0)
     lib.gpv_neighbor_argmax(
         directions.data_ptr(),
         index_ptr,
@@ -624,7 +630,7 @@ def neighbor_argmax(
         support_unit.data_ptr(),
         best.data_ptr(),
         arg.data_ptr(),
-        theta_won.data_ptr(),
+        theta_ptr,
         feat_won_ptr,
         rows,
         k,
@@ -632,3 +638,43 @@ def neighbor_argmax(
         torch.get_num_threads(),
     )
     return best, arg, theta_won, feat_won
+
+
+def neighbor_argmax_backward(
+    grad: Tensor,
+    directions: Tensor,
+    row_index: Tensor | None,
+    arg: Tensor,
+    theta_won: Tensor,
+    feat_won: Tensor | None,
+    feature_rows: int | None,
+) -> tuple[Tensor, Tensor | None]:
+    """Gradients of ``neighbor_argmax``'s ``best`` for the support directions ``(3, W)`` and,
+    with features, the ``(feature_rows, W)`` support features, from ``grad (R, W)``; the
+    outputs of a native ``neighbor_argmax`` call (``arg`` uint8) and its inputs."""
+    lib = native_kernels()
+    if lib is None:  # only reachable if the forward ran natively
+        raise RuntimeError("the native kernels are not loaded")
+    rows, width = grad.shape
+    k = directions.shape[1]
+    grad = grad.contiguous()
+    grad_unit = torch.zeros(3, width, dtype=torch.float32)
+    grad_features = None
+    if feature_rows is not None:
+        assert row_index is not None and feat_won is not None
+        grad_features = torch.zeros(feature_rows, width, dtype=torch.float32)
+    lib.gpv_neighbor_argmax_backward(
+        grad.data_ptr(),
+        directions.data_ptr(),
+        None if row_index is None else row_index.data_ptr(),
+        arg.data_ptr(),
+        theta_won.data_ptr(),
+        None if feat_won is None else feat_won.data_ptr(),
+        grad_unit.data_ptr(),
+        None if grad_features is None else grad_features.data_ptr(),
+        rows,
+        k,
+        width,
+        torch.get_num_threads(),
+    )
+    return grad_unit, grad_features

@@ -204,7 +204,7 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
    and feature (theta_won, feat_won; feat_won unused when index is NULL). */
 static inline void argmax_block(const float *d, const int64_t *ix, int64_t k,
                                 const float *support, int64_t ld_support, const float *u0,
-                                const float *u1, const float *u2, float *best, int64_t *arg,
+                                const float *u1, const float *u2, float *best, uint8_t *arg,
                                 float *theta_won, float *feat_won) {
     /* Branch-free blends on float lanes (the winner's k kept as a float: exact below 2^24). */
     float a[GPV_WB], tw[GPV_WB], fw[GPV_WB], af[GPV_WB];
@@ -244,17 +244,19 @@ static inline void argmax_block(const float *d, const int64_t *ix, int64_t k,
     }
     for (int w = 0; w < GPV_WB; ++w) {
         best[w] = a[w];
-        arg[w] = (int64_t)af[w];
-        theta_won[w] = tw[w];
+        arg[w] = (uint8_t)af[w];
     }
+    if (theta_won)
+        for (int w = 0; w < GPV_WB; ++w) theta_won[w] = tw[w];
     if (feat_won)
         for (int w = 0; w < GPV_WB; ++w) feat_won[w] = fw[w];
 }
 
 void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *support,
-                         int64_t ld_support, const float *units, float *best, int64_t *arg,
+                         int64_t ld_support, const float *units, float *best, uint8_t *arg,
                          float *theta_won, float *feat_won, int64_t rows, int64_t k,
                          int64_t width, int threads) {
+    /* k <= 255 (arg is uint8); theta_won / feat_won may be NULL (not written). */
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t blocked = width - width % GPV_WB;
     #pragma omp parallel for num_threads(threads) schedule(static)
@@ -264,7 +266,7 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
         const int64_t o = r * width;
         for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
             argmax_block(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0, u2 + w0,
-                         best + o + w0, arg + o + w0, theta_won + o + w0,
+                         best + o + w0, arg + o + w0, theta_won ? theta_won + o + w0 : NULL,
                          feat_won ? feat_won + o + w0 : NULL);
         for (int64_t w = blocked; w < width; ++w) {
             float a = -INFINITY, tw = 0.0f, fw = 0.0f;
@@ -277,9 +279,50 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
                 if (p > a) { a = p; tw = t; fw = f; ai = j; }
             }
             best[o + w] = a;
-            arg[o + w] = ai;
-            theta_won[o + w] = tw;
+            arg[o + w] = (uint8_t)ai;
+            if (theta_won) theta_won[o + w] = tw;
             if (feat_won) feat_won[o + w] = fw;
+        }
+    }
+}
+
+/* Backward of gpv_neighbor_argmax for the support directions and features. With
+   g' = g * feat_won (g without features), zeroed where theta_won <= 0 (the ReLU):
+   grad_unit[c][w] += sum_r g'[r][w] * dirs[r][arg[r][w]][c], and (with features)
+   grad_features[index[r][arg[r][w]]][w] += g[r][w] * theta_won[r][w]. Threads own column
+   blocks, so the scatter-add has no races; both outputs must be zeroed by the caller. */
+void gpv_neighbor_argmax_backward(const float *grad, const float *dirs, const int64_t *index,
+                                  const uint8_t *arg, const float *theta_won,
+                                  const float *feat_won, float *grad_unit,
+                                  float *grad_features, int64_t rows, int64_t k,
+                                  int64_t width, int threads) {
+    const int64_t blocks = (width + GPV_WB - 1) / GPV_WB;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t b = 0; b < blocks; ++b) {
+        const int64_t w0 = b * GPV_WB;
+        const int64_t n = width - w0 < GPV_WB ? width - w0 : GPV_WB;
+        double s0[GPV_WB], s1[GPV_WB], s2[GPV_WB];  /* sums over all rows: double */
+        for (int w = 0; w < GPV_WB; ++w) { s0[w] = 0.0; s1[w] = 0.0; s2[w] = 0.0; }
+        for (int64_t r = 0; r < rows; ++r) {
+            const int64_t o = r * width + w0;
+            const float *d = dirs + r * k * 3;
+            for (int64_t w = 0; w < n; ++w) {
+                const float g = grad[o + w];
+                const float tw = theta_won[o + w];
+                const int64_t j = arg[o + w];
+                float gt = feat_won ? g * feat_won[o + w] : g;
+                gt = tw > 0.0f ? gt : 0.0f;
+                s0[w] += (double)(gt * d[3 * j]);
+                s1[w] += (double)(gt * d[3 * j + 1]);
+                s2[w] += (double)(gt * d[3 * j + 2]);
+                if (grad_features)
+                    grad_features[index[r * k + j] * width + w0 + w] += g * tw;
+            }
+        }
+        for (int64_t w = 0; w < n; ++w) {
+            grad_unit[w0 + w] += (float)s0[w];
+            grad_unit[width + w0 + w] += (float)s1[w];
+            grad_unit[2 * width + w0 + w] += (float)s2[w];
         }
     }
 }

@@ -86,6 +86,7 @@ def test_needs_features_and_index_together() -> None:
 @pytest.mark.parametrize("with_features", [True, False])
 @pytest.mark.parametrize("width", [5, 64, 130])
 def test_native_fp32_path_matches_plain_autograd(with_features: bool, width: int) -> None:
+    """fp32 CPU runs the native forward (uint8 winners) and backward kernels."""
     from gpv_pose_core.gcn3d_kernels import native_kernels
 
     if native_kernels() is None:
@@ -93,6 +94,7 @@ def test_native_fp32_path_matches_plain_autograd(with_features: bool, width: int
     gen = torch.Generator().manual_seed(width)
     batch, count, rows, k = 3, 40, 50, 10
     dirs = F.normalize(torch.randn(batch, count, k, 3, generator=gen), dim=-1)
+    dirs.requires_grad_(True)
     unit = F.normalize(torch.randn(3, width, generator=gen), dim=0).requires_grad_(True)
     table = torch.randn(batch, rows, width + 3, generator=gen).requires_grad_(True)
     # A column slice, as GraphConv passes it (row stride != width).
@@ -102,7 +104,7 @@ def test_native_fp32_path_matches_plain_autograd(with_features: bool, width: int
     ours = neighbor_max(dirs, unit, feats, index)
     ref = _plain(dirs, unit, feats, index)
     torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-6)
-    leaves = [unit] + ([table] if with_features else [])
+    leaves = [dirs, unit] + ([table] if with_features else [])
     got = torch.autograd.grad((ours * weight).sum(), leaves)
     want = torch.autograd.grad((ref * weight).sum(), leaves)
     for g, w in zip(got, want, strict=True):
