@@ -608,6 +608,8 @@ class _FastWeights(NamedTuple):
     heads: tuple[_FoldedHead, ...]  # rot_green, rot_red, ts
     # bf16 copies: w01p, w23, w4, w2 of each head, then conv_1..4 weights and biases
     low: tuple[Tensor, ...] | None
+    # bf16 w01p's column block of each head, contiguous (the refined max's products)
+    low_w01p_heads: tuple[Tensor, ...] | None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -691,6 +693,10 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         onehot_bias=onehot_bias,
         heads=tuple(heads),
         low=low_copies,
+        low_w01p_heads=None if low_copies is None else tuple(
+            low_copies[0][:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH].contiguous()
+            for j in range(len(heads))
+        ),
     )
 
 
@@ -749,10 +755,11 @@ def _pool_rows(points: Tensor, keep: Tensor, features: Tensor) -> Tensor:
 
 class _FirstLayer(NamedTuple):
     """The heads' first-layer terms (see ``fast_pose``): per point ``x01p @ w01p``, plus rows
-    ``up1`` of ``a1`` and ``up2`` of ``a2``."""
+    ``up1`` of ``a1`` and ``up2`` of ``a2``; ``w01p_heads`` holds each head's column block of
+    ``w01p``."""
 
     x01p: Tensor
-    w01p: Tensor
+    w01p_heads: tuple[Tensor, ...]
     a1: Tensor
     up1: Tensor
     a2: Tensor
@@ -793,8 +800,7 @@ def _refined_max(
     used = rows.shape[0]
     padded = -(-used // _REFINE_ROW_BUCKET) * _REFINE_ROW_BUCKET
     product_rows = rows if padded == used else torch.cat([rows, rows[:1].expand(padded - used)])
-    a0 = torch.mm(first.x01p.index_select(0, product_rows),
-                  first.w01p[:, cols].contiguous())[:used]
+    a0 = torch.mm(first.x01p.index_select(0, product_rows), first.w01p_heads[head])[:used]
     hidden = gcn3d_kernels.gather_add_relu_f32(
         a0,
         first.a1[:, cols],
@@ -903,7 +909,8 @@ def fast_pose(
     outs = []
     for j, head in enumerate(fw.heads):
         if refine:
-            first = _FirstLayer(x01p, w01p, a1, up1, a2, up2)
+            assert fw.low_w01p_heads is not None
+            first = _FirstLayer(x01p, fw.low_w01p_heads, a1, up1, a2, up2)
             pooled = _refined_max(second[j], first, j, head.w2t, batch, count)
         else:
             pooled = second[j].view(batch, count, -1).amax(dim=1)
