@@ -255,6 +255,7 @@ def graph_conv_rows(
     support_features: Tensor,
     support_unit: Tensor,
     support_num: int,
+    support_bias: Tensor | None = None,
 ) -> Tensor:
     """Support part of ``GraphConv`` on flattened rows.
 
@@ -264,6 +265,8 @@ def graph_conv_rows(
         support_features: ``(R', S * C)`` the support columns of ``X @ weights + bias``.
         support_unit: ``(3, S * C)`` normalised support directions.
         support_num: S.
+        support_bias: optional ``(S * C,)`` added to every support row (the product's bias,
+            when ``support_features`` is ``X @ W`` without it).
 
     Returns:
         ``(R, C)`` = sum over supports of max over neighbours of ReLU(d . s) * feature; add the
@@ -277,6 +280,8 @@ def graph_conv_rows(
         stop = min(start + step, rows)
         theta = torch.matmul(directions[start:stop], support_unit).clamp_(min=0)
         gathered = support_features.index_select(0, row_index[start:stop].reshape(-1))
+        if support_bias is not None:
+            gathered += support_bias
         theta.mul_(gathered.view(stop - start, k, width))
         torch.amax(theta, dim=1, out=out[start:stop])
     return out.view(rows, support_num, width // support_num).sum(dim=1)

@@ -129,9 +129,11 @@ def _build_native() -> ctypes.CDLL:
     i64, ptr, c_int = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
     lib.gpv_surface_rows.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_surface_rows.restype = None
-    lib.gpv_graph_rows.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
+    lib.gpv_graph_rows.argtypes = [
+        ptr, ptr, ptr, i64, ptr, ptr, ptr, i64, i64, i64, i64, c_int
+    ]
     lib.gpv_graph_rows.restype = None
-    lib.gpv_graph_rows_bf16.argtypes = lib.gpv_graph_rows.argtypes
+    lib.gpv_graph_rows_bf16.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_neighbor_argmax.argtypes = [
         ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
     ]
@@ -492,14 +494,21 @@ def graph_rows(
     support_features: Tensor,
     support_unit: Tensor,
     support_num: int,
+    support_bias: Tensor | None = None,
 ) -> Tensor:
     """``graph_conv_rows``, on the native kernel when it applies (see above).
 
     ``support_features`` may be fp32 or bf16 (bf16 values are widened exactly and the
-    products and maxima taken in fp32); directions, units and the result are fp32.
+    products and maxima taken in fp32); directions, units and the result are fp32. With
+    ``support_bias (S * C,)`` the support features are ``support_features + support_bias``
+    (added as each row is read: the product ``X @ W`` need not be written with its bias).
     """
+    if support_bias is not None and support_features.dtype != directions.dtype:
+        support_features = support_features.to(directions.dtype) + support_bias
+        support_bias = None
     low = support_features.dtype == torch.bfloat16 and support_features.device.type == "cpu"
     ok = _native_ok(directions, support_unit) and (low or _native_ok(support_features))
+    ok = ok and (support_bias is None or _native_ok(support_bias))
     lib = native_kernels() if ok else None
     if lib is None:
         return graph_conv_rows(
@@ -508,6 +517,7 @@ def graph_rows(
             support_features.to(directions.dtype).contiguous(),
             support_unit,
             support_num,
+            support_bias,
         )
     if support_features.stride(1) != 1:
         support_features = support_features.contiguous()
@@ -518,6 +528,7 @@ def graph_rows(
         support_unit.contiguous(),
         support_num,
         lib,
+        None if support_bias is None else support_bias.contiguous(),
     )
 
 
@@ -548,32 +559,30 @@ def graph_conv_rows_native(
     support_unit: Tensor,
     support_num: int,
     lib: ctypes.CDLL,
+    support_bias: Tensor | None = None,
 ) -> Tensor:
     """``graph_conv_rows`` with the native kernel; ``support_features`` (fp32 or bf16) may be
-    a column slice (rows contiguous, any row stride)."""
+    a column slice (rows contiguous, any row stride); ``support_bias`` (fp32 features only)
+    is added to every support row."""
     rows, k, _ = directions.shape
     width = support_unit.shape[1]
     out = directions.new_empty(rows, width // support_num)
-    args = (
-        directions.data_ptr(),
-        row_index.data_ptr(),
-        support_features.data_ptr(),
-        support_features.stride(0),
-        support_unit.data_ptr(),
-        out.data_ptr(),
-        rows,
-        k,
-        width,
-        support_num,
-        torch.get_num_threads(),
-    )
+    head = (directions.data_ptr(), row_index.data_ptr(), support_features.data_ptr(),
+            support_features.stride(0))
+    tail = (support_unit.data_ptr(), out.data_ptr(), rows, k, width, support_num,
+            torch.get_num_threads())
     if support_features.dtype == torch.bfloat16:
-        if lib.gpv_graph_rows_bf16(*args):
+        if support_bias is None and lib.gpv_graph_rows_bf16(*head, *tail):
             return out
+        features = support_features.float()
+        if support_bias is not None:
+            features += support_bias
         return graph_conv_rows_native(
-            directions, row_index, support_features.float(), support_unit, support_num, lib
+            directions, row_index, features, support_unit, support_num, lib
         )
-    lib.gpv_graph_rows(*args)
+    if support_bias is None:
+        support_bias = torch.zeros(width, dtype=torch.float32)
+    lib.gpv_graph_rows(*head, support_bias.data_ptr(), *tail)
     return out
 
 

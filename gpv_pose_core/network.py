@@ -726,14 +726,19 @@ def _graph_conv(
     out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
     if fw.low is not None and i in _BF16_CONVS:
         weights, bias = fw.low[_LOW_CONV + i], fw.low[_LOW_CONV + 4 + i]
-        features = features.to(weights.dtype)
-    else:
-        weights, bias = fw.conv_w[i], fw.conv_b[i]
-    y = torch.addmm(bias, features, weights)
+        y = torch.addmm(bias, features.to(weights.dtype), weights)
+        act = gcn3d_kernels.graph_rows(
+            directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM
+        )
+        return act.add_(y[:, :out_c])
+    # fp32: the product without its bias (addmm would first copy the broadcast bias into the
+    # whole (R, (S + 1) * C) output); the support rows take their bias as they are read.
+    weights, bias = fw.conv_w[i], fw.conv_b[i]
+    y = torch.mm(features, weights)
     act = gcn3d_kernels.graph_rows(
-        directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM
+        directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM, bias[out_c:]
     )
-    return act.add_(y[:, :out_c])
+    return act.add_(torch.add(y[:, :out_c], bias[:out_c]))
 
 
 def _nearest(target: Tensor, source: Tensor) -> Tensor:

@@ -151,8 +151,8 @@ void gpv_surface_rows(const float *dirs, const float *units, float *out, int64_t
 }
 
 static inline void graph_block(const float *d, const int64_t *ix, int64_t k,
-                               const float *support, int64_t ld_support, const float *u0,
-                               const float *u1, const float *u2, float *acc) {
+                               const float *support, int64_t ld_support, const float *bias,
+                               const float *u0, const float *u1, const float *u2, float *acc) {
     float a[GPV_WB];
     for (int w = 0; w < GPV_WB; ++w) a[w] = -INFINITY;
     for (int64_t j = 0; j < k; ++j) {
@@ -162,16 +162,18 @@ static inline void graph_block(const float *d, const int64_t *ix, int64_t k,
         for (int w = 0; w < GPV_WB; ++w) {
             float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
             t = t > 0.0f ? t : 0.0f;
-            float p = t * row[w];
+            float p = t * (row[w] + bias[w]);
             a[w] = p > a[w] ? p : a[w];
         }
     }
     for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
 }
 
+/* support[row] + bias is the support feature (bias: the product's bias, added here so that
+   the product X @ W need not be written with it first). */
 void gpv_graph_rows(const float *dirs, const int64_t *index, const float *support,
-                    int64_t ld_support, const float *units, float *out, int64_t rows,
-                    int64_t k, int64_t width, int64_t s_num, int threads) {
+                    int64_t ld_support, const float *bias, const float *units, float *out,
+                    int64_t rows, int64_t k, int64_t width, int64_t s_num, int threads) {
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t c_num = width / s_num;
     const int64_t blocked = width - width % GPV_WB;
@@ -181,8 +183,8 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
         const float *d = dirs + r * k * 3;
         const int64_t *ix = index + r * k;
         for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
-            graph_block(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0, u2 + w0,
-                        acc + w0);
+            graph_block(d, ix, k, support + w0, ld_support, bias + w0, u0 + w0, u1 + w0,
+                        u2 + w0, acc + w0);
         for (int64_t w = blocked; w < width; ++w) acc[w] = -INFINITY;
         for (int64_t j = 0; j < k; ++j) {
             const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
@@ -190,7 +192,7 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
             for (int64_t w = blocked; w < width; ++w) {
                 float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
                 t = t > 0.0f ? t : 0.0f;
-                float p = t * row[w];
+                float p = t * (row[w] + bias[w]);
                 acc[w] = p > acc[w] ? p : acc[w];
             }
         }

@@ -352,6 +352,36 @@ def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> Non
 
 
 @pytest.mark.parametrize("native", [False, True])
+@pytest.mark.parametrize("width", [7 * 64, 7 * 5])
+def test_graph_rows_support_bias_equals_adding_it_first(
+    cloud: torch.Tensor, native: bool, width: int, monkeypatch
+) -> None:
+    if native:
+        _need_native()
+    else:
+        monkeypatch.setattr(gcn3d_kernels, "native_kernels", lambda enable=True: None)
+    gen = torch.Generator().manual_seed(9)
+    points = cloud.float()
+    index = gcn3d.neighbor_indices(points, 4)
+    dirs = gcn3d.neighbor_directions(points, index).reshape(-1, 4, 3)
+    rows = gcn3d.flat_neighbor_index(index)
+    unit = torch.nn.functional.normalize(torch.randn(3, width, generator=gen), dim=0)
+    table = torch.randn(rows.shape[0], width + 9, generator=gen)
+    support = table[:, 9:]  # a column slice, as the network passes it
+    bias = torch.randn(width, generator=gen)
+    got = gcn3d_kernels.graph_rows(dirs, rows, support, unit, 7, bias)
+    want = gcn3d.graph_conv_rows(dirs, rows, (support + bias).contiguous(), unit, 7)
+    # Same sums (the bias is added to each feature before its product): equal to rounding.
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+    # bf16 features with a bias: widened, then the same.
+    low = gcn3d_kernels.graph_rows(dirs, rows, support.bfloat16(), unit, 7, bias)
+    want_low = gcn3d.graph_conv_rows(
+        dirs, rows, (support.bfloat16().float() + bias).contiguous(), unit, 7
+    )
+    torch.testing.assert_close(low, want_low, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("native", [False, True])
 def test_max_candidate_pairs_and_pair_dots(native: bool, monkeypatch) -> None:
     if native:
         _need_native()
