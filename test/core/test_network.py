@@ -349,3 +349,56 @@ def test_forward_reproduces_the_authors_network_outputs(case_index: int) -> None
                                    rtol=1e-5, atol=1e-4, msg=name)
         torch.testing.assert_close(got[:, at, :].float(), torch.tensor(case[name + "_at"]),
                                    rtol=1e-4, atol=1e-4, msg=name)
+
+
+def test_factored_heads_equal_the_conv1d_stacks_on_the_concatenated_feature() -> None:
+    """The row-layout heads (first layers from the feature's parts) against the authors'
+    formulation: Conv1d over the concatenated (B, 1286 [+3], N) feature, in float64, in
+    training mode (batch statistics) with their gradients."""
+    from gpv_pose_core.network import FaceRecon
+
+    torch.manual_seed(4)
+    model = GPVNet().double().train()
+    points = _points(2, 160, seed=21).double()
+    cats = torch.tensor([1, 5])
+    posenet = model.posenet
+    centred = points - points.mean(dim=1, keepdim=True)
+    torch.manual_seed(2)
+    enc = posenet.face_recon.encode(centred)
+    feat = FaceRecon.point_features(enc, cats)  # (B, N, 1286)
+    feat_t = feat.transpose(1, 2)
+    rec = posenet.face_recon
+    params = list(model.parameters())
+
+    def plain() -> list[torch.Tensor]:
+        green = posenet.rot_green(feat_t)
+        red = posenet.rot_red(feat_t)
+        ts = posenet.ts(torch.cat([feat, centred], dim=2).transpose(1, 2))
+        h = rec.conv1d_block(feat_t)
+        recon = rec.recon_head(h).transpose(1, 2)
+        glob = enc.f4.max(dim=1)[0].unsqueeze(2).expand(-1, -1, points.shape[1])
+        face = rec.face_head(torch.cat([glob, h, centred.transpose(1, 2)], dim=1))
+        return [green, red, ts, recon, face.transpose(1, 2)]
+
+    def factored() -> list[torch.Tensor]:
+        green, red, ts = posenet.pose_heads(enc, centred, cats)
+        recon, face = rec.heads(enc, centred, cats)
+        return [green, red, ts, recon, face]
+
+    outs = []
+    grads = []
+    for fn in (plain, factored):
+        torch.manual_seed(9)  # the heads' dropout draws
+        out = fn()
+        outs.append(out)
+        loss = sum((o * torch.linspace(0.5, 1.5, o.numel(), dtype=o.dtype).view(o.shape)).sum()
+                   for o in out)
+        grads.append(torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True))
+    for a, b in zip(*outs, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    for (name, _), ga, gb in zip(model.named_parameters(), *grads, strict=True):
+        if ga is None or gb is None:
+            assert ga is None and gb is None, name
+            continue
+        scale = float(ga.abs().max()) + 1e-12
+        assert float((ga - gb).abs().max()) <= 1e-8 * scale + 1e-10, name
