@@ -149,6 +149,12 @@ def _pointwise_layers(layers: nn.Sequential, rows: Tensor, start: int = 0) -> Te
     return rows
 
 
+def _first_conv(layers: nn.Sequential) -> nn.Conv1d:
+    first = layers[0]
+    assert isinstance(first, nn.Conv1d)
+    return first
+
+
 def factored_first_layer(
     conv: nn.Conv1d, enc: EncoderFeatures, category_index: Tensor, centred: Tensor | None = None
 ) -> Tensor:
@@ -310,10 +316,10 @@ class FaceRecon(nn.Module):
         global feature's product taken once per object.
         """
         batch, count, _ = points.shape
-        first = factored_first_layer(self.conv1d_block[0], enc, category_index)
+        first = factored_first_layer(_first_conv(self.conv1d_block), enc, category_index)
         h = _pointwise_layers(self.conv1d_block, first.reshape(batch * count, -1), start=1)
         recon = _pointwise_layers(self.recon_head, h)
-        face_conv = self.face_head[0]
+        face_conv = _first_conv(self.face_head)
         weight = face_conv.weight[:, :, 0]  # (512, 512 + 256 + 3): global, h, points
         global_feat = enc.f4.max(dim=1)[0]  # (B, 512)
         per_object = global_feat @ weight[:, :512].t()
