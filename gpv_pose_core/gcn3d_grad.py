@@ -58,7 +58,9 @@ class _NeighborMax(torch.autograd.Function):
             theta_won = dirs.new_empty(rows, width)
             feature_won = None if feature_rows is None else dirs.new_empty(rows, width)
             rows_done = 0
-        step = max(1, _CHUNK_ELEMENTS // max(k * width, 1))
+        # Accelerators: fewer, larger chunks (plenty of memory; launch-bound otherwise).
+        budget = _CHUNK_ELEMENTS if dirs.device.type == "cpu" else _CHUNK_ELEMENTS * 64
+        step = max(1, budget // max(k * width, 1))
         # Row chunks keep the (rows, K, W) intermediates in cache (they are never stored).
         for lo in range(rows_done, rows, step):
             hi = min(lo + step, rows)
@@ -102,6 +104,8 @@ class _NeighborMax(torch.autograd.Function):
             if not need_features:
                 grad_features = None
             need_unit = need_features = False
+        if not (need_unit or need_dirs or need_features):
+            return grad_dirs, grad_unit, grad_features, None
         arg = arg.long()
         # d best / d theta at the winner, then through the ReLU (zero where it clipped).
         grad_theta = grad if feature_won is None else grad * feature_won
