@@ -89,6 +89,9 @@ def _json_value(key: str, value: Any) -> str:
         ) from None
 
 
+_FP16_MAX = float(torch.finfo(torch.float16).max)
+
+
 def save_checkpoint(
     path: str | os.PathLike[str],
     network: nn.Module,
@@ -104,7 +107,8 @@ def save_checkpoint(
         metadata: free-form JSON-serialisable values, e.g. ``{"trained_on": "CAMERA25 train",
             "epochs": 150}``; the reserved keys ``format``, ``format_version``, ``categories``,
             ``mean_sizes_m`` and ``dtype`` are written by this function.
-        half: store floating tensors as fp16 (about half the size); they load back as fp32.
+        half: store floating tensors as fp16 (about half the size; a tensor with values beyond
+            fp16's range stays fp32); they load back as fp32.
 
     Returns:
         The path written.
@@ -130,7 +134,10 @@ def save_checkpoint(
     for key, value in network.state_dict().items():
         tensor = value.detach().to("cpu")
         if tensor.is_floating_point():
-            tensor = tensor.to(torch.float16 if half else torch.float32)
+            # fp16 only where every value fits it (BatchNorm running variances can exceed
+            # 65504 and would become inf); such tensors stay fp32.
+            fits = tensor.numel() == 0 or bool(tensor.abs().max() <= _FP16_MAX)
+            tensor = tensor.to(torch.float16 if half and fits else torch.float32)
         tensors[key] = tensor.contiguous().clone()
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)

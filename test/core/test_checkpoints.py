@@ -230,3 +230,19 @@ def test_default_checkpoint_path_is_packaged_location() -> None:
     path = default_checkpoint_path()
     assert path.name == "gpv_pose_default.safetensors"
     assert path.parent.name == "models" and path.parent.parent.name == "gpv_pose_core"
+
+
+def test_half_keeps_tensors_beyond_the_fp16_range_in_fp32(tmp_path: Path) -> None:
+    torch.manual_seed(3)
+    net = GPVNet().eval()
+    bn = net.posenet.face_recon.bn1
+    with torch.no_grad():
+        bn.running_var[:3] = torch.tensor([77332.6, 1.0e6, 65504.0])  # trained models reach this
+    path = save_checkpoint(tmp_path / "half.safetensors", net, half=True)
+    loaded = load_network(path)
+    var = loaded.posenet.face_recon.bn1.running_var
+    assert torch.isfinite(var).all()
+    assert torch.equal(var, bn.running_var)  # kept in fp32, exactly
+    # Everything else is still fp16-rounded (the file stays about half the size).
+    w = net.posenet.rot_green.conv1.weight
+    torch.testing.assert_close(loaded.posenet.rot_green.conv1.weight, w.half().float())
