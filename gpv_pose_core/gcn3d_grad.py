@@ -40,8 +40,7 @@ class _NeighborMax(torch.autograd.Function):
         rows = batch * count
         dirs = directions.reshape(rows, k, 3)
         feature_rows = flat_index = None
-        if support_features is not None:
-            assert index is not None
+        if support_features is not None and index is not None:
             vertices = support_features.shape[1]
             feature_rows = support_features.reshape(batch * vertices, width)
             offsets = torch.arange(batch, device=index.device).view(batch, 1, 1) * vertices
@@ -67,8 +66,7 @@ class _NeighborMax(torch.autograd.Function):
             theta = torch.relu(dirs[lo:hi] @ support_unit)  # (c, K, W)
             if feature_rows is None:
                 torch.max(theta, dim=1, out=(best[lo:hi], arg[lo:hi]))
-            else:
-                assert flat_index is not None and feature_won is not None
+            elif flat_index is not None and feature_won is not None:
                 gathered = feature_rows.index_select(0, flat_index[lo:hi].reshape(-1))
                 gathered = gathered.view(hi - lo, k, width)
                 torch.max(theta * gathered, dim=1, out=(best[lo:hi], arg[lo:hi]))

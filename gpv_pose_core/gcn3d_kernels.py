@@ -670,7 +670,8 @@ def neighbor_argmax_backward(
     grad_unit = torch.zeros(3, width, dtype=torch.float32)
     grad_features = None
     if feature_rows is not None:
-        assert row_index is not None and feat_won is not None
+        if row_index is None or feat_won is None:
+            raise ValueError("feature gradients need row_index and feat_won")
         grad_features = torch.zeros(feature_rows, width, dtype=torch.float32)
     lib.gpv_neighbor_argmax_backward(
         grad.data_ptr(),

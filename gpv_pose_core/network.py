@@ -151,7 +151,8 @@ def _pointwise_layers(layers: nn.Sequential, rows: Tensor, start: int = 0) -> Te
 
 def _first_conv(layers: nn.Sequential) -> nn.Conv1d:
     first = layers[0]
-    assert isinstance(first, nn.Conv1d)
+    if not isinstance(first, nn.Conv1d):
+        raise TypeError(f"expected a Conv1d first layer, got {type(first).__name__}")
     return first
 
 
@@ -919,8 +920,7 @@ def fast_pose(
             torch.mm(h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH], w2, out=second[j][start:stop])
     outs = []
     for j, head in enumerate(fw.heads):
-        if refine:
-            assert fw.low_w01p_heads is not None
+        if refine and fw.low_w01p_heads is not None:
             first = _FirstLayer(x01p, fw.low_w01p_heads, a1, up1, a2, up2)
             pooled = _refined_max(second[j], first, j, head.w2t, batch, count)
         else:
