@@ -38,6 +38,9 @@ tensorboard: false
 eval_every: 0
 eval_split: test
 eval_max_frames: 50
+# Relative share of the batches per category name (unnamed: 1.0), e.g. {mug: 2.0}; {}: in
+# proportion to the data.
+category_weights: {}
 augment:
   enabled: true
   scale_prob: 0.3

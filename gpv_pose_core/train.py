@@ -229,7 +229,10 @@ def _set_rng_state(state: dict[str, torch.Tensor], device: torch.device) -> None
 
 
 def _resume_compatible(saved: dict[str, Any], config: TrainConfig) -> None:
-    keys = ("seed", "batch_size", "num_points", "steps", "lr", "split", "cache_points")
+    keys = ("seed", "batch_size", "num_points", "steps", "lr", "split", "cache_points",
+            "category_weights")
+    # States written before an option existed hold its default.
+    saved = {"category_weights": {}, **saved}
     mismatched = [k for k in keys if saved.get(k) != config.to_dict()[k]]
     if mismatched:
         detail = ", ".join(f"{k}: saved {saved.get(k)!r}, now {config.to_dict()[k]!r}"
@@ -371,7 +374,8 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
     source = None if config.use_cache else FrameObjectSource(data_root, samples,
                                                              config.min_points)
     dataset = StepBatchDataset(samples, config.batch_size, config.num_points, config.seed,
-                               config.augment, dist_info.rank, dist_info.world_size, source)
+                               config.augment, dist_info.rank, dist_info.world_size, source,
+                               config.category_weights)
 
     torch.manual_seed(config.seed)
     net = network if network is not None else GPVNet()

@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 
 from gpv_pose_core.augment import AugmentConfig
+from gpv_pose_core.categories import CATEGORIES
 from gpv_pose_core.losses import LossConfig, LossConfigError
 
 __all__ = [
@@ -78,6 +79,8 @@ class TrainConfig:
         tensorboard: also log to TensorBoard when it is installed.
         eval_every: steps between evaluations on ``eval_split`` (0: off).
         eval_split, eval_max_frames: the evaluation frames.
+        category_weights: relative share of the batches per category name (unnamed: 1.0);
+            empty: in proportion to the data (see ``StepBatchDataset``).
         augment: augmentation settings (``AugmentConfig``).
         loss: loss weights and switches (``LossConfig``).
     """
@@ -120,6 +123,7 @@ class TrainConfig:
     eval_every: int = 0
     eval_split: str = "test"
     eval_max_frames: int | None = 50
+    category_weights: dict[str, float] = field(default_factory=dict)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
@@ -143,6 +147,16 @@ class TrainConfig:
                      "time_budget_min"):
             if getattr(self, name) < 0:
                 raise TrainConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        known = {c.name for c in CATEGORIES}
+        for name, weight in self.category_weights.items():
+            if name not in known:
+                raise TrainConfigError(
+                    f"category_weights: unknown category {name!r}; known: {sorted(known)}"
+                )
+            if not weight >= 0 or weight == float("inf"):
+                raise TrainConfigError(
+                    f"category_weights: {name} must be a number >= 0, got {weight}"
+                )
         if len(self.betas) != 2:
             raise TrainConfigError(f"betas must be two numbers, got {self.betas!r}")
         return self
@@ -151,6 +165,7 @@ class TrainConfig:
         """Plain dict (YAML/JSON friendly) of every option, sections included."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         values["betas"] = list(self.betas)
+        values["category_weights"] = dict(self.category_weights)
         values["augment"] = dataclasses.asdict(self.augment)
         values["augment"]["scale_range"] = list(self.augment.scale_range)
         values["augment"]["cage_range"] = list(self.augment.cage_range)
@@ -224,6 +239,8 @@ def _merge(config: TrainConfig, values: Mapping[str, Any], source: str) -> Train
     for name, value in values.items():
         if name == "augment":
             changes[name] = _merge_augment(config.augment, value, source)
+        elif name == "category_weights":
+            changes[name] = {**config.category_weights, **_coerce_weights(value, source)}
         elif name == "loss":
             if not isinstance(value, Mapping):
                 raise TrainConfigError(f"{source}: 'loss' must be a mapping")
@@ -236,6 +253,27 @@ def _merge(config: TrainConfig, values: Mapping[str, Any], source: str) -> Train
             f = _TOP_FIELDS[name]
             changes[name] = _coerce(name, value, getattr(config, name), f.type)
     return dataclasses.replace(config, **changes)
+
+
+def _coerce_weights(value: Any, source: str) -> dict[str, float]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise TrainConfigError(
+            f"{source}: category_weights must be a mapping of category name to weight, "
+            f"e.g. {{mug: 2.0}}, got {value!r}"
+        )
+    weights: dict[str, float] = {}
+    for name, weight in value.items():
+        if isinstance(weight, bool) or not isinstance(weight, int | float | str):
+            raise TrainConfigError(f"{source}: category_weights.{name} must be a number")
+        try:
+            weights[str(name)] = float(weight)
+        except ValueError:
+            raise TrainConfigError(
+                f"{source}: category_weights.{name} must be a number, got {weight!r}"
+            ) from None
+    return weights
 
 
 def _merge_augment(current: AugmentConfig, values: Any, source: str) -> AugmentConfig:

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +35,12 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from gpv_pose_core.augment import AugmentConfig, augment
+from gpv_pose_core.categories import (
+    CATEGORIES,
+    NUM_CATEGORIES,
+    UnknownCategoryError,
+    category_by_name,
+)
 from gpv_pose_core.nocs_data import NocsFrame, list_frames, load_frame, read_intrinsics
 
 __all__ = [
@@ -45,6 +51,7 @@ __all__ = [
     "FrameObjectSource",
     "StepBatchDataset",
     "StepSampler",
+    "sample_draw_probability",
     "make_train_loader",
 ]
 
@@ -319,6 +326,40 @@ class FrameObjectSource:
                                     num_points=num_points, min_points=self.min_points, rng=rng)
 
 
+def sample_draw_probability(category_index: np.ndarray,
+                            category_weights: Mapping[str, float] | None
+                            ) -> np.ndarray | None:
+    """Per-sample draw probability (M,) giving each category the share ``category_weights``
+    asks for (by category name; unnamed categories 1.0), split evenly over its samples.
+
+    None when ``category_weights`` is empty (sample in proportion to the data). Raises
+    TrainDataError for an unknown name, a weight that is negative or not finite, or weights
+    that leave every present category at zero.
+    """
+    if not category_weights:
+        return None
+    weight_by_index = np.ones(NUM_CATEGORIES, dtype=np.float64)
+    for name, weight in category_weights.items():
+        try:
+            category = category_by_name(name)
+        except UnknownCategoryError:
+            raise TrainDataError(
+                f"category_weights: unknown category {name!r}; known: "
+                f"{[c.name for c in CATEGORIES]}"
+            ) from None
+        weight = float(weight)
+        if not np.isfinite(weight) or weight < 0:
+            raise TrainDataError(f"category_weights: {name} must be a number >= 0, got {weight}")
+        weight_by_index[category.id - 1] = weight
+    category_index = np.asarray(category_index, dtype=np.int64)
+    counts = np.bincount(category_index, minlength=NUM_CATEGORIES).astype(np.float64)
+    per_sample = weight_by_index[category_index] / counts[category_index]
+    total = per_sample.sum()
+    if not total > 0:
+        raise TrainDataError("category_weights: every category present in the data has weight 0")
+    return per_sample / total
+
+
 class StepBatchDataset(Dataset):
     """Map-style dataset whose item ``step`` is the whole (augmented) batch of that step.
 
@@ -330,6 +371,10 @@ class StepBatchDataset(Dataset):
         augment_config: augmentation (None: the defaults; ``enabled=False`` for none).
         rank, world_size: this process's shard of every global batch.
         source: on-the-fly point source; None uses the cached points.
+        category_weights: relative share of the batches per category name (categories not
+            named: 1.0), e.g. ``{"mug": 2.0}`` gives mugs twice the share of each other
+            category whatever their count in the data; each epoch then draws ``len(samples)``
+            indices with replacement. None or empty: every sample once per epoch (a shuffle).
 
     An item is a dict of tensors: points (B, num_points, 3) float32, rotation (B, 3, 3),
     translation (B, 3), size (B, 3), category_index (B,) long, handle_visible (B,) bool,
@@ -338,7 +383,8 @@ class StepBatchDataset(Dataset):
 
     def __init__(self, samples: ObjectSamples, batch_size: int, num_points: int, seed: int = 0,
                  augment_config: AugmentConfig | None = None, rank: int = 0,
-                 world_size: int = 1, source: FrameObjectSource | None = None) -> None:
+                 world_size: int = 1, source: FrameObjectSource | None = None,
+                 category_weights: Mapping[str, float] | None = None) -> None:
         if batch_size < 1 or num_points < 1:
             raise TrainDataError(f"batch_size and num_points must be >= 1, got {batch_size}, "
                                  f"{num_points}")
@@ -358,6 +404,8 @@ class StepBatchDataset(Dataset):
         self.world_size = world_size
         self.source = source
         self.steps_per_epoch = len(samples) // (batch_size * world_size)
+        self._draw_probability = sample_draw_probability(samples.category_index,
+                                                         category_weights)
         self._perm_epoch = -1
         self._perm = np.arange(0)
 
@@ -370,7 +418,11 @@ class StepBatchDataset(Dataset):
         epoch, position = divmod(int(step), self.steps_per_epoch)
         if epoch != self._perm_epoch:
             rng = np.random.default_rng([self.seed, epoch, 7])
-            self._perm = rng.permutation(len(self.samples))
+            if self._draw_probability is None:
+                self._perm = rng.permutation(len(self.samples))
+            else:
+                self._perm = rng.choice(len(self.samples), size=len(self.samples),
+                                        p=self._draw_probability)
             self._perm_epoch = epoch
         start = (position * self.world_size + self.rank) * self.batch_size
         return self._perm[start:start + self.batch_size]

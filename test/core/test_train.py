@@ -18,6 +18,7 @@ from gpv_pose_core.train_data import (
     TrainDataError,
     extract_object_samples,
     load_or_extract_samples,
+    sample_draw_probability,
 )
 
 FX = FY = 500.0
@@ -131,6 +132,51 @@ def test_step_batches_are_deterministic_and_sharded(tmp_path):
         StepBatchDataset(samples, batch_size=100, num_points=10)
 
 
+def test_category_weights_set_each_categorys_share_of_the_draws():
+    # 6 bottles (index 0), 2 mugs (index 5), 2 cans (index 3): with no weights each sample
+    # is equally likely; {bottle: 1, mug: 2} (can: 1 unnamed) gives shares 1/4, 2/4, 1/4.
+    category_index = np.array([0] * 6 + [5] * 2 + [3] * 2)
+    assert sample_draw_probability(category_index, None) is None
+    assert sample_draw_probability(category_index, {}) is None
+    p = sample_draw_probability(category_index, {"bottle": 1.0, "mug": 2.0})
+    np.testing.assert_allclose(p[:6], 0.25 / 6)
+    np.testing.assert_allclose(p[6:8], 0.25)
+    np.testing.assert_allclose(p[8:], 0.125)
+    assert p.sum() == pytest.approx(1.0)
+    with pytest.raises(TrainDataError, match="unknown category 'cup'"):
+        sample_draw_probability(category_index, {"cup": 1.0})
+    with pytest.raises(TrainDataError, match=">= 0"):
+        sample_draw_probability(category_index, {"mug": -1.0})
+    with pytest.raises(TrainDataError, match="weight 0"):
+        sample_draw_probability(category_index, {"bottle": 0, "mug": 0, "can": 0})
+
+
+def test_weighted_batches_follow_the_category_weights():
+    n = 400
+    rng = np.random.default_rng(0)
+    category_index = np.array([0] * 300 + [5] * 100)
+    samples = ObjectSamples(
+        points=rng.normal(size=(n, 130, 3)).astype(np.float32) * 0.05 + [0, 0, 0.8],
+        rotation=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
+        translation=np.tile(np.float32([0, 0, 0.8]), (n, 1)),
+        size=np.full((n, 3), 0.1, np.float32), category_index=category_index,
+        handle_visible=np.ones(n, bool), frame_index=np.arange(n),
+        object_index=np.zeros(n, np.int64), prefixes=[f"f{i}" for i in range(n)])
+    weighted = StepBatchDataset(samples, batch_size=8, num_points=128, seed=1,
+                                category_weights={"mug": 3.0})
+    steps = range(3 * weighted.steps_per_epoch)
+    drawn = np.concatenate([weighted.sample_indices(s) for s in steps])
+    mug_share = np.mean(category_index[drawn] == 5)
+    # Mugs are a quarter of the data; weight 3 against the bottles' 1 asks for three quarters.
+    assert 0.70 < mug_share < 0.80
+    again = StepBatchDataset(samples, batch_size=8, num_points=128, seed=1,
+                             category_weights={"mug": 3.0})
+    np.testing.assert_array_equal(again.sample_indices(7), weighted.sample_indices(7))
+    plain = StepBatchDataset(samples, batch_size=8, num_points=128, seed=1)
+    drawn = np.concatenate([plain.sample_indices(s) for s in range(plain.steps_per_epoch)])
+    assert np.mean(category_index[drawn] == 5) == pytest.approx(0.25)
+
+
 def test_config_file_overrides_and_errors(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text(
@@ -147,6 +193,16 @@ def test_config_file_overrides_and_errors(tmp_path):
         load_train_config(path, ["steps=1.5"])
     with pytest.raises(TrainConfigError, match="num_points"):
         load_train_config(path, ["num_points=64"])
+    weighted = load_train_config(path, ["category_weights={mug: 2, laptop: 1.5}",
+                                        "category_weights.camera=2"])
+    assert weighted.category_weights == {"mug": 2.0, "laptop": 1.5, "camera": 2.0}
+    assert weighted.to_dict()["category_weights"] == {"mug": 2.0, "laptop": 1.5, "camera": 2.0}
+    with pytest.raises(TrainConfigError, match="unknown category 'cup'"):
+        load_train_config(path, ["category_weights.cup=2"])
+    with pytest.raises(TrainConfigError, match="must be a number"):
+        load_train_config(path, ["category_weights.mug=lots"])
+    with pytest.raises(TrainConfigError, match="mapping"):
+        load_train_config(path, ["category_weights=2"])
 
 
 def _tiny_config(data, out, steps, **extra):
