@@ -146,4 +146,15 @@ def neighbor_max(
     """
     if (support_features is None) != (index is None):
         raise ValueError("neighbor_max needs both support_features and index, or neither")
+    device_type = directions.device.type
+    if torch.is_autocast_enabled(device_type):
+        # Under autocast (bf16 training) the maximum runs in fp32: the native kernels take
+        # fp32, and the products feeding it were the only reduced-precision step.
+        with torch.autocast(device_type, enabled=False):
+            return _NeighborMax.apply(
+                directions.float(),
+                support_unit.float(),
+                None if support_features is None else support_features.float(),
+                index,
+            )
     return _NeighborMax.apply(directions, support_unit, support_features, index)

@@ -109,3 +109,22 @@ def test_native_fp32_path_matches_plain_autograd(with_features: bool, width: int
     want = torch.autograd.grad((ref * weight).sum(), leaves)
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+
+
+def test_under_autocast_the_maximum_runs_in_fp32() -> None:
+    """bf16 training (autocast): bf16 support features come in, the maximum is taken in fp32
+    (the value of the plain fp32 computation on those features) and gradients reach them."""
+    gen = torch.Generator().manual_seed(3)
+    batch, count, rows, k, width = 2, 30, 40, 10, 70
+    dirs = F.normalize(torch.randn(batch, count, k, 3, generator=gen), dim=-1)
+    unit = F.normalize(torch.randn(3, width, generator=gen), dim=0)
+    feats = torch.randn(batch, rows, width, generator=gen).bfloat16().requires_grad_(True)
+    index = torch.randint(0, rows, (batch, count, k), generator=gen)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ours = neighbor_max(dirs, unit, feats, index)
+    assert ours.dtype == torch.float32
+    ref = _plain(dirs, unit, feats.detach().float(), index)
+    torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-6)
+    ours.sum().backward()
+    assert feats.grad is not None and feats.grad.dtype == torch.bfloat16
+    assert torch.count_nonzero(feats.grad) > 0
