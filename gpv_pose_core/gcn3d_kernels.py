@@ -31,6 +31,9 @@ from gpv_pose_core.gcn3d import (
 from gpv_pose_core.hardware import cpu_flags, cpu_model_name
 
 __all__ = [
+    "amx_available",
+    "amx_mm",
+    "amx_pack",
     "gather_add_relu",
     "gather_add_relu_f32",
     "graph_rows",
@@ -159,6 +162,12 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_pair_dots.restype = None
     lib.gpv_dist_rows.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, c_int, ptr]
     lib.gpv_dist_rows.restype = None
+    lib.gpv_amx_compiled.argtypes = []
+    lib.gpv_amx_compiled.restype = c_int
+    lib.gpv_amx_request.argtypes = []
+    lib.gpv_amx_request.restype = c_int
+    lib.gpv_amx_gemm.argtypes = [ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
+    lib.gpv_amx_gemm.restype = None
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
@@ -194,6 +203,72 @@ def native_kernels(enable: bool = True) -> ctypes.CDLL | None:
                 _native_state = f"unavailable: {err}"
                 _native_lib = None
     return _native_lib
+
+
+_amx_state: bool | None = None
+
+
+def amx_available() -> bool:
+    """Whether ``amx_mm`` can run: the CPU reports AMX tiles with bf16, the native library was
+    built for them, and Linux granted this process the tile state (asked once)."""
+    global _amx_state
+    if _amx_state is None:
+        lib = native_kernels()
+        flags = cpu_flags()
+        with _native_lock:
+            if _amx_state is None:
+                _amx_state = bool(
+                    lib is not None
+                    and {"amx_tile", "amx_bf16"} <= flags
+                    and lib.gpv_amx_compiled()
+                    and lib.gpv_amx_request()
+                )
+    return _amx_state and native_kernels() is not None
+
+
+#: Tile blocking of ``amx_mm``: rows, columns and the reduction dimension come in 32s.
+_AMX_BLOCK = 32
+
+
+def amx_pack(weights: Tensor) -> Tensor | None:
+    """``weights (K, N)`` (fp32, CPU) rounded to bf16 in the tile layout of ``amx_mm``; None
+    when AMX is unavailable or K or N is not a multiple of 32."""
+    k, n = weights.shape
+    if (
+        not amx_available()
+        or weights.device.type != "cpu"
+        or k % _AMX_BLOCK
+        or n % _AMX_BLOCK
+    ):
+        return None
+    # packed[nb, kb, r, c, h] = W[32 kb + 2 r + h, 16 nb + c]
+    tiles = weights.detach().to(torch.bfloat16).reshape(k // 32, 16, 2, n // 16, 16)
+    return tiles.permute(3, 0, 1, 4, 2).contiguous().view(k, n)
+
+
+def amx_mm(x: Tensor, packed: Tensor) -> Tensor:
+    """``x (M, K) @ W`` for ``packed = amx_pack(W)``: x rounded to bf16, the products summed in
+    fp32 and returned in fp32, ``(M, N)`` (not rounded to bf16, unlike torch's bf16 matmul).
+
+    Raises ValueError for mismatched shapes; call only where ``amx_pack`` returned a tensor.
+    """
+    lib = native_kernels()
+    k, n = packed.shape
+    if x.dim() != 2 or x.shape[1] != k:
+        raise ValueError(f"amx_mm: x must be (M, {k}), got {tuple(x.shape)}")
+    if lib is None or not amx_available():
+        raise RuntimeError("amx_mm: AMX is unavailable here (check amx_pack's answer first)")
+    m = x.shape[0]
+    padded = -(-m // _AMX_BLOCK) * _AMX_BLOCK
+    a = torch.empty(padded, k, dtype=torch.bfloat16)
+    a[:m].copy_(x)
+    a[m:].zero_()
+    out = torch.empty(padded, n, dtype=torch.float32)
+    lib.gpv_amx_gemm(
+        a.data_ptr(), k, packed.data_ptr(), out.data_ptr(), n, padded, n, k,
+        torch.get_num_threads(),
+    )
+    return out[:m]
 
 
 def _native_ok(*tensors: Tensor) -> bool:

@@ -570,7 +570,8 @@ def reference_pose(net: GPVNet, points: Tensor, category_index: Tensor) -> PoseO
 # and about 0.05 degrees. ``gpv-pose bench`` (seeded random weights, 1 / 5 / 10 objects,
 # poses after rotation calibration) went from 0.82 / 0.68 / 0.44 to 0.44 / 0.30 / 0.40
 # degrees with translation and size within 0.6 mm (before the graph convolutions went bf16).
-# The torch CPU matmul has no bf16-in / fp32-out form, so the bf16 products stay rounded.
+# The torch CPU matmul has no bf16-in / fp32-out form, so its bf16 products stay rounded (the
+# graph convolutions use the native AMX products where available, see below).
 # The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
 
 _HEAD_WIDTH = 1024
@@ -586,7 +587,11 @@ _HEAD_ROWS_PER_CHUNK_BF16 = 2048
 #: (final rotation bf16 vs fp32, largest over 150 training objects / on the 5-object bench
 #: scene): conv_4 only 0.14 / 0.07 deg; conv_3-4 0.13 / 0.71; conv_2-4 0.28 / 0.43; all four
 #: 0.42 deg on the objects. Rounding the level-0/1 features moves ill-conditioned objects
-#: past the 0.5 degree budget, so only conv_4 (N / 16 rows, small error) is bf16.
+#: past the 0.5 degree budget, so only conv_4 (N / 16 rows, small error) is bf16 there.
+#: Where the native kernels have AMX tile products (``gcn3d_kernels.amx_mm``: bf16 inputs, fp32
+#: sums and result, no output rounding) all four run that way instead. Same model, 1028 points,
+#: final rotation bf16 vs fp32 (symmetric rule) on 300 training objects: largest 0.39 deg, mean
+#: 0.023 (conv_4-only torch bf16: 0.58 / 0.014); on another 150: 0.64 vs 3.79 deg largest.
 _BF16_CONVS = frozenset({3})
 _LOW_CONV = 6  # index of conv_1's weights in _FastWeights.low
 
@@ -617,6 +622,8 @@ class _FastWeights(NamedTuple):
     low: tuple[Tensor, ...] | None
     # bf16 w01p's column block of each head, contiguous (the refined max's products)
     low_w01p_heads: tuple[Tensor, ...] | None
+    # bf16: conv_1..4 weights packed for gcn3d_kernels.amx_mm (fp32 results); None without AMX
+    amx_conv: tuple[Tensor, ...] | None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -674,7 +681,11 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         w4h, b4h = _fold(h.conv4, None)
         heads.append(_FoldedHead(w2, b2, w2.t().contiguous(), w3, b3, w4h, b4h))
     low_copies = None
+    amx_conv = None
     if low:
+        packed = [gcn3d_kernels.amx_pack(c.weights) for c in convs]
+        if all(p is not None for p in packed):
+            amx_conv = tuple(p for p in packed if p is not None)
         bf = torch.bfloat16
         low_copies = (
             w01p.to(bf),
@@ -704,6 +715,7 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
             low_copies[0][:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH].contiguous()
             for j in range(len(heads))
         ),
+        amx_conv=amx_conv,
     )
 
 
@@ -731,6 +743,14 @@ def _graph_conv(
     bf16 result); the neighbour products, maxima and sums stay fp32.
     """
     out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
+    if fw.amx_conv is not None:
+        # bf16 inputs and weights, fp32 sums and result (AMX): no bf16 rounding of the output.
+        y = gcn3d_kernels.amx_mm(features, fw.amx_conv[i])
+        act = gcn3d_kernels.graph_rows(
+            directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM,
+            fw.conv_b[i][out_c:],
+        )
+        return act.add_(torch.add(y[:, :out_c], fw.conv_b[i][:out_c]))
     if fw.low is not None and i in _BF16_CONVS:
         weights, bias = fw.low[_LOW_CONV + i], fw.low[_LOW_CONV + 4 + i]
         y = torch.addmm(bias, features.to(weights.dtype), weights)

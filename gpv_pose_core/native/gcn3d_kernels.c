@@ -1,5 +1,6 @@
 /* Native row kernels of gpv_pose_core.gcn3d_kernels: compiled at first use (see there) and
    loaded with ctypes. Every function has a torch fallback with the same results. */
+#define _GNU_SOURCE /* syscall(), for the AMX permission request */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -602,3 +603,83 @@ void gpv_knn(const float *target, const float *t_sq, const int64_t *sel, int64_t
         free(row);
     }
 }
+
+/* ---- bf16 x bf16 -> fp32 matrix products on AMX tiles ------------------------------------
+   torch's CPU matmul rounds a bf16 product's output to bf16; these keep the fp32 accumulator.
+   Built only where the compiler targets AMX (-march=native on such a CPU); gpv_amx_compiled()
+   says whether it was, and gpv_amx_request() must succeed (Linux grants the tile state per
+   process) before gpv_amx_gemm is called. */
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__linux__)
+#include <sys/syscall.h>
+#include <unistd.h>
+
+#define GPV_ARCH_REQ_XCOMP_PERM 0x1023
+#define GPV_XFEATURE_XTILEDATA 18
+
+int gpv_amx_compiled(void) { return 1; }
+
+int gpv_amx_request(void) {
+    return syscall(SYS_arch_prctl, GPV_ARCH_REQ_XCOMP_PERM, GPV_XFEATURE_XTILEDATA) == 0;
+}
+
+typedef struct {
+    uint8_t palette_id;
+    uint8_t start_row;
+    uint8_t reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+} gpv_tile_config;
+
+/* C (m x n fp32, row stride ldc) = A (m x k bf16, row stride lda) @ B, with B packed as
+   gcn3d_kernels.amx_pack writes it: per 16-column block nb and 32-row block kb one 16 x 32
+   tile whose row r holds the pairs (B[32 kb + 2 r][16 nb + c], B[32 kb + 2 r + 1][16 nb + c]),
+   c = 0..15. m, n and k are multiples of 32. Each thread computes 32 x 32 blocks of C (four
+   accumulator tiles) for its share of the 32-column blocks. */
+void gpv_amx_gemm(const uint16_t *a, int64_t lda, const uint16_t *packed, float *c,
+                  int64_t ldc, int64_t m, int64_t n, int64_t k, int threads) {
+    const int64_t kblocks = k / 32, nblocks = n / 32;
+    #pragma omp parallel num_threads(threads)
+    {
+        gpv_tile_config cfg;
+        memset(&cfg, 0, sizeof cfg);
+        cfg.palette_id = 1;
+        for (int t = 0; t < 8; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
+        _tile_loadconfig(&cfg);
+        #pragma omp for schedule(static)
+        for (int64_t nb = 0; nb < nblocks; ++nb) {
+            const uint16_t *b0 = packed + 2 * nb * kblocks * 512, *b1 = b0 + kblocks * 512;
+            for (int64_t m0 = 0; m0 < m; m0 += 32) {
+                const uint16_t *a0 = a + m0 * lda, *a1 = a0 + 16 * lda;
+                _tile_zero(0);
+                _tile_zero(1);
+                _tile_zero(2);
+                _tile_zero(3);
+                for (int64_t kb = 0; kb < kblocks; ++kb) {
+                    _tile_loadd(4, a0 + kb * 32, lda * 2);
+                    _tile_loadd(5, a1 + kb * 32, lda * 2);
+                    _tile_loadd(6, b0 + kb * 512, 64);
+                    _tile_loadd(7, b1 + kb * 512, 64);
+                    _tile_dpbf16ps(0, 4, 6);
+                    _tile_dpbf16ps(1, 4, 7);
+                    _tile_dpbf16ps(2, 5, 6);
+                    _tile_dpbf16ps(3, 5, 7);
+                }
+                float *c0 = c + m0 * ldc + nb * 32;
+                _tile_stored(0, c0, ldc * 4);
+                _tile_stored(1, c0 + 16, ldc * 4);
+                _tile_stored(2, c0 + 16 * ldc, ldc * 4);
+                _tile_stored(3, c0 + 16 * ldc + 16, ldc * 4);
+            }
+        }
+        _tile_release();
+    }
+}
+#else
+int gpv_amx_compiled(void) { return 0; }
+int gpv_amx_request(void) { return 0; }
+void gpv_amx_gemm(const uint16_t *a, int64_t lda, const uint16_t *packed, float *c,
+                  int64_t ldc, int64_t m, int64_t n, int64_t k, int threads) {
+    (void)a; (void)lda; (void)packed; (void)c; (void)ldc; (void)m; (void)n; (void)k;
+    (void)threads;
+}
+#endif

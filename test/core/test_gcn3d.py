@@ -422,3 +422,45 @@ def test_smallest_k_native_bound_path_with_nan_and_inf() -> None:
         want = torch.topk(dist, k, dim=-1, largest=False)[1]
         assert torch.equal(got.sort(dim=-1)[0], want.sort(dim=-1)[0]), k
         assert torch.equal(got[..., 0], want[..., 0]), k
+
+
+_needs_amx = pytest.mark.skipif(not gcn3d_kernels.amx_available(),
+                                reason="no AMX-BF16 (or the native kernels) here")
+
+
+@_needs_amx
+@pytest.mark.parametrize("m,k,n", [(1, 32, 32), (37, 64, 96), (1285, 256, 2048)])
+def test_amx_mm_sums_bf16_products_in_fp32(m: int, k: int, n: int) -> None:
+    gen = torch.Generator().manual_seed(m + n)
+    x = torch.randn(m, k, generator=gen)
+    w = torch.randn(k, n, generator=gen)
+    packed = gcn3d_kernels.amx_pack(w)
+    assert packed is not None
+    got = gcn3d_kernels.amx_mm(x, packed)
+    assert got.shape == (m, n) and got.dtype == torch.float32
+    # The exact product of the bf16-rounded inputs, to fp32 summation error...
+    exact = x.bfloat16().double() @ w.bfloat16().double()
+    tol = 4 * k * 2.0**-24 * (x.abs().double() @ w.abs().double())
+    assert bool(((got.double() - exact).abs() <= tol).all())
+    # ...and not rounded to bf16 as torch's bf16 matmul output is.
+    rounded = exact.to(torch.bfloat16).double()
+    assert float((got.double() - exact).abs().max()) < 0.1 * float((rounded - exact).abs().max())
+
+
+@_needs_amx
+def test_amx_mm_of_a_column_slice_and_bf16_input() -> None:
+    gen = torch.Generator().manual_seed(1)
+    table = torch.randn(40, 70, generator=gen)
+    w = torch.randn(64, 32, generator=gen)
+    packed = gcn3d_kernels.amx_pack(w)
+    assert packed is not None
+    x = table[:, 3:67]  # row stride 70
+    torch.testing.assert_close(gcn3d_kernels.amx_mm(x, packed),
+                               gcn3d_kernels.amx_mm(x.bfloat16(), packed), rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"\(M, 64\)"):
+        gcn3d_kernels.amx_mm(table, packed)
+
+
+def test_amx_pack_refuses_shapes_off_the_tile_grid() -> None:
+    assert gcn3d_kernels.amx_pack(torch.randn(48, 64)) is None
+    assert gcn3d_kernels.amx_pack(torch.randn(64, 40)) is None
