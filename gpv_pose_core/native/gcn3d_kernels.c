@@ -412,7 +412,21 @@ int64_t gpv_max_candidate_pairs(const uint16_t *second, int64_t batch, int64_t c
     for (int64_t r = 0; r < batch * count; ++r) {
         const uint16_t *x = second + r * width;
         const float *l = lim + (r / count) * width;
-        for (int64_t c = 0; c < width; ++c) {
+        int64_t c = 0;
+#ifdef GPV_HAVE_AVX512BF16
+        /* 16 columns per compare; most blocks hold no candidate (same test: NaN never). */
+        for (; c + 16 <= width; c += 16) {
+            __mmask16 m = _mm512_cmp_ps_mask(load_bf16x16(x + c), _mm512_loadu_ps(l + c),
+                                             _CMP_GE_OQ);
+            while (m) {
+                const int w = __builtin_ctz(m);
+                m &= m - 1;
+                if (total < capacity) { pair_row[total] = r; pair_col[total] = c + w; }
+                ++total;
+            }
+        }
+#endif
+        for (; c < width; ++c) {
             if (bf16_to_f32(x[c]) >= l[c]) {
                 if (total < capacity) { pair_row[total] = r; pair_col[total] = c; }
                 ++total;

@@ -401,6 +401,18 @@ def test_max_candidate_pairs_and_pair_dots(native: bool, monkeypatch) -> None:
     ]
     assert list(zip(pair_row.tolist(), pair_col.tolist(), strict=True)) == expected
     assert {(0, 0), (1, 0), (3, 1), (5, 1)} <= set(expected) and (2, 0) not in expected
+    # Wide rows (16-column blocks and a tail), many near-ties: the same rule.
+    gen = torch.Generator().manual_seed(4)
+    wide = torch.randint(-20, 21, (2 * 40, 37), generator=gen).float().div(8).bfloat16()
+    pair_row, pair_col = gcn3d_kernels.max_candidate_pairs(wide, 2, 2.0**-7)
+    w = wide.float()
+    m = torch.stack([w[:40].amax(0), w[40:].amax(0)])
+    expected = [
+        (r, c) for r in range(80) for c in range(37)
+        if w[r, c] >= m[r // 40, c] - m[r // 40, c].abs() * 2.0**-7
+    ]
+    assert len(expected) > 80
+    assert list(zip(pair_row.tolist(), pair_col.tolist(), strict=True)) == expected
     gen = torch.Generator().manual_seed(2)
     a, b = torch.randn(4, 37, generator=gen), torch.randn(5, 37, generator=gen)
     ia, ib = torch.tensor([0, 3, 3, 1]), torch.tensor([4, 0, 2, 2])
