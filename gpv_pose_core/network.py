@@ -687,8 +687,12 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         if all(p is not None for p in packed):
             amx_conv = tuple(p for p in packed if p is not None)
         bf = torch.bfloat16
+        # w01p's 259 rows padded with zero rows to a multiple of 32 (the per-point inputs get
+        # zero columns to match): oneDNN's AMX product is ~1.5x faster on such a K.
+        w01p_low = torch.zeros(_padded_k(w01p.shape[0]), w01p.shape[1], dtype=bf)
+        w01p_low[: w01p.shape[0]] = w01p
         low_copies = (
-            w01p.to(bf),
+            w01p_low,
             w23.to(bf),
             w4.to(bf),
             *(hd.w2.to(bf) for hd in heads),
@@ -717,6 +721,11 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         ),
         amx_conv=amx_conv,
     )
+
+
+def _padded_k(k: int) -> int:
+    """``k`` rounded up to a multiple of 32 (AMX tiles take 32 bf16 values per row)."""
+    return -(-k // 32) * 32
 
 
 def _fast_weights(net: GPVNet, low: bool) -> _FastWeights:
@@ -898,19 +907,26 @@ def fast_pose(
     up1 = (_nearest(centred, v1) + arange_b * count1).reshape(-1)
     up2 = (_nearest(centred, v2) + arange_b * count2).reshape(-1)
 
-    x01p = torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
     x23 = torch.cat([f2, f3], dim=1)
     onehot_bias = fw.onehot_bias.index_select(0, category_index.long())  # (B, 3072)
     if low and fw.low is not None:
         bf = torch.bfloat16
         w01p, w23, w4 = fw.low[0], fw.low[1], fw.low[2]
         w2s = fw.low[3:_LOW_CONV]
-        x01p, x23 = x01p.to(bf), x23.to(bf)
+        # [f0 f1 p] in bf16 with zero columns up to w01p's padded rows.
+        c0, c1 = f0.shape[1], f0.shape[1] + f1.shape[1]
+        x01p = torch.empty(batch * count, w01p.shape[0], dtype=bf, device=device)
+        x01p[:, :c0] = f0
+        x01p[:, c0:c1] = f1
+        x01p[:, c1 : c1 + 3] = centred.reshape(batch * count, 3)
+        x01p[:, c1 + 3 :] = 0
+        x23 = x23.to(bf)
         # The level-2 term carries the folded biases and the one-hot column (large values):
         # rounding that sum to bf16 was the largest remaining translation error with trained
         # weights, so only its product is bf16 and the sum stays fp32 (below).
         w4 = fw.low[2]
     else:
+        x01p = torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
         w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
         w2s = tuple(h.w2 for h in fw.heads)
     # First layers: W F = [f0 f1 p] W01p + gather1(A1) + gather2(A2), then ReLU. In bf16 the
