@@ -122,6 +122,7 @@ class BenchReport:
     torch_threads: int
     torch_interop_threads: int
     omp_wait_policy: str
+    heap_tuning: str
     weights: str
     num_points: int
     bf16_supported: bool
@@ -315,6 +316,10 @@ def run_bench(
         torch_threads=torch.get_num_threads(),
         torch_interop_threads=torch.get_num_interop_threads(),
         omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "unset (libgomp default: active)"),
+        heap_tuning=(
+            "applied" if dev.type == "cpu" and hardware.keep_freed_heap_memory()
+            else hardware.heap_tuning_status()
+        ),
         weights=weights,
         num_points=points_per_object,
         bf16_supported=bf16_ok,
@@ -400,7 +405,8 @@ def format_report(report: BenchReport) -> str:
         f"load average (1 min) at start / end: {report.load_average_start} / "
         f"{report.load_average_end}",
         f"torch threads: {report.torch_threads} (interop {report.torch_interop_threads}); "
-        f"OMP_WAIT_POLICY: {report.omp_wait_policy}",
+        f"OMP_WAIT_POLICY: {report.omp_wait_policy}; heap tuning (keep freed memory): "
+        f"{report.heap_tuning}",
     ]
     for scene in report.scenes:
         for v in scene.variants:

@@ -48,7 +48,7 @@ from gpv_pose_core.checkpoints import (
     read_metadata,
 )
 from gpv_pose_core.geometry import recover_pose, symmetric_y_only
-from gpv_pose_core.hardware import cpu_supports_amx_bf16
+from gpv_pose_core.hardware import cpu_supports_amx_bf16, keep_freed_heap_memory
 from gpv_pose_core.sampling import (
     CATEGORY_BAND_FLOOR_M,
     DEFAULT_MAX_DEPTH_M,
@@ -259,6 +259,8 @@ class PoseEstimator:
             raise EstimatorInputError(
                 f"network must be a GPVNet (with forward_pose), got {type(network).__name__}"
             )
+        if self.device.type == "cpu":
+            keep_freed_heap_memory()
         self.network = network.to(self.device).eval()
         self._forward_pose: Callable[..., Any] = getattr(self.network, "forward_pose")  # noqa: B009
         # A network whose forward_pose takes ``precision`` (GPVNet) runs its own bf16 path;

@@ -1,4 +1,5 @@
-"""Run-time CPU feature detection (never assumed): AMX-BF16, AVX-512 and a one-line description.
+"""Run-time CPU feature detection (never assumed): AMX-BF16, AVX-512 and a one-line
+description; and the heap setting that keeps CPU inference from page-faulting every frame.
 
 Linux reads ``/proc/cpuinfo``; elsewhere the flag checks answer False. bf16 support also needs
 PyTorch's oneDNN (mkldnn) backend to report bf16 support.
@@ -6,14 +7,18 @@ PyTorch's oneDNN (mkldnn) backend to report bf16 support.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import platform
+import threading
 from functools import lru_cache
 from pathlib import Path
 
 import torch
 
 __all__ = [
+    "keep_freed_heap_memory",
+    "heap_tuning_status",
     "cpu_flags",
     "cpu_model_name",
     "cpu_supports_amx_bf16",
@@ -95,3 +100,57 @@ def cpu_description() -> str:
         f"{cpu_model_name()} ({cores} cores usable, torch threads {torch.get_num_threads()}, "
         f"{feature_text}; torch {torch.__version__})"
     )
+
+
+# glibc's malloc returns large freed blocks (>= its mmap threshold, or at the heap's top beyond
+# its trim threshold) to the kernel, so a later frame's tensors come back as fresh pages that
+# fault on first touch. Measured on 5 objects x 1028 points, bf16, 2 threads, 4 processes each
+# way: without the settings below 8.8k-17k minor page faults and 12-31 ms of system time per
+# frame (65-81 ms a frame), with them 0-613 faults and < 1 ms (55-58 ms a frame), the same
+# peak resident memory (~525 MB): the freed memory is reused rather than added to.
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+#: glibc's largest allowed mmap threshold on 64-bit systems (32 MiB).
+_MMAP_THRESHOLD_BYTES = 32 * 1024 * 1024
+_TRIM_THRESHOLD_BYTES = 1 << 30
+
+_heap_lock = threading.Lock()
+_heap_state = "untried"
+
+
+def keep_freed_heap_memory() -> bool:
+    """Make glibc's malloc keep freed memory for reuse (blocks below 32 MiB come from the heap,
+    which is trimmed only beyond 1 GiB of free space at its top) instead of returning it to the
+    kernel, so repeated same-sized tensors do not page-fault on every frame. Process-wide and
+    once; a no-op (False) off glibc or with ``GPV_POSE_HEAP_TUNING=0``. The estimator calls it
+    for CPU devices. Returns whether the settings are in effect.
+    """
+    global _heap_state
+    with _heap_lock:
+        if _heap_state == "untried":
+            _heap_state = _apply_heap_tuning()
+        return _heap_state == "applied"
+
+
+def _apply_heap_tuning() -> str:
+    if os.environ.get("GPV_POSE_HEAP_TUNING", "1") == "0":
+        return "disabled by GPV_POSE_HEAP_TUNING=0"
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return "not glibc"
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError) as err:
+        return f"unavailable: {err}"
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    if mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES) != 1:
+        return "mallopt refused the mmap threshold"
+    if mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES) != 1:
+        return "mallopt refused the trim threshold"
+    return "applied"
+
+
+def heap_tuning_status() -> str:
+    """``"applied"``, ``"untried"`` or why ``keep_freed_heap_memory`` did not apply."""
+    return _heap_state
