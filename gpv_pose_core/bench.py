@@ -315,7 +315,8 @@ def run_bench(
         torch_version=torch.__version__,
         torch_threads=torch.get_num_threads(),
         torch_interop_threads=torch.get_num_interop_threads(),
-        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "unset (libgomp default: active)"),
+        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "unset")
+        + f", GOMP_SPINCOUNT {os.environ.get('GOMP_SPINCOUNT', 'unset')}",
         heap_tuning=(
             "applied" if dev.type == "cpu" and hardware.keep_freed_heap_memory()
             else hardware.heap_tuning_status()
@@ -405,7 +406,7 @@ def format_report(report: BenchReport) -> str:
         f"load average (1 min) at start / end: {report.load_average_start} / "
         f"{report.load_average_end}",
         f"torch threads: {report.torch_threads} (interop {report.torch_interop_threads}); "
-        f"OMP_WAIT_POLICY: {report.omp_wait_policy}; heap tuning (keep freed memory): "
+        f"OMP_WAIT_POLICY {report.omp_wait_policy}; heap tuning (keep freed memory): "
         f"{report.heap_tuning}",
     ]
     for scene in report.scenes:
