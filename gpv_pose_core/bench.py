@@ -16,9 +16,10 @@ against the project's tolerances: fp32 within ``FP32_TOLERANCE`` (float rounding
 ``BF16_TOLERANCE`` (0.5 degrees, 2 mm). A bf16 run outside it is reported as such, not hidden.
 
 Timings on a shared machine: the 1-minute load average at start and end and the OpenMP wait
-policy are part of the report. With libgomp's default (active spinning) and more runnable
-threads than cores, torch's parallel regions can be 5-10x slower; ``OMP_WAIT_POLICY=PASSIVE``
-(set in the environment before Python starts) or ``--threads 1`` avoid that.
+settings are part of the report. With libgomp's unbounded spin (``OMP_WAIT_POLICY=ACTIVE``)
+and more runnable threads than cores, torch's parallel regions can be 5-10x slower; the
+``gpv-pose`` tools default to a bounded spin (``GOMP_SPINCOUNT=30000``, see ``gpv_pose_ros``),
+and ``OMP_WAIT_POLICY=PASSIVE`` or ``--threads 1`` avoid spinning altogether.
 
 With ``--node`` the ROS node benchmark of ``gpv_pose_ros.node_bench`` runs instead.
 """

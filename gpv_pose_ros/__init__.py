@@ -2,12 +2,20 @@
 
 Importing this package does not import rclpy; the modules that need it import it themselves.
 
-OpenMP's default busy-waiting makes torch's CPU threads spin while the cores are shared (a robot
-runs other processes; a 2-core machine ran 5x slower with it in our node benchmark), so the
-tools default ``OMP_WAIT_POLICY`` to ``PASSIVE``. It only takes effect when set before torch is
-imported, which is the case for the console scripts; an explicit setting in the environment wins.
+OpenMP's wait policy decides what torch's worker threads do between parallel regions:
+libgomp's default spins about 2 ms, ``ACTIVE`` for ever (while the cores were shared that ran
+our node 5x slower on 2 cores), ``PASSIVE`` sleeps at once, and then each of a frame's few
+hundred parallel regions pays a wake-up (~80 us here, against ~11 us when the worker spins).
+So the tools default to a short bounded spin, ``GOMP_SPINCOUNT=30000`` (about 0.5 ms here; with
+more threads than cores libgomp lowers it to 100 spins by itself). It only takes effect when set
+before torch is imported, which is the case for the console scripts; an explicit
+``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT`` in the environment wins.
 """
 
 import os as _os
 
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+#: The tools' default spin of torch's OpenMP workers (libgomp spin iterations, ~0.5 ms here).
+DEFAULT_GOMP_SPINCOUNT = "30000"
+
+if "OMP_WAIT_POLICY" not in _os.environ and "GOMP_SPINCOUNT" not in _os.environ:
+    _os.environ["GOMP_SPINCOUNT"] = DEFAULT_GOMP_SPINCOUNT
