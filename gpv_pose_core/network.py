@@ -748,29 +748,25 @@ def _graph_conv(
 ) -> Tensor:
     """conv_{i+1} on flattened rows ``(R, Cin) -> (R, C)`` in the network's dtype.
 
-    With bf16 weights (``fw.low``) the product ``X @ W + b`` runs in bf16 (fp32 accumulation,
-    bf16 result); the neighbour products, maxima and sums stay fp32.
+    The product ``X @ W`` runs in fp32, or at bf16 on AMX tiles (``fw.amx_conv``: bf16 inputs,
+    fp32 sums and result); without those, bf16 weights (``fw.low``, conv_4 only) give a torch
+    bf16 product with a bf16 result. The neighbour products, maxima and sums stay fp32.
     """
     out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
-    if fw.amx_conv is not None:
-        # bf16 inputs and weights, fp32 sums and result (AMX): no bf16 rounding of the output.
-        y = gcn3d_kernels.amx_mm(features, fw.amx_conv[i])
-        act = gcn3d_kernels.graph_rows(
-            directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM,
-            fw.conv_b[i][out_c:],
-        )
-        return act.add_(torch.add(y[:, :out_c], fw.conv_b[i][:out_c]))
-    if fw.low is not None and i in _BF16_CONVS:
+    if fw.amx_conv is None and fw.low is not None and i in _BF16_CONVS:
         weights, bias = fw.low[_LOW_CONV + i], fw.low[_LOW_CONV + 4 + i]
         y = torch.addmm(bias, features.to(weights.dtype), weights)
         act = gcn3d_kernels.graph_rows(
             directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM
         )
         return act.add_(y[:, :out_c])
-    # fp32: the product without its bias (addmm would first copy the broadcast bias into the
-    # whole (R, (S + 1) * C) output); the support rows take their bias as they are read.
-    weights, bias = fw.conv_w[i], fw.conv_b[i]
-    y = torch.mm(features, weights)
+    # The product without its bias (addmm would first copy the broadcast bias into the whole
+    # (R, (S + 1) * C) output); the support rows take their bias as they are read.
+    bias = fw.conv_b[i]
+    if fw.amx_conv is not None:
+        y = gcn3d_kernels.amx_mm(features, fw.amx_conv[i])
+    else:
+        y = torch.mm(features, fw.conv_w[i])
     act = gcn3d_kernels.graph_rows(
         directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM, bias[out_c:]
     )
