@@ -21,8 +21,8 @@ from typing import Any
 import yaml
 
 from gpv_pose_core.augment import AugmentConfig
-from gpv_pose_core.categories import CATEGORIES
 from gpv_pose_core.losses import LossConfig, LossConfigError
+from gpv_pose_core.train_data import TrainDataError, category_weight_vector
 
 __all__ = [
     "TrainConfigError",
@@ -147,16 +147,10 @@ class TrainConfig:
                      "time_budget_min"):
             if getattr(self, name) < 0:
                 raise TrainConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
-        known = {c.name for c in CATEGORIES}
-        for name, weight in self.category_weights.items():
-            if name not in known:
-                raise TrainConfigError(
-                    f"category_weights: unknown category {name!r}; known: {sorted(known)}"
-                )
-            if not weight >= 0 or weight == float("inf"):
-                raise TrainConfigError(
-                    f"category_weights: {name} must be a number >= 0, got {weight}"
-                )
+        try:
+            category_weight_vector(self.category_weights)
+        except TrainDataError as err:
+            raise TrainConfigError(str(err)) from None
         if len(self.betas) != 2:
             raise TrainConfigError(f"betas must be two numbers, got {self.betas!r}")
         return self

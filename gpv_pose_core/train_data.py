@@ -51,6 +51,7 @@ __all__ = [
     "FrameObjectSource",
     "StepBatchDataset",
     "StepSampler",
+    "category_weight_vector",
     "sample_draw_probability",
     "make_train_loader",
 ]
@@ -326,18 +327,10 @@ class FrameObjectSource:
                                     num_points=num_points, min_points=self.min_points, rng=rng)
 
 
-def sample_draw_probability(category_index: np.ndarray,
-                            category_weights: Mapping[str, float] | None
-                            ) -> np.ndarray | None:
-    """Per-sample draw probability (M,) giving each category the share ``category_weights``
-    asks for (by category name; unnamed categories 1.0), split evenly over its samples.
-
-    None when ``category_weights`` is empty (sample in proportion to the data). Raises
-    TrainDataError for an unknown name, a weight that is negative or not finite, or weights
-    that leave every present category at zero.
-    """
-    if not category_weights:
-        return None
+def category_weight_vector(category_weights: Mapping[str, float]) -> np.ndarray:
+    """Weights (6,) by zero-based category index from a name -> weight mapping (unnamed:
+    1.0). Raises TrainDataError for an unknown name or a weight that is negative or not
+    finite."""
     weight_by_index = np.ones(NUM_CATEGORIES, dtype=np.float64)
     for name, weight in category_weights.items():
         try:
@@ -351,6 +344,22 @@ def sample_draw_probability(category_index: np.ndarray,
         if not np.isfinite(weight) or weight < 0:
             raise TrainDataError(f"category_weights: {name} must be a number >= 0, got {weight}")
         weight_by_index[category.id - 1] = weight
+    return weight_by_index
+
+
+def sample_draw_probability(category_index: np.ndarray,
+                            category_weights: Mapping[str, float] | None
+                            ) -> np.ndarray | None:
+    """Per-sample draw probability (M,) giving each category the share ``category_weights``
+    asks for (by category name; unnamed categories 1.0), split evenly over its samples.
+
+    None when ``category_weights`` is empty (sample in proportion to the data). Raises
+    TrainDataError for an unknown name, a weight that is negative or not finite, or weights
+    that leave every present category at zero.
+    """
+    if not category_weights:
+        return None
+    weight_by_index = category_weight_vector(category_weights)
     category_index = np.asarray(category_index, dtype=np.int64)
     counts = np.bincount(category_index, minlength=NUM_CATEGORIES).astype(np.float64)
     per_sample = weight_by_index[category_index] / counts[category_index]
