@@ -168,6 +168,10 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_amx_request.restype = c_int
     lib.gpv_amx_gemm.argtypes = [ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_amx_gemm.restype = None
+    lib.gpv_amx_heads.argtypes = [
+        ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, c_int
+    ]
+    lib.gpv_amx_heads.restype = c_int
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
@@ -269,6 +273,75 @@ def amx_mm(x: Tensor, packed: Tensor) -> Tensor:
         torch.get_num_threads(),
     )
     return out[:m]
+
+
+def amx_heads(
+    x: Tensor,
+    w1: Tensor,
+    a1: Tensor,
+    index1: Tensor,
+    a2: Tensor,
+    index2: Tensor,
+    w2: Tensor,
+    heads: int,
+) -> Tensor:
+    """Two dense layers of ``heads`` point-wise heads on AMX tiles, the hidden layer kept in
+    cache: for each row ``r`` of ``x``,
+    ``hidden = bf16(ReLU(x[r] @ W1 + a1[index1[r]] + a2[index2[r]]))`` (``(H * heads,)``) and
+    ``out[j, r] = bf16(hidden[j H : (j + 1) H] @ W2_j)``.
+
+    Args:
+        x: ``(M, K1)`` bf16 rows; ``M`` need not be a multiple of 32 (then padded here).
+        w1: ``amx_pack(W1)`` of ``W1 (K1, N1)``.
+        a1: ``(R1, N1)`` bf16; a2: ``(R2, N1)`` fp32; index1, index2: ``(M,)`` long rows.
+        w2: the heads' ``amx_pack(W2_j)`` of ``(N1 / heads, C)`` each, concatenated on dim 0.
+        heads: how many heads share the hidden layer.
+
+    Returns ``(heads, M, C)`` bf16 (each ``out[j]`` contiguous). Products are summed in fp32
+    and the first layer's terms in fp32; each layer's result is rounded to bf16 once.
+    Raises ValueError for mismatched operands; call only where ``amx_pack`` gave ``w1``.
+    """
+    lib = native_kernels()
+    k1, n1 = w1.shape
+    h = n1 // heads if heads > 0 else 0
+    m = x.shape[0] if x.dim() == 2 else -1
+    if (
+        x.dim() != 2 or x.shape[1] != k1 or x.dtype != torch.bfloat16
+        or heads <= 0 or n1 % heads or h % _AMX_BLOCK
+        or w2.dim() != 2 or w2.shape[0] != heads * h or w2.shape[1] % _AMX_BLOCK
+        or a1.dim() != 2 or a1.shape[1] != n1 or a1.dtype != torch.bfloat16
+        or a2.dim() != 2 or a2.shape[1] != n1 or a2.dtype != torch.float32
+        or index1.shape != (m,) or index2.shape != (m,)
+    ):
+        raise ValueError(
+            f"amx_heads: mismatched operands x {tuple(x.shape)} {x.dtype}, w1 {tuple(w1.shape)},"
+            f" a1 {tuple(a1.shape)} {a1.dtype}, a2 {tuple(a2.shape)} {a2.dtype},"
+            f" w2 {tuple(w2.shape)}, heads {heads}"
+        )
+    if lib is None or not amx_available():
+        raise RuntimeError("amx_heads: AMX is unavailable here (check amx_pack's answer first)")
+    for index, table in ((index1, a1), (index2, a2)):
+        if m and (int(index.min()) < 0 or int(index.max()) >= table.shape[0]):
+            raise ValueError(f"amx_heads: row index outside 0..{table.shape[0] - 1}")
+    c = w2.shape[1]
+    padded = -(-m // _AMX_BLOCK) * _AMX_BLOCK
+    i1 = index1.to(torch.int64)
+    i2 = index2.to(torch.int64)
+    if padded != m:
+        x = torch.cat([x, x.new_zeros(padded - m, k1)])
+        i1 = torch.cat([i1, i1.new_zeros(padded - m)])
+        i2 = torch.cat([i2, i2.new_zeros(padded - m)])
+    x, i1, i2 = x.contiguous(), i1.contiguous(), i2.contiguous()
+    a1c, a2c = a1.contiguous(), a2.contiguous()
+    out = torch.empty(heads, padded, c, dtype=torch.bfloat16)
+    ok = lib.gpv_amx_heads(
+        x.data_ptr(), padded, k1, w1.data_ptr(), n1, a1c.data_ptr(), i1.data_ptr(),
+        a2c.data_ptr(), i2.data_ptr(), w2.contiguous().data_ptr(), heads, c, out.data_ptr(),
+        torch.get_num_threads(),
+    )
+    if not ok:
+        raise MemoryError("amx_heads: could not allocate the per-thread hidden-row buffers")
+    return out[:, :m]
 
 
 def _native_ok(*tensors: Tensor) -> bool:

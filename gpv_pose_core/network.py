@@ -624,6 +624,8 @@ class _FastWeights(NamedTuple):
     low_w01p_heads: tuple[Tensor, ...] | None
     # bf16: conv_1..4 weights packed for gcn3d_kernels.amx_mm (fp32 results); None without AMX
     amx_conv: tuple[Tensor, ...] | None
+    # bf16: (w01p padded, the heads' w2 one after another) packed for gcn3d_kernels.amx_heads
+    amx_heads: tuple[Tensor, Tensor] | None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -682,10 +684,17 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         heads.append(_FoldedHead(w2, b2, w2.t().contiguous(), w3, b3, w4h, b4h))
     low_copies = None
     amx_conv = None
+    amx_heads = None
     if low:
         packed = [gcn3d_kernels.amx_pack(c.weights) for c in convs]
         if all(p is not None for p in packed):
             amx_conv = tuple(p for p in packed if p is not None)
+        w01p_rows = torch.cat([w01p, w01p.new_zeros(_padded_k(w01p.shape[0]) - w01p.shape[0],
+                                                    w01p.shape[1])])
+        packed_w1 = gcn3d_kernels.amx_pack(w01p_rows)
+        packed_w2 = [gcn3d_kernels.amx_pack(hd.w2) for hd in heads]
+        if packed_w1 is not None and all(p is not None for p in packed_w2):
+            amx_heads = (packed_w1, torch.cat([p for p in packed_w2 if p is not None]))
         bf = torch.bfloat16
         # w01p's 259 rows padded with zero rows to a multiple of 32 (the per-point inputs get
         # zero columns to match): oneDNN's AMX product is ~1.5x faster on such a K.
@@ -720,6 +729,7 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
             for j in range(len(heads))
         ),
         amx_conv=amx_conv,
+        amx_heads=amx_heads,
     )
 
 
@@ -855,6 +865,30 @@ def _refined_max(
     return pooled.view(batch, width)
 
 
+def _head_second_layers(
+    x01p: Tensor, w01p: Tensor, a1: Tensor, up1: Tensor, a2: Tensor, up2: Tensor,
+    w2s: tuple[Tensor, ...],
+) -> list[Tensor]:
+    """Each head's second-layer products ``(R, C)`` in ``w01p``'s dtype (the max over points is
+    exact in any dtype), from the first layer ``ReLU(x01p @ w01p + a1[up1] + a2[up2])`` (its
+    columns ``_HEAD_WIDTH`` per head), in chunks of rows."""
+    cdtype = w01p.dtype
+    rows_total = x01p.shape[0]
+    second = [torch.empty(rows_total, w2.shape[1], dtype=cdtype, device=x01p.device)
+              for w2 in w2s]
+    chunk = _HEAD_ROWS_PER_CHUNK_BF16 if cdtype == torch.bfloat16 else _HEAD_ROWS_PER_CHUNK
+    chunk = min(chunk, rows_total)
+    hidden = torch.empty(chunk, a1.shape[1], dtype=cdtype, device=x01p.device)
+    for start in range(0, rows_total, chunk):
+        stop = min(start + chunk, rows_total)
+        h = hidden[: stop - start]
+        a0 = torch.mm(x01p[start:stop], w01p)
+        gcn3d_kernels.gather_add_relu(a0, a1, up1[start:stop], a2, up2[start:stop], out=h)
+        for j, w2 in enumerate(w2s):
+            torch.mm(h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH], w2, out=second[j][start:stop])
+    return second
+
+
 def fast_pose(
     net: GPVNet, points: Tensor, category_index: Tensor, precision: str = "fp32"
 ) -> PoseOutput:
@@ -936,20 +970,15 @@ def fast_pose(
     a2 = a2.view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
     a2 = a2.view(batch * count2, -1)
 
-    rows_total = batch * count
-    # Second-layer products in the compute dtype (the max over points is exact in any dtype).
-    second = [torch.empty(rows_total, w2.shape[1], dtype=cdtype, device=device) for w2 in w2s]
     refine = cdtype != points.dtype
-    chunk = _HEAD_ROWS_PER_CHUNK_BF16 if cdtype == torch.bfloat16 else _HEAD_ROWS_PER_CHUNK
-    chunk = min(chunk, rows_total)
-    hidden = torch.empty(chunk, a1.shape[1], dtype=cdtype, device=device)
-    for start in range(0, rows_total, chunk):
-        stop = min(start + chunk, rows_total)
-        h = hidden[: stop - start]
-        a0 = torch.mm(x01p[start:stop], w01p)
-        gcn3d_kernels.gather_add_relu(a0, a1, up1[start:stop], a2, up2[start:stop], out=h)
-        for j, w2 in enumerate(w2s):
-            torch.mm(h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH], w2, out=second[j][start:stop])
+    if low and fw.amx_heads is not None:
+        # Both layers in one pass over blocks of rows on AMX tiles (hidden rows never leave the
+        # cache; the first layer's product is not rounded before its sum).
+        both = gcn3d_kernels.amx_heads(x01p, fw.amx_heads[0], a1, up1, a2, up2,
+                                       fw.amx_heads[1], len(fw.heads))
+        second = [both[j] for j in range(len(fw.heads))]
+    else:
+        second = _head_second_layers(x01p, w01p, a1, up1, a2, up2, w2s)
     outs = []
     for j, head in enumerate(fw.heads):
         if refine and fw.low_w01p_heads is not None:

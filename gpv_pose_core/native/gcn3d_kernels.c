@@ -688,6 +688,122 @@ void gpv_amx_gemm(const uint16_t *a, int64_t lda, const uint16_t *packed, float 
         _tile_release();
     }
 }
+
+/* Rows r0 .. r0 + rows of the 32-row-blocked product A @ B (B packed as for gpv_amx_gemm,
+   kblocks 32-row blocks of B) for the 32 columns of column block nb, 32 rows at a time:
+   each 32 x 32 fp32 block goes to tmp (row stride 32) and then to emit(). */
+#define GPV_AMX_BLOCK_32x32(A, LDA, B, KBLOCKS, NB, ROWS, EMIT)                              \
+    do {                                                                                      \
+        const uint16_t *b0_ = (B) + 2 * (NB) * (KBLOCKS) * 512, *b1_ = b0_ + (KBLOCKS) * 512; \
+        for (int64_t mm = 0; mm < (ROWS); mm += 32) {                                         \
+            const uint16_t *a0_ = (A) + mm * (LDA), *a1_ = a0_ + 16 * (LDA);                  \
+            _tile_zero(0);                                                                    \
+            _tile_zero(1);                                                                    \
+            _tile_zero(2);                                                                    \
+            _tile_zero(3);                                                                    \
+            for (int64_t kb = 0; kb < (KBLOCKS); ++kb) {                                      \
+                _tile_loadd(4, a0_ + kb * 32, (LDA) * 2);                                     \
+                _tile_loadd(5, a1_ + kb * 32, (LDA) * 2);                                     \
+                _tile_loadd(6, b0_ + kb * 512, 64);                                           \
+                _tile_loadd(7, b1_ + kb * 512, 64);                                           \
+                _tile_dpbf16ps(0, 4, 6);                                                      \
+                _tile_dpbf16ps(1, 4, 7);                                                      \
+                _tile_dpbf16ps(2, 5, 6);                                                      \
+                _tile_dpbf16ps(3, 5, 7);                                                      \
+            }                                                                                 \
+            _tile_stored(0, tmp, 128);                                                        \
+            _tile_stored(1, tmp + 16, 128);                                                   \
+            _tile_stored(2, tmp + 512, 128);                                                  \
+            _tile_stored(3, tmp + 528, 128);                                                  \
+            EMIT;                                                                             \
+        }                                                                                     \
+    } while (0)
+
+/* 32 fp32 values from src to bf16 at dst (round to nearest even). */
+static inline void store_bf16x32(uint16_t *dst, const float *src) {
+#ifdef GPV_HAVE_AVX512BF16
+    _mm512_storeu_si512((void *)dst, (__m512i)_mm512_cvtne2ps_pbh(_mm512_loadu_ps(src + 16),
+                                                                  _mm512_loadu_ps(src)));
+#else
+    for (int c = 0; c < 32; ++c) dst[c] = f32_to_bf16(src[c]);
+#endif
+}
+
+/* The pose heads' first two layers on point rows (network.fast_pose, bf16 with AMX):
+     hidden[r] = bf16(ReLU(x[r] @ W1 + a1[i1[r]] + a2[i2[r]]))        (n1 values)
+     out[j][r] = bf16(hidden[r][j h .. (j + 1) h] @ W2_j)              (c values, j < heads)
+   with h = n1 / heads. x is m x k1 bf16 (m and k1 multiples of 32), w1 the packed k1 x n1
+   weights, a1 bf16 and a2 fp32 rows of n1 values, w2 the heads' packed h x c weights one
+   after another, out heads x m x c bf16. Products are summed in fp32 on AMX tiles, the
+   first layer's three terms in fp32 left to right, and each result rounded once. Each thread
+   takes blocks of 128 rows and keeps their hidden rows in its own buffer, so the hidden
+   layer is never written out; returns 0 if that buffer cannot be allocated. */
+int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, int64_t n1,
+                  const uint16_t *a1, const int64_t *i1, const float *a2, const int64_t *i2,
+                  const uint16_t *w2, int64_t heads, int64_t c, uint16_t *out, int threads) {
+    const int64_t block = 128, h = n1 / heads, kb1 = k1 / 32, kb2 = h / 32;
+    const int64_t nblocks = (m + block - 1) / block;
+    int failed = 0;
+    #pragma omp parallel num_threads(threads) reduction(|| : failed)
+    {
+        uint16_t *hid = aligned_alloc(64, (size_t)(block * n1 * 2));
+        float tmp[32 * 32] __attribute__((aligned(64)));
+        if (hid == NULL) {
+            failed = 1;
+        } else {
+            gpv_tile_config cfg;
+            memset(&cfg, 0, sizeof cfg);
+            cfg.palette_id = 1;
+            for (int t = 0; t < 8; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
+            _tile_loadconfig(&cfg);
+        }
+        #pragma omp for schedule(dynamic, 1)
+        for (int64_t blk = 0; blk < nblocks; ++blk) {
+            if (hid == NULL) continue;
+            const int64_t r0 = blk * block, rows = m - r0 < block ? m - r0 : block;
+            for (int64_t nb = 0; nb < n1 / 32; ++nb) {
+                GPV_AMX_BLOCK_32x32(x + r0 * k1, k1, w1, kb1, nb, rows, {
+                    for (int64_t rr = 0; rr < 32; ++rr) {
+                        const int64_t row = r0 + mm + rr;
+                        const uint16_t *y = a1 + i1[row] * n1 + nb * 32;
+                        const float *z = a2 + i2[row] * n1 + nb * 32;
+                        float *t = tmp + rr * 32;
+#ifdef GPV_HAVE_AVX512BF16
+                        const __m512 zero = _mm512_setzero_ps();
+                        __m512 v0 = _mm512_add_ps(_mm512_load_ps(t), load_bf16x16(y));
+                        __m512 v1 = _mm512_add_ps(_mm512_load_ps(t + 16), load_bf16x16(y + 16));
+                        v0 = _mm512_max_ps(_mm512_add_ps(v0, _mm512_loadu_ps(z)), zero);
+                        v1 = _mm512_max_ps(_mm512_add_ps(v1, _mm512_loadu_ps(z + 16)), zero);
+                        _mm512_storeu_si512((void *)(hid + (mm + rr) * n1 + nb * 32),
+                                            (__m512i)_mm512_cvtne2ps_pbh(v1, v0));
+#else
+                        for (int cc = 0; cc < 32; ++cc) {
+                            const float v = (t[cc] + bf16_to_f32(y[cc])) + z[cc];
+                            t[cc] = v > 0.0f ? v : 0.0f;
+                        }
+                        store_bf16x32(hid + (mm + rr) * n1 + nb * 32, t);
+#endif
+                    }
+                });
+            }
+            for (int64_t j = 0; j < heads; ++j) {
+                const uint16_t *wj = w2 + j * h * c;
+                uint16_t *oj = out + j * m * c;
+                for (int64_t nb = 0; nb < c / 32; ++nb) {
+                    GPV_AMX_BLOCK_32x32(hid + j * h, n1, wj, kb2, nb, rows, {
+                        for (int64_t rr = 0; rr < 32; ++rr)
+                            store_bf16x32(oj + (r0 + mm + rr) * c + nb * 32, tmp + rr * 32);
+                    });
+                }
+            }
+        }
+        if (hid != NULL) {
+            _tile_release();
+            free(hid);
+        }
+    }
+    return !failed;
+}
 #else
 int gpv_amx_compiled(void) { return 0; }
 int gpv_amx_request(void) { return 0; }
@@ -695,5 +811,12 @@ void gpv_amx_gemm(const uint16_t *a, int64_t lda, const uint16_t *packed, float 
                   int64_t ldc, int64_t m, int64_t n, int64_t k, int threads) {
     (void)a; (void)lda; (void)packed; (void)c; (void)ldc; (void)m; (void)n; (void)k;
     (void)threads;
+}
+int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, int64_t n1,
+                  const uint16_t *a1, const int64_t *i1, const float *a2, const int64_t *i2,
+                  const uint16_t *w2, int64_t heads, int64_t c, uint16_t *out, int threads) {
+    (void)x; (void)m; (void)k1; (void)w1; (void)n1; (void)a1; (void)i1; (void)a2; (void)i2;
+    (void)w2; (void)heads; (void)c; (void)out; (void)threads;
+    return 0;
 }
 #endif

@@ -246,8 +246,9 @@ def test_forward_pose_float64(net: GPVNet) -> None:
 @pytest.mark.skipif(not hardware.cpu_supports_amx_bf16(), reason="CPU lacks AMX-BF16")
 @pytest.mark.parametrize("amx_convs", [True, False])
 def test_forward_pose_bf16_close_to_fp32(amx_convs: bool, monkeypatch) -> None:
-    """bf16 graph convolutions with fp32 sums on AMX tiles where the native kernels have them,
-    else conv_4 only as a torch bf16 product: both within 0.5 degrees and 2 mm of fp32."""
+    """bf16 graph convolutions and the heads' first two layers with fp32 sums on AMX tiles
+    where the native kernels have them, else conv_4 only as a torch bf16 product and the
+    heads in torch bf16 products: both within 0.5 degrees and 2 mm of fp32."""
     from gpv_pose_core import gcn3d_kernels
     from gpv_pose_core.network import _fast_weights
 
@@ -258,7 +259,9 @@ def test_forward_pose_bf16_close_to_fp32(amx_convs: bool, monkeypatch) -> None:
     torch.manual_seed(0)
     model = GPVNet().eval()
     points, cats = _points(2, 1028, seed=10), torch.tensor([2, 4])
-    assert (_fast_weights(model, low=True).amx_conv is not None) == amx_convs
+    fast = _fast_weights(model, low=True)
+    assert (fast.amx_conv is not None) == amx_convs
+    assert (fast.amx_heads is not None) == amx_convs  # the heads' fused AMX layers too
     with torch.inference_mode():
         torch.manual_seed(5)
         ref = model.forward_pose(points, cats)
