@@ -178,6 +178,50 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t c_num = width / s_num;
     const int64_t blocked = width - width % GPV_WB;
+#ifdef __AVX512F__
+    if (blocked == width) {
+        /* The same arithmetic as graph_block with the 64 columns' maxima, directions and
+           biases held in registers (the compiler's version of the loop kept them in memory:
+           about 1.8x slower). */
+        #pragma omp parallel for num_threads(threads) schedule(static)
+        for (int64_t r = 0; r < rows; ++r) {
+            float acc[width];
+            const float *d = dirs + r * k * 3;
+            const int64_t *ix = index + r * k;
+            for (int64_t w0 = 0; w0 < width; w0 += GPV_WB) {
+                __m512 a0 = _mm512_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
+                const __m512 zero = _mm512_setzero_ps();
+                for (int64_t j = 0; j < k; ++j) {
+                    const __m512 d0 = _mm512_set1_ps(d[3 * j]);
+                    const __m512 d1 = _mm512_set1_ps(d[3 * j + 1]);
+                    const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
+                    const float *row = support + ix[j] * ld_support + w0;
+#define GPV_F32_STEP(ACC, OFF)                                                               \
+                    {                                                                        \
+                        __m512 t = _mm512_mul_ps(d0, _mm512_loadu_ps(u0 + w0 + OFF));        \
+                        t = _mm512_fmadd_ps(d1, _mm512_loadu_ps(u1 + w0 + OFF), t);          \
+                        t = _mm512_fmadd_ps(d2, _mm512_loadu_ps(u2 + w0 + OFF), t);          \
+                        t = _mm512_max_ps(t, zero);                                          \
+                        __m512 f = _mm512_add_ps(_mm512_loadu_ps(row + OFF),                 \
+                                                 _mm512_loadu_ps(bias + w0 + OFF));          \
+                        ACC = _mm512_max_ps(_mm512_mul_ps(t, f), ACC);                       \
+                    }
+                    GPV_F32_STEP(a0, 0)
+                    GPV_F32_STEP(a1, 16)
+                    GPV_F32_STEP(a2, 32)
+                    GPV_F32_STEP(a3, 48)
+#undef GPV_F32_STEP
+                }
+                _mm512_storeu_ps(acc + w0, a0);
+                _mm512_storeu_ps(acc + w0 + 16, a1);
+                _mm512_storeu_ps(acc + w0 + 32, a2);
+                _mm512_storeu_ps(acc + w0 + 48, a3);
+            }
+            finish_row(acc, out + r * c_num, c_num, s_num, 0);
+        }
+        return;
+    }
+#endif
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
         float acc[width];
