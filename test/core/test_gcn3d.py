@@ -351,6 +351,20 @@ def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> Non
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("width", [7 * 64, 7 * 5])
+def test_surface_rows_native_equal_torch_rows(cloud: torch.Tensor, width: int) -> None:
+    """Whole 64-column blocks (the network's widths: the vector path) and a narrow width."""
+    _need_native()
+    gen = torch.Generator().manual_seed(4)
+    points = cloud.float()
+    index = gcn3d.neighbor_indices(points, 6)
+    dirs = gcn3d.neighbor_directions(points, index).reshape(-1, 6, 3)
+    unit = torch.nn.functional.normalize(torch.randn(3, width, generator=gen), dim=0)
+    got = gcn3d_kernels.surface_rows(dirs, unit, 7)
+    want = gcn3d.surface_conv_rows(dirs, unit, 7)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.parametrize("native", [False, True])
 @pytest.mark.parametrize("width", [7 * 64, 7 * 5])
 def test_graph_rows_support_bias_equals_adding_it_first(
