@@ -169,7 +169,7 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_amx_gemm.argtypes = [ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_amx_gemm.restype = None
     lib.gpv_amx_heads.argtypes = [
-        ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, c_int
+        ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, i64, c_int
     ]
     lib.gpv_amx_heads.restype = c_int
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
@@ -284,21 +284,24 @@ def amx_heads(
     index2: Tensor,
     w2: Tensor,
     heads: int,
+    count: int,
 ) -> Tensor:
-    """Two dense layers of ``heads`` point-wise heads on AMX tiles, the hidden layer kept in
-    cache: for each row ``r`` of ``x``,
-    ``hidden = bf16(ReLU(x[r] @ W1 + a1[index1[r]] + a2[index2[r]]))`` (``(H * heads,)``) and
-    ``out[j, r] = bf16(hidden[j H : (j + 1) H] @ W2_j)``.
+    """Two dense layers of ``heads`` point-wise heads and their max over each cloud's points,
+    on AMX tiles with nothing of the size of ``x`` written out: for each row ``r`` of ``x``,
+    ``hidden = bf16(ReLU(x[r] @ W1 + a1[index1[r]] + a2[index2[r]]))`` (``(H * heads,)``),
+    ``second_j = hidden[j H : (j + 1) H] @ W2_j``, and per cloud of ``count`` consecutive rows
+    the maximum of each ``second_j`` column.
 
     Args:
-        x: ``(M, K1)`` bf16 rows; ``M`` need not be a multiple of 32 (then padded here).
+        x: ``(M, K1)`` bf16 rows, ``M`` a multiple of ``count`` (not necessarily of 32).
         w1: ``amx_pack(W1)`` of ``W1 (K1, N1)``.
         a1: ``(R1, N1)`` bf16; a2: ``(R2, N1)`` fp32; index1, index2: ``(M,)`` long rows.
         w2: the heads' ``amx_pack(W2_j)`` of ``(N1 / heads, C)`` each, concatenated on dim 0.
         heads: how many heads share the hidden layer.
+        count: rows per cloud.
 
-    Returns ``(heads, M, C)`` bf16 (each ``out[j]`` contiguous). Products are summed in fp32
-    and the first layer's terms in fp32; each layer's result is rounded to bf16 once.
+    Returns ``(heads, M / count, C)`` fp32. Products are summed in fp32 and the first layer's
+    terms in fp32; the hidden layer is rounded to bf16 once, the second layer not at all.
     Raises ValueError for mismatched operands; call only where ``amx_pack`` gave ``w1``.
     """
     lib = native_kernels()
@@ -312,11 +315,12 @@ def amx_heads(
         or a1.dim() != 2 or a1.shape[1] != n1 or a1.dtype != torch.bfloat16
         or a2.dim() != 2 or a2.shape[1] != n1 or a2.dtype != torch.float32
         or index1.shape != (m,) or index2.shape != (m,)
+        or count <= 0 or m % count
     ):
         raise ValueError(
             f"amx_heads: mismatched operands x {tuple(x.shape)} {x.dtype}, w1 {tuple(w1.shape)},"
             f" a1 {tuple(a1.shape)} {a1.dtype}, a2 {tuple(a2.shape)} {a2.dtype},"
-            f" w2 {tuple(w2.shape)}, heads {heads}"
+            f" w2 {tuple(w2.shape)}, heads {heads}, count {count}"
         )
     if lib is None or not amx_available():
         raise RuntimeError("amx_heads: AMX is unavailable here (check amx_pack's answer first)")
@@ -333,15 +337,16 @@ def amx_heads(
         i2 = torch.cat([i2, i2.new_zeros(padded - m)])
     x, i1, i2 = x.contiguous(), i1.contiguous(), i2.contiguous()
     a1c, a2c = a1.contiguous(), a2.contiguous()
-    out = torch.empty(heads, padded, c, dtype=torch.bfloat16)
+    threads = torch.get_num_threads()
+    pooled = torch.full((threads, heads, m // count, c), float("-inf"))
     ok = lib.gpv_amx_heads(
         x.data_ptr(), padded, k1, w1.data_ptr(), n1, a1c.data_ptr(), i1.data_ptr(),
-        a2c.data_ptr(), i2.data_ptr(), w2.contiguous().data_ptr(), heads, c, out.data_ptr(),
-        torch.get_num_threads(),
+        a2c.data_ptr(), i2.data_ptr(), w2.contiguous().data_ptr(), heads, c,
+        pooled.data_ptr(), count, m, threads,
     )
     if not ok:
         raise MemoryError("amx_heads: could not allocate the per-thread hidden-row buffers")
-    return out[:, :m]
+    return pooled.amax(dim=0)
 
 
 def _native_ok(*tensors: Tensor) -> bool:

@@ -971,17 +971,22 @@ def fast_pose(
     a2 = a2.view(batch * count2, -1)
 
     refine = cdtype != points.dtype
+    pooled_all = None
     if low and fw.amx_heads is not None:
-        # Both layers in one pass over blocks of rows on AMX tiles (hidden rows never leave the
-        # cache; the first layer's product is not rounded before its sum).
-        both = gcn3d_kernels.amx_heads(x01p, fw.amx_heads[0], a1, up1, a2, up2,
-                                       fw.amx_heads[1], len(fw.heads))
-        second = [both[j] for j in range(len(fw.heads))]
+        # Both layers and the max over points in one pass over blocks of rows on AMX tiles:
+        # neither layer is written out, the first is summed in fp32 before its one rounding
+        # and the second not rounded, so no refinement of the max is needed (as accurate as
+        # the refined path below on 600 trained-model objects).
+        pooled_all = gcn3d_kernels.amx_heads(x01p, fw.amx_heads[0], a1, up1, a2, up2,
+                                             fw.amx_heads[1], len(fw.heads), count)
+        second = []
     else:
         second = _head_second_layers(x01p, w01p, a1, up1, a2, up2, w2s)
     outs = []
     for j, head in enumerate(fw.heads):
-        if refine and fw.low_w01p_heads is not None:
+        if pooled_all is not None:
+            pooled = pooled_all[j]
+        elif refine and fw.low_w01p_heads is not None:
             first = _FirstLayer(x01p, fw.low_w01p_heads, a1, up1, a2, up2)
             pooled = _refined_max(second[j], first, j, head.w2t, batch, count)
         else:

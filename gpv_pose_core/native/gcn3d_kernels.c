@@ -5,6 +5,9 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 #ifdef __AVX512F__
 #include <immintrin.h>
 #endif
@@ -773,18 +776,24 @@ static inline void store_bf16x32(uint16_t *dst, const float *src) {
 #endif
 }
 
-/* The pose heads' first two layers on point rows (network.fast_pose, bf16 with AMX):
+/* The pose heads' first two layers on point rows and their max over each cloud's points
+   (network.fast_pose, bf16 with AMX):
      hidden[r] = bf16(ReLU(x[r] @ W1 + a1[i1[r]] + a2[i2[r]]))        (n1 values)
-     out[j][r] = bf16(hidden[r][j h .. (j + 1) h] @ W2_j)              (c values, j < heads)
-   with h = n1 / heads. x is m x k1 bf16 (m and k1 multiples of 32), w1 the packed k1 x n1
-   weights, a1 bf16 and a2 fp32 rows of n1 values, w2 the heads' packed h x c weights one
-   after another, out heads x m x c bf16. Products are summed in fp32 on AMX tiles, the
-   first layer's three terms in fp32 left to right, and each result rounded once. Each thread
-   takes blocks of 128 rows and keeps their hidden rows in its own buffer, so the hidden
-   layer is never written out; returns 0 if that buffer cannot be allocated. */
+     second_j[r] = hidden[r][j h .. (j + 1) h] @ W2_j                  (c values, j < heads)
+     pooled[t][j][b] = max of second_j[r] over the rows r < valid of cloud b = r / count that
+                       thread t computed (the caller starts it at -inf and takes the max over t)
+   with h = n1 / heads. x is m x k1 bf16 (m and k1 multiples of 32; rows from valid on are
+   padding), w1 the packed k1 x n1 weights, a1 bf16 and a2 fp32 rows of n1 values, w2 the
+   heads' packed h x c weights one after another, pooled threads x heads x batch x c fp32.
+   Products are summed in fp32 on AMX tiles, the first layer's three terms in fp32 left to
+   right and rounded once; the second layer is not rounded. Each thread takes blocks of 128
+   rows and keeps their hidden rows in its own buffer, so neither layer is written out;
+   returns 0 if that buffer cannot be allocated. */
 int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, int64_t n1,
                   const uint16_t *a1, const int64_t *i1, const float *a2, const int64_t *i2,
-                  const uint16_t *w2, int64_t heads, int64_t c, uint16_t *out, int threads) {
+                  const uint16_t *w2, int64_t heads, int64_t c, float *pooled,
+                  int64_t count, int64_t valid, int threads) {
+    const int64_t batch = count > 0 ? (valid + count - 1) / count : 0;
     const int64_t block = 128, h = n1 / heads, kb1 = k1 / 32, kb2 = h / 32;
     const int64_t nblocks = (m + block - 1) / block;
     int failed = 0;
@@ -792,6 +801,11 @@ int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, 
     {
         uint16_t *hid = aligned_alloc(64, (size_t)(block * n1 * 2));
         float tmp[32 * 32] __attribute__((aligned(64)));
+#ifdef _OPENMP
+        float *mine = pooled + omp_get_thread_num() * heads * batch * c;
+#else
+        float *mine = pooled;
+#endif
         if (hid == NULL) {
             failed = 1;
         } else {
@@ -832,11 +846,15 @@ int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, 
             }
             for (int64_t j = 0; j < heads; ++j) {
                 const uint16_t *wj = w2 + j * h * c;
-                uint16_t *oj = out + j * m * c;
                 for (int64_t nb = 0; nb < c / 32; ++nb) {
                     GPV_AMX_BLOCK_32x32(hid + j * h, n1, wj, kb2, nb, rows, {
-                        for (int64_t rr = 0; rr < 32; ++rr)
-                            store_bf16x32(oj + (r0 + mm + rr) * c + nb * 32, tmp + rr * 32);
+                        for (int64_t rr = 0; rr < 32 && r0 + mm + rr < valid; ++rr) {
+                            const int64_t obj = (r0 + mm + rr) / count;
+                            float *best = mine + (j * batch + obj) * c + nb * 32;
+                            const float *t = tmp + rr * 32;
+                            for (int cc = 0; cc < 32; ++cc)
+                                best[cc] = t[cc] > best[cc] ? t[cc] : best[cc];
+                        }
                     });
                 }
             }
@@ -858,9 +876,11 @@ void gpv_amx_gemm(const uint16_t *a, int64_t lda, const uint16_t *packed, float 
 }
 int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, int64_t n1,
                   const uint16_t *a1, const int64_t *i1, const float *a2, const int64_t *i2,
-                  const uint16_t *w2, int64_t heads, int64_t c, uint16_t *out, int threads) {
+                  const uint16_t *w2, int64_t heads, int64_t c, float *pooled,
+                  int64_t count, int64_t valid, int threads) {
     (void)x; (void)m; (void)k1; (void)w1; (void)n1; (void)a1; (void)i1; (void)a2; (void)i2;
-    (void)w2; (void)heads; (void)c; (void)out; (void)threads;
+    (void)w2; (void)heads; (void)c; (void)pooled; (void)count; (void)valid;
+    (void)threads;
     return 0;
 }
 #endif

@@ -500,28 +500,32 @@ def _heads_operands(m: int, k1: int, h: int, c: int, seed: int) -> tuple[torch.T
 
 
 @_needs_amx
-@pytest.mark.parametrize("m,k1,h,c", [(70, 64, 64, 32), (300, 288, 1024, 256), (32, 32, 32, 32)])
-def test_amx_heads_two_layers_from_bf16_inputs(m: int, k1: int, h: int, c: int) -> None:
+@pytest.mark.parametrize("m,count,k1,h,c", [(70, 35, 64, 64, 32), (3 * 111, 111, 288, 1024, 256),
+                                            (32, 32, 32, 32, 32), (5 * 7, 7, 32, 32, 64)])
+def test_amx_heads_pools_two_layers_from_bf16_inputs(
+    m: int, count: int, k1: int, h: int, c: int
+) -> None:
     """Against float64 arithmetic on the same bf16 inputs: the hidden layer (three terms summed
-    before one rounding) and each head's second layer, rounded to bf16 once."""
+    in fp32, rounded once to bf16), each head's second layer unrounded, its max per cloud
+    (clouds that share a 32-row tile and padding rows included)."""
     x, w1, a1, i1, a2, i2, w2 = _heads_operands(m, k1, h, c, seed=m + h)
     p1 = gcn3d_kernels.amx_pack(w1)
     p2 = [gcn3d_kernels.amx_pack(w2[j * h : (j + 1) * h]) for j in range(3)]
     assert p1 is not None and all(p is not None for p in p2)
-    got = gcn3d_kernels.amx_heads(x, p1, a1, i1, a2, i2, torch.cat(p2), 3)  # type: ignore[misc]
-    assert got.shape == (3, m, c) and got.dtype == torch.bfloat16
-    assert all(got[j].is_contiguous() for j in range(3))
+    got = gcn3d_kernels.amx_heads(x, p1, a1, i1, a2, i2, torch.cat(p2), 3, count)  # type: ignore[misc]
+    assert got.shape == (3, m // count, c) and got.dtype == torch.float32
     b1, b2 = w1.bfloat16().double(), w2.bfloat16().double()
     hidden = (x.double() @ b1 + a1[i1].double() + a2[i2].double()).clamp(min=0)
     hidden_bf = hidden.to(torch.bfloat16).double()
     for j in range(3):
         cols = slice(j * h, (j + 1) * h)
-        exact = hidden_bf[:, cols] @ b2[cols]
-        # bf16 output rounding (2^-8 relative) plus a hidden value off by one bf16 step
-        # where the fp32 sum sat at a rounding boundary.
-        tol = 2.0**-8 * exact.abs() + 2.0**-7 * (hidden_bf[:, cols].abs() @ b2[cols].abs())
-        assert bool(((got[j].double() - exact).abs() <= tol + 1e-6).all()), j
-        assert float((got[j].double() == exact.to(torch.bfloat16).double()).double().mean()) > 0.99
+        second = hidden_bf[:, cols] @ b2[cols]
+        want = second.view(m // count, count, c).amax(dim=1)
+        # fp32 summation, plus a hidden value one bf16 step off where the fp32 sum sat at a
+        # rounding boundary (rare).
+        scale = (hidden_bf[:, cols].abs() @ b2[cols].abs()).view(m // count, count, c).amax(1)
+        assert bool(((got[j].double() - want).abs() <= 2.0**-7 * scale + 1e-6).all()), j
+        assert float((got[j].double() - want).abs().median()) <= 1e-5 * float(scale.max()), j
 
 
 @_needs_amx
@@ -531,13 +535,15 @@ def test_amx_heads_refuses_mismatched_operands() -> None:
     p2 = torch.cat([gcn3d_kernels.amx_pack(w2[j * 32 : (j + 1) * 32]) for j in range(3)])  # type: ignore[misc]
     assert p1 is not None
     with pytest.raises(ValueError, match="mismatched"):
-        gcn3d_kernels.amx_heads(x.float(), p1, a1, i1, a2, i2, p2, 3)
+        gcn3d_kernels.amx_heads(x.float(), p1, a1, i1, a2, i2, p2, 3, 20)
     with pytest.raises(ValueError, match="mismatched"):
-        gcn3d_kernels.amx_heads(x, p1, a1.float(), i1, a2, i2, p2, 3)
+        gcn3d_kernels.amx_heads(x, p1, a1.float(), i1, a2, i2, p2, 3, 20)
     with pytest.raises(ValueError, match="mismatched"):
-        gcn3d_kernels.amx_heads(x, p1, a1, i1, a2, i2, p2, 2)
+        gcn3d_kernels.amx_heads(x, p1, a1, i1, a2, i2, p2, 2, 20)
+    with pytest.raises(ValueError, match="mismatched"):
+        gcn3d_kernels.amx_heads(x, p1, a1, i1, a2, i2, p2, 3, 15)  # 40 rows: not whole clouds
     with pytest.raises(ValueError, match="outside"):
-        gcn3d_kernels.amx_heads(x, p1, a1, i1 + 11, a2, i2, p2, 3)
+        gcn3d_kernels.amx_heads(x, p1, a1, i1 + 11, a2, i2, p2, 3, 20)
 
 
 def test_amx_pack_refuses_shapes_off_the_tile_grid() -> None:
