@@ -168,6 +168,8 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_amx_request.restype = c_int
     lib.gpv_amx_gemm.argtypes = [ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_amx_gemm.restype = None
+    lib.gpv_centre_affine_relu.argtypes = [ptr, ptr, i64, ptr, ptr, ptr, i64, i64, c_int]
+    lib.gpv_centre_affine_relu.restype = None
     lib.gpv_amx_heads.argtypes = [
         ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, i64, c_int
     ]
@@ -403,6 +405,39 @@ def gather_add_relu(
         torch.get_num_threads(),
     )
     return out
+
+
+def centre_affine_relu(
+    act: Tensor,
+    centre: Tensor,
+    bias: Tensor,
+    scale: Tensor | None = None,
+    shift: Tensor | None = None,
+) -> Tensor:
+    """In place on ``act (R, C)``: ``act += centre + bias``, then, with ``scale`` and ``shift``
+    (``(C,)``, eval BatchNorm as ``x * scale + shift``), ``act = ReLU(act * scale + shift)``.
+
+    ``centre (R, C)`` may be a column slice (rows contiguous). One native pass on fp32 CPU
+    tensors (same sums; the affine step may be one fused multiply-add), torch ops otherwise.
+    """
+    if (scale is None) != (shift is None):
+        raise ValueError("centre_affine_relu: give both scale and shift, or neither")
+    tensors = [act, centre, bias] + ([scale, shift] if scale is not None else [])
+    lib = native_kernels() if _native_ok(*tensors) else None  # type: ignore[arg-type]
+    if lib is None or not act.is_contiguous() or centre.stride(1) != 1:
+        act.add_(torch.add(centre, bias))
+        if scale is not None and shift is not None:
+            torch.addcmul(shift, act, scale, out=act).clamp_(min=0)
+        return act
+    b = bias.contiguous()
+    sc = None if scale is None else scale.contiguous()
+    sh = None if shift is None else shift.contiguous()
+    lib.gpv_centre_affine_relu(
+        act.data_ptr(), centre.data_ptr(), centre.stride(0), b.data_ptr(),
+        None if sc is None else sc.data_ptr(), None if sh is None else sh.data_ptr(),
+        act.shape[0], act.shape[1], torch.get_num_threads(),
+    )
+    return act
 
 
 def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:

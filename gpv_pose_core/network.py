@@ -754,9 +754,11 @@ def _level_neighbors(points: Tensor, k: int) -> Tensor:
 
 
 def _graph_conv(
-    fw: _FastWeights, i: int, directions: Tensor, row_index: Tensor, features: Tensor
+    fw: _FastWeights, i: int, directions: Tensor, row_index: Tensor, features: Tensor,
+    bn: int | None = None,
 ) -> Tensor:
-    """conv_{i+1} on flattened rows ``(R, Cin) -> (R, C)`` in the network's dtype.
+    """conv_{i+1} on flattened rows ``(R, Cin) -> (R, C)`` in the network's dtype, followed by
+    face_recon's ``bn{bn+1}`` and ReLU when ``bn`` is given.
 
     The product ``X @ W`` runs in fp32, or at bf16 on AMX tiles (``fw.amx_conv``: bf16 inputs,
     fp32 sums and result); without those, bf16 weights (``fw.low``, conv_4 only) give a torch
@@ -769,7 +771,10 @@ def _graph_conv(
         act = gcn3d_kernels.graph_rows(
             directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM
         )
-        return act.add_(y[:, :out_c])
+        act.add_(y[:, :out_c])
+        if bn is not None:
+            act = torch.addcmul(fw.bn_shift[bn], act, fw.bn_scale[bn]).clamp_(min=0)
+        return act
     # The product without its bias (addmm would first copy the broadcast bias into the whole
     # (R, (S + 1) * C) output); the support rows take their bias as they are read.
     bias = fw.conv_b[i]
@@ -780,7 +785,11 @@ def _graph_conv(
     act = gcn3d_kernels.graph_rows(
         directions, row_index, y[:, out_c:], fw.units[i + 1], SUPPORT_NUM, bias[out_c:]
     )
-    return act.add_(torch.add(y[:, :out_c], bias[:out_c]))
+    # The centre term, its bias and the BatchNorm + ReLU in one pass.
+    return gcn3d_kernels.centre_affine_relu(
+        act, y[:, :out_c], bias[:out_c],
+        None if bn is None else fw.bn_scale[bn], None if bn is None else fw.bn_shift[bn],
+    )
 
 
 def _nearest(target: Tensor, source: Tensor) -> Tensor:
@@ -909,8 +918,7 @@ def fast_pose(
     dirs0 = gcn3d.neighbor_directions(centred, idx0).reshape(batch * count, NEIGHBOR_NUM, 3)
     rows0 = gcn3d.flat_neighbor_index(idx0)
     f0 = gcn3d_kernels.surface_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
-    f1 = _graph_conv(fw, 0, dirs0, rows0, f0)
-    f1 = torch.addcmul(fw.bn_shift[0], f1, fw.bn_scale[0]).clamp_(min=0)
+    f1 = _graph_conv(fw, 0, dirs0, rows0, f0, bn=0)
 
     # Level 1.
     v1 = centred[:, keep1, :]
@@ -919,10 +927,8 @@ def fast_pose(
     idx1 = _level_neighbors(v1, k1)
     dirs1 = gcn3d.neighbor_directions(v1, idx1).reshape(batch * count1, k1, 3)
     rows1 = gcn3d.flat_neighbor_index(idx1)
-    f2 = _graph_conv(fw, 1, dirs1, rows1, p1)
-    f2 = torch.addcmul(fw.bn_shift[1], f2, fw.bn_scale[1]).clamp_(min=0)
-    f3 = _graph_conv(fw, 2, dirs1, rows1, f2)
-    f3 = torch.addcmul(fw.bn_shift[2], f3, fw.bn_scale[2]).clamp_(min=0)
+    f2 = _graph_conv(fw, 1, dirs1, rows1, p1, bn=1)
+    f3 = _graph_conv(fw, 2, dirs1, rows1, f2, bn=2)
 
     # Level 2.
     v2 = v1[:, keep2, :]

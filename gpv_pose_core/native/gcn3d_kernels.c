@@ -99,6 +99,29 @@ void gpv_gather_add_relu_bf16_f32(const uint16_t *a0, int64_t ld0, const uint16_
     }
 }
 
+/* In place on out (rows x c): v = out + (centre[r] + bias), then, when scale is not NULL,
+   ReLU(v * scale + shift) (a graph convolution's centre term and the BatchNorm + ReLU after
+   it, in one pass; centre rows have stride ld_centre). */
+void gpv_centre_affine_relu(float *out, const float *centre, int64_t ld_centre,
+                            const float *bias, const float *scale, const float *shift,
+                            int64_t rows, int64_t c, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float *o = out + r * c;
+        const float *x = centre + r * ld_centre;
+        if (scale == NULL) {
+            #pragma omp simd
+            for (int64_t j = 0; j < c; ++j) o[j] += x[j] + bias[j];
+        } else {
+            #pragma omp simd
+            for (int64_t j = 0; j < c; ++j) {
+                const float v = (o[j] + (x[j] + bias[j])) * scale[j] + shift[j];
+                o[j] = v > 0.0f ? v : 0.0f;
+            }
+        }
+    }
+}
+
 static inline void finish_row(const float *acc, float *out, int64_t c_num, int64_t s_num,
                               int relu) {
     for (int64_t c = 0; c < c_num; ++c) {

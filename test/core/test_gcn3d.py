@@ -549,3 +549,30 @@ def test_amx_heads_refuses_mismatched_operands() -> None:
 def test_amx_pack_refuses_shapes_off_the_tile_grid() -> None:
     assert gcn3d_kernels.amx_pack(torch.randn(48, 64)) is None
     assert gcn3d_kernels.amx_pack(torch.randn(64, 40)) is None
+
+
+@pytest.mark.parametrize("native", [False, True])
+@pytest.mark.parametrize("affine", [False, True])
+def test_centre_affine_relu_against_explicit_ops(native: bool, affine: bool, monkeypatch) -> None:
+    if native:
+        _need_native()
+    else:
+        monkeypatch.setattr(gcn3d_kernels, "native_kernels", lambda enable=True: None)
+    gen = torch.Generator().manual_seed(12)
+    act = torch.randn(37, 40, generator=gen)
+    table = torch.randn(37, 7 * 40, generator=gen)
+    centre = table[:, :40]  # a column slice, as the network passes it
+    bias, scale, shift = (torch.randn(40, generator=gen) for _ in range(3))
+    want = act.double() + (centre.double() + bias.double())
+    if affine:
+        want = (want * scale.double() + shift.double()).clamp(min=0)
+    out = act.clone()
+    got = gcn3d_kernels.centre_affine_relu(
+        out, centre, bias, scale if affine else None, shift if affine else None
+    )
+    assert got.data_ptr() == out.data_ptr()
+    torch.testing.assert_close(got.double(), want, rtol=1e-6, atol=1e-6)
+    if affine:
+        assert bool((got == 0).any()) and bool((got >= 0).all())  # the ReLU acted
+    with pytest.raises(ValueError, match="both"):
+        gcn3d_kernels.centre_affine_relu(act.clone(), centre, bias, scale, None)
