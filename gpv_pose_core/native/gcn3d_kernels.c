@@ -196,6 +196,65 @@ static inline void graph_block(const float *d, const int64_t *ix, int64_t k,
     for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
 }
 
+#ifdef __AVX512F__
+/* gpv_graph_rows' arithmetic (graph_block) for widths in whole 64-column blocks, the blocks'
+   maxima, directions and biases held in registers (the compiler's version of the loop kept
+   them in memory: about 1.8x slower). Support rows are fp32 (support, plus bias) or, when
+   support is NULL, bf16 (support_bf16, widened exactly; no bias). */
+static inline void graph_rows_avx512(const float *dirs, const int64_t *index,
+                                     const float *support, const uint16_t *support_bf16,
+                                     int64_t ld_support, const float *bias, const float *units,
+                                     float *out, int64_t rows, int64_t k, int64_t width,
+                                     int64_t s_num, int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        const int64_t *ix = index + r * k;
+        for (int64_t w0 = 0; w0 < width; w0 += GPV_WB) {
+            __m512 a0 = _mm512_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
+            const __m512 zero = _mm512_setzero_ps();
+            for (int64_t j = 0; j < k; ++j) {
+                const __m512 d0 = _mm512_set1_ps(d[3 * j]);
+                const __m512 d1 = _mm512_set1_ps(d[3 * j + 1]);
+                const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
+                const int64_t at = ix[j] * ld_support + w0;
+#define GPV_GRAPH_STEP(ACC, OFF)                                                             \
+                {                                                                            \
+                    __m512 t = _mm512_mul_ps(d0, _mm512_loadu_ps(u0 + w0 + OFF));            \
+                    t = _mm512_fmadd_ps(d1, _mm512_loadu_ps(u1 + w0 + OFF), t);              \
+                    t = _mm512_fmadd_ps(d2, _mm512_loadu_ps(u2 + w0 + OFF), t);              \
+                    t = _mm512_max_ps(t, zero);                                              \
+                    __m512 f;                                                                \
+                    if (support != NULL) {                                                   \
+                        f = _mm512_add_ps(_mm512_loadu_ps(support + at + OFF),               \
+                                          _mm512_loadu_ps(bias + w0 + OFF));                 \
+                    } else {                                                                 \
+                        __m256i h = _mm256_loadu_si256(                                      \
+                            (const __m256i *)(support_bf16 + at + OFF));                     \
+                        f = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h),  \
+                                                                  16));                      \
+                    }                                                                        \
+                    ACC = _mm512_max_ps(_mm512_mul_ps(t, f), ACC);                           \
+                }
+                GPV_GRAPH_STEP(a0, 0)
+                GPV_GRAPH_STEP(a1, 16)
+                GPV_GRAPH_STEP(a2, 32)
+                GPV_GRAPH_STEP(a3, 48)
+#undef GPV_GRAPH_STEP
+            }
+            _mm512_storeu_ps(acc + w0, a0);
+            _mm512_storeu_ps(acc + w0 + 16, a1);
+            _mm512_storeu_ps(acc + w0 + 32, a2);
+            _mm512_storeu_ps(acc + w0 + 48, a3);
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 0);
+    }
+}
+#endif
+
 /* support[row] + bias is the support feature (bias: the product's bias, added here so that
    the product X @ W need not be written with it first). */
 void gpv_graph_rows(const float *dirs, const int64_t *index, const float *support,
@@ -206,45 +265,8 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
     const int64_t blocked = width - width % GPV_WB;
 #ifdef __AVX512F__
     if (blocked == width) {
-        /* The same arithmetic as graph_block with the 64 columns' maxima, directions and
-           biases held in registers (the compiler's version of the loop kept them in memory:
-           about 1.8x slower). */
-        #pragma omp parallel for num_threads(threads) schedule(static)
-        for (int64_t r = 0; r < rows; ++r) {
-            float acc[width];
-            const float *d = dirs + r * k * 3;
-            const int64_t *ix = index + r * k;
-            for (int64_t w0 = 0; w0 < width; w0 += GPV_WB) {
-                __m512 a0 = _mm512_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
-                const __m512 zero = _mm512_setzero_ps();
-                for (int64_t j = 0; j < k; ++j) {
-                    const __m512 d0 = _mm512_set1_ps(d[3 * j]);
-                    const __m512 d1 = _mm512_set1_ps(d[3 * j + 1]);
-                    const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
-                    const float *row = support + ix[j] * ld_support + w0;
-#define GPV_F32_STEP(ACC, OFF)                                                               \
-                    {                                                                        \
-                        __m512 t = _mm512_mul_ps(d0, _mm512_loadu_ps(u0 + w0 + OFF));        \
-                        t = _mm512_fmadd_ps(d1, _mm512_loadu_ps(u1 + w0 + OFF), t);          \
-                        t = _mm512_fmadd_ps(d2, _mm512_loadu_ps(u2 + w0 + OFF), t);          \
-                        t = _mm512_max_ps(t, zero);                                          \
-                        __m512 f = _mm512_add_ps(_mm512_loadu_ps(row + OFF),                 \
-                                                 _mm512_loadu_ps(bias + w0 + OFF));          \
-                        ACC = _mm512_max_ps(_mm512_mul_ps(t, f), ACC);                       \
-                    }
-                    GPV_F32_STEP(a0, 0)
-                    GPV_F32_STEP(a1, 16)
-                    GPV_F32_STEP(a2, 32)
-                    GPV_F32_STEP(a3, 48)
-#undef GPV_F32_STEP
-                }
-                _mm512_storeu_ps(acc + w0, a0);
-                _mm512_storeu_ps(acc + w0 + 16, a1);
-                _mm512_storeu_ps(acc + w0 + 32, a2);
-                _mm512_storeu_ps(acc + w0 + 48, a3);
-            }
-            finish_row(acc, out + r * c_num, c_num, s_num, 0);
-        }
+        graph_rows_avx512(dirs, index, support, NULL, ld_support, bias, units, out, rows, k,
+                          width, s_num, threads);
         return;
     }
 #endif
@@ -408,44 +430,8 @@ int gpv_graph_rows_bf16(const float *dirs, const int64_t *index, const uint16_t 
                         int64_t k, int64_t width, int64_t s_num, int threads) {
 #ifdef __AVX512F__
     if (width % GPV_WB != 0) return 0;
-    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
-    const int64_t c_num = width / s_num;
-    #pragma omp parallel for num_threads(threads) schedule(static)
-    for (int64_t r = 0; r < rows; ++r) {
-        float acc[width];
-        const float *d = dirs + r * k * 3;
-        const int64_t *ix = index + r * k;
-        for (int64_t w0 = 0; w0 < width; w0 += GPV_WB) {
-            __m512 a0 = _mm512_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
-            const __m512 zero = _mm512_setzero_ps();
-            for (int64_t j = 0; j < k; ++j) {
-                const __m512 d0 = _mm512_set1_ps(d[3 * j]), d1 = _mm512_set1_ps(d[3 * j + 1]);
-                const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
-                const uint16_t *row = support + ix[j] * ld_support + w0;
-#define GPV_BF16_STEP(ACC, OFF)                                                              \
-                {                                                                            \
-                    __m512 t = _mm512_mul_ps(d0, _mm512_loadu_ps(u0 + w0 + OFF));            \
-                    t = _mm512_fmadd_ps(d1, _mm512_loadu_ps(u1 + w0 + OFF), t);              \
-                    t = _mm512_fmadd_ps(d2, _mm512_loadu_ps(u2 + w0 + OFF), t);              \
-                    t = _mm512_max_ps(t, zero);                                              \
-                    __m256i h = _mm256_loadu_si256((const __m256i *)(row + OFF));            \
-                    __m512 f = _mm512_castsi512_ps(                                          \
-                        _mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));                    \
-                    ACC = _mm512_max_ps(ACC, _mm512_mul_ps(t, f));                           \
-                }
-                GPV_BF16_STEP(a0, 0)
-                GPV_BF16_STEP(a1, 16)
-                GPV_BF16_STEP(a2, 32)
-                GPV_BF16_STEP(a3, 48)
-#undef GPV_BF16_STEP
-            }
-            _mm512_storeu_ps(acc + w0, a0);
-            _mm512_storeu_ps(acc + w0 + 16, a1);
-            _mm512_storeu_ps(acc + w0 + 32, a2);
-            _mm512_storeu_ps(acc + w0 + 48, a3);
-        }
-        finish_row(acc, out + r * c_num, c_num, s_num, 0);
-    }
+    graph_rows_avx512(dirs, index, NULL, support, ld_support, NULL, units, out, rows, k, width,
+                      s_num, threads);
     return 1;
 #else
     (void)dirs; (void)index; (void)support; (void)ld_support; (void)units; (void)out;
