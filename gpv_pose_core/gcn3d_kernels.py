@@ -252,6 +252,19 @@ def amx_pack(weights: Tensor) -> Tensor | None:
     return tiles.permute(3, 0, 1, 4, 2).contiguous().view(k, n)
 
 
+def _tile_rows(x: Tensor) -> Tensor:
+    """``x (M, K)`` as contiguous bf16 rows padded with zero rows to a multiple of 32 (whole
+    tiles); ``x`` itself when it already is such."""
+    m, k = x.shape
+    padded = -(-m // _AMX_BLOCK) * _AMX_BLOCK
+    if padded == m and x.dtype == torch.bfloat16 and x.is_contiguous():
+        return x
+    a = torch.empty(padded, k, dtype=torch.bfloat16)
+    a[:m].copy_(x)
+    a[m:].zero_()
+    return a
+
+
 def amx_mm(x: Tensor, packed: Tensor) -> Tensor:
     """``x (M, K) @ W`` for ``packed = amx_pack(W)``: x rounded to bf16, the products summed in
     fp32 and returned in fp32, ``(M, N)`` (not rounded to bf16, unlike torch's bf16 matmul).
@@ -265,10 +278,8 @@ def amx_mm(x: Tensor, packed: Tensor) -> Tensor:
     if lib is None or not amx_available():
         raise RuntimeError("amx_mm: AMX is unavailable here (check amx_pack's answer first)")
     m = x.shape[0]
-    padded = -(-m // _AMX_BLOCK) * _AMX_BLOCK
-    a = torch.empty(padded, k, dtype=torch.bfloat16)
-    a[:m].copy_(x)
-    a[m:].zero_()
+    a = _tile_rows(x)
+    padded = a.shape[0]
     out = torch.empty(padded, n, dtype=torch.float32)
     lib.gpv_amx_gemm(
         a.data_ptr(), k, packed.data_ptr(), out.data_ptr(), n, padded, n, k,
@@ -330,14 +341,11 @@ def amx_heads(
         if m and (int(index.min()) < 0 or int(index.max()) >= table.shape[0]):
             raise ValueError(f"amx_heads: row index outside 0..{table.shape[0] - 1}")
     c = w2.shape[1]
-    padded = -(-m // _AMX_BLOCK) * _AMX_BLOCK
-    i1 = index1.to(torch.int64)
-    i2 = index2.to(torch.int64)
-    if padded != m:
-        x = torch.cat([x, x.new_zeros(padded - m, k1)])
-        i1 = torch.cat([i1, i1.new_zeros(padded - m)])
-        i2 = torch.cat([i2, i2.new_zeros(padded - m)])
-    x, i1, i2 = x.contiguous(), i1.contiguous(), i2.contiguous()
+    x = _tile_rows(x)
+    padded = x.shape[0]
+    # Padding rows read row 0 of a1 and a2; the kernel leaves them out of the maxima.
+    i1 = torch.cat([index1.to(torch.int64), index1.new_zeros(padded - m, dtype=torch.int64)])
+    i2 = torch.cat([index2.to(torch.int64), index2.new_zeros(padded - m, dtype=torch.int64)])
     a1c, a2c = a1.contiguous(), a2.contiguous()
     threads = torch.get_num_threads()
     pooled = torch.full((threads, heads, m // count, c), float("-inf"))

@@ -620,7 +620,8 @@ class _FastWeights(NamedTuple):
     heads: tuple[_FoldedHead, ...]  # rot_green, rot_red, ts
     # bf16 copies: w01p, w23, w4, w2 of each head, then conv_1..4 weights and biases
     low: tuple[Tensor, ...] | None
-    # bf16 w01p's column block of each head, contiguous (the refined max's products)
+    # bf16 w01p's column block of each head, contiguous (the refined max's products; None
+    # when amx_heads replaces that path)
     low_w01p_heads: tuple[Tensor, ...] | None
     # bf16: conv_1..4 weights packed for gcn3d_kernels.amx_mm (fp32 results); None without AMX
     amx_conv: tuple[Tensor, ...] | None
@@ -724,7 +725,7 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         onehot_bias=onehot_bias,
         heads=tuple(heads),
         low=low_copies,
-        low_w01p_heads=None if low_copies is None else tuple(
+        low_w01p_heads=None if low_copies is None or amx_heads is not None else tuple(
             low_copies[0][:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH].contiguous()
             for j in range(len(heads))
         ),
@@ -976,27 +977,24 @@ def fast_pose(
     a2 = a2.view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
     a2 = a2.view(batch * count2, -1)
 
-    refine = cdtype != points.dtype
-    pooled_all = None
     if low and fw.amx_heads is not None:
         # Both layers and the max over points in one pass over blocks of rows on AMX tiles:
         # neither layer is written out, the first is summed in fp32 before its one rounding
         # and the second not rounded, so no refinement of the max is needed (as accurate as
         # the refined path below on 600 trained-model objects).
-        pooled_all = gcn3d_kernels.amx_heads(x01p, fw.amx_heads[0], a1, up1, a2, up2,
-                                             fw.amx_heads[1], len(fw.heads), count)
-        second = []
+        pooled_heads = list(gcn3d_kernels.amx_heads(
+            x01p, fw.amx_heads[0], a1, up1, a2, up2, fw.amx_heads[1], len(fw.heads), count
+        ).unbind(0))
     else:
         second = _head_second_layers(x01p, w01p, a1, up1, a2, up2, w2s)
-    outs = []
-    for j, head in enumerate(fw.heads):
-        if pooled_all is not None:
-            pooled = pooled_all[j]
-        elif refine and fw.low_w01p_heads is not None:
+        if cdtype != points.dtype and fw.low_w01p_heads is not None:
             first = _FirstLayer(x01p, fw.low_w01p_heads, a1, up1, a2, up2)
-            pooled = _refined_max(second[j], first, j, head.w2t, batch, count)
+            pooled_heads = [_refined_max(second[j], first, j, head.w2t, batch, count)
+                            for j, head in enumerate(fw.heads)]
         else:
-            pooled = second[j].view(batch, count, -1).amax(dim=1)
+            pooled_heads = [sj.view(batch, count, -1).amax(dim=1) for sj in second]
+    outs = []
+    for head, pooled in zip(fw.heads, pooled_heads, strict=True):
         pooled = pooled.to(points.dtype)
         # max_n ReLU(x_n + b) == ReLU(max_n x_n + b): add bias and ReLU after the max.
         x = (pooled + head.b2).clamp_(min=0)

@@ -705,6 +705,46 @@ typedef struct {
    tile whose row r holds the pairs (B[32 kb + 2 r][16 nb + c], B[32 kb + 2 r + 1][16 nb + c]),
    c = 0..15. m, n and k are multiples of 32. Each thread computes 32 x 32 blocks of C (four
    accumulator tiles) for its share of the groups of 32-column blocks. */
+/* Palette 1 with all eight tiles 16 rows x 64 bytes (the layout every kernel here uses). */
+static inline void amx_configure(void) {
+    gpv_tile_config cfg;
+    memset(&cfg, 0, sizeof cfg);
+    cfg.palette_id = 1;
+    for (int t = 0; t < 8; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
+    _tile_loadconfig(&cfg);
+}
+
+/* Tiles 0..3 = the 32 x 32 fp32 block A[0:32, :] @ B[:, 32 nb : 32 nb + 32] (tile 0 top left,
+   1 top right, 2 bottom left, 3 bottom right); a points at A's first row (row stride lda
+   elements), B is packed as gcn3d_kernels.amx_pack writes it, kblocks = K / 32. */
+static inline void amx_block(const uint16_t *a, int64_t lda, const uint16_t *packed,
+                             int64_t nb, int64_t kblocks) {
+    const uint16_t *a1 = a + 16 * lda;
+    const uint16_t *b0 = packed + 2 * nb * kblocks * 512, *b1 = b0 + kblocks * 512;
+    _tile_zero(0);
+    _tile_zero(1);
+    _tile_zero(2);
+    _tile_zero(3);
+    for (int64_t kb = 0; kb < kblocks; ++kb) {
+        _tile_loadd(4, a + kb * 32, lda * 2);
+        _tile_loadd(5, a1 + kb * 32, lda * 2);
+        _tile_loadd(6, b0 + kb * 512, 64);
+        _tile_loadd(7, b1 + kb * 512, 64);
+        _tile_dpbf16ps(0, 4, 6);
+        _tile_dpbf16ps(1, 4, 7);
+        _tile_dpbf16ps(2, 5, 6);
+        _tile_dpbf16ps(3, 5, 7);
+    }
+}
+
+/* Tiles 0..3 (amx_block's 32 x 32 block) to c, row stride ldc floats. */
+static inline void amx_store_block(float *c, int64_t ldc) {
+    _tile_stored(0, c, ldc * 4);
+    _tile_stored(1, c + 16, ldc * 4);
+    _tile_stored(2, c + 16 * ldc, ldc * 4);
+    _tile_stored(3, c + 16 * ldc + 16, ldc * 4);
+}
+
 void gpv_amx_gemm(const uint16_t *a, int64_t lda, const uint16_t *packed, float *c,
                   int64_t ldc, int64_t m, int64_t n, int64_t k, int threads) {
     /* Groups of 8 column blocks (256 columns) per task: each 32-row block of A is loaded
@@ -713,82 +753,19 @@ void gpv_amx_gemm(const uint16_t *a, int64_t lda, const uint16_t *packed, float 
     const int64_t ngroups = (nblocks + group - 1) / group;
     #pragma omp parallel num_threads(threads)
     {
-        gpv_tile_config cfg;
-        memset(&cfg, 0, sizeof cfg);
-        cfg.palette_id = 1;
-        for (int t = 0; t < 8; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
-        _tile_loadconfig(&cfg);
+        amx_configure();
         #pragma omp for schedule(static)
         for (int64_t g = 0; g < ngroups; ++g) {
             const int64_t nb_end = (g + 1) * group < nblocks ? (g + 1) * group : nblocks;
             for (int64_t m0 = 0; m0 < m; m0 += 32) {
-                const uint16_t *a0 = a + m0 * lda, *a1 = a0 + 16 * lda;
                 for (int64_t nb = g * group; nb < nb_end; ++nb) {
-                    const uint16_t *b0 = packed + 2 * nb * kblocks * 512, *b1 = b0 + kblocks * 512;
-                    _tile_zero(0);
-                    _tile_zero(1);
-                    _tile_zero(2);
-                    _tile_zero(3);
-                    for (int64_t kb = 0; kb < kblocks; ++kb) {
-                        _tile_loadd(4, a0 + kb * 32, lda * 2);
-                        _tile_loadd(5, a1 + kb * 32, lda * 2);
-                        _tile_loadd(6, b0 + kb * 512, 64);
-                        _tile_loadd(7, b1 + kb * 512, 64);
-                        _tile_dpbf16ps(0, 4, 6);
-                        _tile_dpbf16ps(1, 4, 7);
-                        _tile_dpbf16ps(2, 5, 6);
-                        _tile_dpbf16ps(3, 5, 7);
-                    }
-                    float *c0 = c + m0 * ldc + nb * 32;
-                    _tile_stored(0, c0, ldc * 4);
-                    _tile_stored(1, c0 + 16, ldc * 4);
-                    _tile_stored(2, c0 + 16 * ldc, ldc * 4);
-                    _tile_stored(3, c0 + 16 * ldc + 16, ldc * 4);
+                    amx_block(a + m0 * lda, lda, packed, nb, kblocks);
+                    amx_store_block(c + m0 * ldc + nb * 32, ldc);
                 }
             }
         }
         _tile_release();
     }
-}
-
-/* Rows r0 .. r0 + rows of the 32-row-blocked product A @ B (B packed as for gpv_amx_gemm,
-   kblocks 32-row blocks of B) for the 32 columns of column block nb, 32 rows at a time:
-   each 32 x 32 fp32 block goes to tmp (row stride 32) and then to emit(). */
-#define GPV_AMX_BLOCK_32x32(A, LDA, B, KBLOCKS, NB, ROWS, EMIT)                              \
-    do {                                                                                      \
-        const uint16_t *b0_ = (B) + 2 * (NB) * (KBLOCKS) * 512, *b1_ = b0_ + (KBLOCKS) * 512; \
-        for (int64_t mm = 0; mm < (ROWS); mm += 32) {                                         \
-            const uint16_t *a0_ = (A) + mm * (LDA), *a1_ = a0_ + 16 * (LDA);                  \
-            _tile_zero(0);                                                                    \
-            _tile_zero(1);                                                                    \
-            _tile_zero(2);                                                                    \
-            _tile_zero(3);                                                                    \
-            for (int64_t kb = 0; kb < (KBLOCKS); ++kb) {                                      \
-                _tile_loadd(4, a0_ + kb * 32, (LDA) * 2);                                     \
-                _tile_loadd(5, a1_ + kb * 32, (LDA) * 2);                                     \
-                _tile_loadd(6, b0_ + kb * 512, 64);                                           \
-                _tile_loadd(7, b1_ + kb * 512, 64);                                           \
-                _tile_dpbf16ps(0, 4, 6);                                                      \
-                _tile_dpbf16ps(1, 4, 7);                                                      \
-                _tile_dpbf16ps(2, 5, 6);                                                      \
-                _tile_dpbf16ps(3, 5, 7);                                                      \
-            }                                                                                 \
-            _tile_stored(0, tmp, 128);                                                        \
-            _tile_stored(1, tmp + 16, 128);                                                   \
-            _tile_stored(2, tmp + 512, 128);                                                  \
-            _tile_stored(3, tmp + 528, 128);                                                  \
-            EMIT;                                                                             \
-        }                                                                                     \
-    } while (0)
-
-/* 32 fp32 values from src to bf16 at dst (round to nearest even). */
-static inline void store_bf16x32(uint16_t *dst, const float *src) {
-#ifdef GPV_HAVE_AVX512BF16
-    _mm512_storeu_si512((void *)dst, (__m512i)_mm512_cvtne2ps_pbh(_mm512_loadu_ps(src + 16),
-                                                                  _mm512_loadu_ps(src)));
-#else
-    for (int c = 0; c < 32; ++c) dst[c] = f32_to_bf16(src[c]);
-#endif
 }
 
 /* The pose heads' first two layers on point rows and their max over each cloud's points
@@ -821,48 +798,45 @@ int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, 
 #else
         float *mine = pooled;
 #endif
-        if (hid == NULL) {
+        if (hid == NULL)
             failed = 1;
-        } else {
-            gpv_tile_config cfg;
-            memset(&cfg, 0, sizeof cfg);
-            cfg.palette_id = 1;
-            for (int t = 0; t < 8; ++t) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }
-            _tile_loadconfig(&cfg);
-        }
+        else
+            amx_configure();
         #pragma omp for schedule(dynamic, 1)
         for (int64_t blk = 0; blk < nblocks; ++blk) {
             if (hid == NULL) continue;
             const int64_t r0 = blk * block, rows = m - r0 < block ? m - r0 : block;
             for (int64_t nb = 0; nb < n1 / 32; ++nb) {
-                GPV_AMX_BLOCK_32x32(x + r0 * k1, k1, w1, kb1, nb, rows, {
+                for (int64_t mm = 0; mm < rows; mm += 32) {
+                    amx_block(x + (r0 + mm) * k1, k1, w1, nb, kb1);
+                    amx_store_block(tmp, 32);
                     for (int64_t rr = 0; rr < 32; ++rr) {
                         const int64_t row = r0 + mm + rr;
                         const uint16_t *y = a1 + i1[row] * n1 + nb * 32;
                         const float *z = a2 + i2[row] * n1 + nb * 32;
-                        float *t = tmp + rr * 32;
+                        const float *t = tmp + rr * 32;
+                        uint16_t *o = hid + (mm + rr) * n1 + nb * 32;
 #ifdef GPV_HAVE_AVX512BF16
                         const __m512 zero = _mm512_setzero_ps();
                         __m512 v0 = _mm512_add_ps(_mm512_load_ps(t), load_bf16x16(y));
                         __m512 v1 = _mm512_add_ps(_mm512_load_ps(t + 16), load_bf16x16(y + 16));
                         v0 = _mm512_max_ps(_mm512_add_ps(v0, _mm512_loadu_ps(z)), zero);
                         v1 = _mm512_max_ps(_mm512_add_ps(v1, _mm512_loadu_ps(z + 16)), zero);
-                        _mm512_storeu_si512((void *)(hid + (mm + rr) * n1 + nb * 32),
-                                            (__m512i)_mm512_cvtne2ps_pbh(v1, v0));
+                        _mm512_storeu_si512((void *)o, (__m512i)_mm512_cvtne2ps_pbh(v1, v0));
 #else
                         for (int cc = 0; cc < 32; ++cc) {
                             const float v = (t[cc] + bf16_to_f32(y[cc])) + z[cc];
-                            t[cc] = v > 0.0f ? v : 0.0f;
+                            o[cc] = f32_to_bf16(v > 0.0f ? v : 0.0f);
                         }
-                        store_bf16x32(hid + (mm + rr) * n1 + nb * 32, t);
 #endif
                     }
-                });
+                }
             }
             for (int64_t j = 0; j < heads; ++j) {
-                const uint16_t *wj = w2 + j * h * c;
                 for (int64_t nb = 0; nb < c / 32; ++nb) {
-                    GPV_AMX_BLOCK_32x32(hid + j * h, n1, wj, kb2, nb, rows, {
+                    for (int64_t mm = 0; mm < rows; mm += 32) {
+                        amx_block(hid + mm * n1 + j * h, n1, w2 + j * h * c, nb, kb2);
+                        amx_store_block(tmp, 32);
                         for (int64_t rr = 0; rr < 32 && r0 + mm + rr < valid; ++rr) {
                             const int64_t obj = (r0 + mm + rr) / count;
                             float *best = mine + (j * batch + obj) * c + nb * 32;
@@ -870,7 +844,7 @@ int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, 
                             for (int cc = 0; cc < 32; ++cc)
                                 best[cc] = t[cc] > best[cc] ? t[cc] : best[cc];
                         }
-                    });
+                    }
                 }
             }
         }
