@@ -2,7 +2,7 @@
 
 from glob import glob
 
-from setuptools import find_packages, setup
+from setuptools import find_namespace_packages, setup
 
 PACKAGE = "gpv_pose"
 
@@ -10,11 +10,14 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     description="Category-level 6D object pose and size estimation (GPV-Pose) with a ROS 2 node",
-    packages=find_packages(exclude=["test", "test.*"]),
+    # Namespace discovery so the data-only folders (packaged weights, C sources) are packages too.
+    packages=find_namespace_packages(
+        include=["gpv_pose_core*", "gpv_pose_ros*", "msg_adapters*"], exclude=["*.__pycache__"]
+    ),
     package_data={
-        "gpv_pose_core": ["models/*.safetensors", "models/*.json", "native/*.c"]
+        "gpv_pose_core.model.weights": ["*.safetensors", "*.json", "*.md"],
+        "gpv_pose_core.model.ops.native": ["*.c"],
     },
-    include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -43,8 +46,8 @@ setup(
     entry_points={
         "console_scripts": [
             "gpv-pose = gpv_pose_ros.cli:main",
-            "gpv-pose-node = gpv_pose_ros.node:main",
-            "gpv_pose_node = gpv_pose_ros.node:main",
+            "gpv-pose-node = gpv_pose_ros.node.pose_node:main",
+            "gpv_pose_node = gpv_pose_ros.node.pose_node:main",
         ],
     },
 )

@@ -1,11 +1,11 @@
-# Parameters of the gpv_pose node (gpv_pose_ros/node.py). Every value here is the default.
+# Parameters of the gpv_pose node (gpv_pose_ros/node/pose_node.py). Every value here is the default.
 # Use: gpv-pose-node --ros-args --params-file config/gpv_pose.yaml
 #      (or ros2 launch gpv_pose gpv_pose.launch.py params_file:=...)
 # "/**" applies the block to the node whatever its name or namespace.
 /**:
   ros__parameters:
     # Model file: .safetensors written by `gpv-pose train`, or the authors' GPV-Pose .pth.
-    # "" = the packaged default model (gpv_pose_core/models/gpv_pose_default.safetensors).
+    # "" = the packaged default model (gpv_pose_core/model/weights/gpv_pose_default.safetensors).
     checkpoint: ""
     device: "cpu"              # torch device, e.g. "cpu" or "cuda:0"
     precision: "auto"          # auto | fp32 | bf16 (auto: bf16 on CPUs with AMX / capable GPUs)

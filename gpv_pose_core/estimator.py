@@ -21,7 +21,7 @@ category) skip that object with a reason (``FrameResult.skipped``); frame-level 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
 without AMX it still works, only slower); ``"auto"`` = bf16 on CUDA devices that support it
-and on CPUs where ``gpv_pose_core.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise.
+and on CPUs where ``gpv_pose_core.model.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise.
 Importing this module changes no global torch setting; ``num_threads`` sets
 ``torch.set_num_threads`` only when given.
 """
@@ -41,14 +41,14 @@ import torch
 from torch import Tensor
 
 from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
-from gpv_pose_core.checkpoints import (
+from gpv_pose_core.geometry import recover_pose, symmetric_y_only
+from gpv_pose_core.model.checkpoints import (
     CheckpointError,
     default_checkpoint_path,
     load_network,
     read_metadata,
 )
-from gpv_pose_core.geometry import recover_pose, symmetric_y_only
-from gpv_pose_core.hardware import cpu_supports_amx_bf16, keep_freed_heap_memory
+from gpv_pose_core.model.hardware import cpu_supports_amx_bf16, keep_freed_heap_memory
 from gpv_pose_core.sampling import (
     CATEGORY_BAND_FLOOR_M,
     DEFAULT_MAX_DEPTH_M,
@@ -295,7 +295,7 @@ class PoseEstimator:
         precision: Precision = "auto",
         **kwargs: Any,
     ) -> PoseEstimator:
-        """Load a checkpoint (:func:`gpv_pose_core.checkpoints.load_network`) and wrap it.
+        """Load a checkpoint (:func:`gpv_pose_core.model.checkpoints.load_network`) and wrap it.
 
         Args:
             path: ours (safetensors) or the authors' ``.pth``; None = the packaged default

@@ -14,17 +14,26 @@ from collections.abc import Sequence
 
 # name -> (module, one-line help). Order is the order shown in --help.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("gpv_pose_ros.demo", "synthetic bag -> live node over DDS -> poses, errors, FPS"),
-    "bench": ("gpv_pose_core.bench", "benchmark the estimator (or, with --node, the ROS node)"),
-    "train": ("gpv_pose_core.train", "train the network"),
-    "eval": ("gpv_pose_core.evaluate", "NOCS metrics of a result pickle or of a model on data"),
-    "synth": ("gpv_pose_core.synth.cli", "generate a synthetic dataset in the NOCS layout"),
-    "synth-bag": ("gpv_pose_ros.synth_bag", "write a rosbag2 bag of synthetic camera data"),
-    "replay": ("gpv_pose_ros.replay", "run the estimator over a bag, offline or via a live node"),
+    "demo": (
+        "gpv_pose_ros.tools.demo",
+        "synthetic bag -> live node over DDS -> poses, errors, FPS",
+    ),
+    "bench": (
+        "gpv_pose_ros.tools.bench",
+        "benchmark the estimator (or, with --node, the ROS node)",
+    ),
+    "train": ("gpv_pose_core.training.loop", "train the network"),
+    "eval": (
+        "gpv_pose_core.evaluation.evaluate",
+        "NOCS metrics of a result pickle or of a model on data",
+    ),
+    "synth": ("gpv_pose_core.data.synth.cli", "generate a synthetic dataset in the NOCS layout"),
+    "synth-bag": ("gpv_pose_ros.bags.synth_bag", "write a rosbag2 bag of synthetic camera data"),
+    "replay": (
+        "gpv_pose_ros.bags.replay",
+        "run the estimator over a bag, offline or via a live node",
+    ),
 }
-
-# Extra argument providers merged into a subcommand's parser (the node benchmark rides on bench).
-EXTRA_ARGUMENTS: dict[str, tuple[str, ...]] = {"bench": ("gpv_pose_ros.node_bench",)}
 
 
 def _load(module_name: str):
@@ -54,10 +63,6 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
             continue
         module.add_arguments(sp)
         sp.set_defaults(_run=module.run)
-        for extra in EXTRA_ARGUMENTS.get(name, ()):
-            extra_module = _load(extra)
-            if extra_module is not None:
-                extra_module.add_arguments(sp)
     return parser
 
 

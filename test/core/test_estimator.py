@@ -15,7 +15,6 @@ from analytic_scene import AnalyticObject, render_scene, rotation_about  # noqa:
 
 from gpv_pose_core import estimator as estimator_module  # noqa: E402
 from gpv_pose_core.categories import category_by_id  # noqa: E402
-from gpv_pose_core.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
 from gpv_pose_core.estimator import (  # noqa: E402
     EstimatorInputError,
     FrameResult,
@@ -23,7 +22,8 @@ from gpv_pose_core.estimator import (  # noqa: E402
     PoseEstimator,
     resolve_precision,
 )
-from gpv_pose_core.network import GPVNet  # noqa: E402
+from gpv_pose_core.model.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
+from gpv_pose_core.model.network import GPVNet  # noqa: E402
 
 HEIGHT, WIDTH = 240, 320
 K = np.array([[295.5, 0.0, 161.3], [0.0, 295.1, 122.1], [0.0, 0.0, 1.0]])
@@ -296,7 +296,7 @@ def test_bf16_runs_and_stays_close_to_fp32(fixed_net: GPVNet, scene) -> None:
 
 
 def test_precision_auto_follows_the_hardware() -> None:
-    from gpv_pose_core.hardware import cpu_supports_amx_bf16
+    from gpv_pose_core.model.hardware import cpu_supports_amx_bf16
 
     want = "bf16" if cpu_supports_amx_bf16() else "fp32"
     assert resolve_precision("auto", torch.device("cpu")) == want
@@ -338,9 +338,9 @@ def test_background_through_a_loose_mask_is_ignored(fixed_net: GPVNet) -> None:
 
 
 def test_from_checkpoint_uses_the_training_point_count(tmp_path):
-    from gpv_pose_core.checkpoints import save_checkpoint
     from gpv_pose_core.estimator import PoseEstimator
-    from gpv_pose_core.network import GPVNet
+    from gpv_pose_core.model.checkpoints import save_checkpoint
+    from gpv_pose_core.model.network import GPVNet
 
     trained = save_checkpoint(tmp_path / "m256.safetensors", GPVNet(),
                               {"num_points_train": 256})

@@ -3,7 +3,8 @@
 Stable API (the bag/replay/demo tests reuse it):
 
 - ``NodeProcess(params=None, params_file=None, remaps=None, node_name="gpv_pose",
-  namespace=None, log_path=None, env=None)``: ``.start()`` runs ``python -m gpv_pose_ros.node
+  namespace=None, log_path=None, env=None)``: ``.start()`` runs ``python -m
+  gpv_pose_ros.node.pose_node
   --ros-args ...`` (``-p name:=value`` per entry of ``params``; lists/bools written as YAML;
   ``node_command(...)`` gives the same command line), ``.stop(timeout_s=15, sig=SIGTERM)`` sends
   the signal and returns the exit code (SIGKILL after the timeout), ``.wait_exit(timeout_s)``,
@@ -111,7 +112,8 @@ def node_command(
     namespace: str | None = None,
 ) -> list[str]:
     """The command line that runs the node with these ROS arguments."""
-    cmd = [sys.executable, "-m", "gpv_pose_ros.node", "--ros-args", "-r", f"__node:={node_name}"]
+    cmd = [sys.executable, "-m", "gpv_pose_ros.node.pose_node", "--ros-args"]
+    cmd += ["-r", f"__node:={node_name}"]
     if namespace:
         cmd += ["-r", f"__ns:=/{namespace.lstrip('/')}"]
     for src, dst in (remaps or {}).items():
@@ -538,8 +540,8 @@ def make_known_checkpoint(
     """
     import torch
 
-    from gpv_pose_core.checkpoints import save_checkpoint
-    from gpv_pose_core.network import GPVNet
+    from gpv_pose_core.model.checkpoints import save_checkpoint
+    from gpv_pose_core.model.network import GPVNet
 
     torch.manual_seed(seed)
     net = GPVNet().eval()

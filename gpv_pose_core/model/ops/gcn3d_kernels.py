@@ -1,0 +1,886 @@
+"""Fast row kernels behind ``GPVNet.forward_pose``: small C loops compiled at first use, with
+dispatch to the torch references of ``reference`` wherever they do not apply.
+
+``native_kernels()`` builds the library once per process (system C compiler, ``-O3
+-march=native``, OpenMP; cached under ``~/.cache/gpv_pose/kernels``) and returns None where
+that is impossible or disabled (``GPV_POSE_NATIVE_KERNELS=0``); every public function here
+then falls back to torch with the same results (to float rounding).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from gpv_pose_core.model.hardware import cpu_flags, cpu_model_name
+from gpv_pose_core.model.ops.reference import (
+    cross_sq_dist,
+    graph_conv_rows,
+    self_sq_dist,
+    surface_conv_rows,
+)
+
+__all__ = [
+    "amx_available",
+    "amx_mm",
+    "amx_pack",
+    "gather_add_relu",
+    "gather_add_relu_f32",
+    "graph_rows",
+    "knn",
+    "max_candidate_pairs",
+    "native_kernels",
+    "neighbor_argmax",
+    "neighbor_argmax_backward",
+    "native_kernels_status",
+    "pair_dots",
+    "smallest_k",
+    "surface_rows",
+]
+
+
+# The surface/graph row kernels are one fused C loop each: per row they keep the (S * C)
+# accumulator in L1 and never write the neighbour x support x channel products to memory.
+# Used for contiguous fp32 (graph rows: also bf16 features) CPU tensors when available;
+# anything else (no compiler, other dtype or device, GPV_POSE_NATIVE_KERNELS=0) uses the torch
+# references in ``reference``. Results equal those to float rounding (the 3-term dot product
+# may be contracted to FMAs).
+
+#: The C source, shipped beside this module and compiled at first use (``_build_native``).
+_NATIVE_SOURCE_PATH = Path(__file__).with_name("native") / "gcn3d_kernels.c"
+
+
+_native_lock = threading.Lock()
+_native_lib: ctypes.CDLL | None = None
+_native_state = "untried"  # "untried" | "ready" | reason it is unavailable
+
+
+def _native_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "gpv_pose" / "kernels"
+
+
+#: Compiler flag sets tried in order; the first that compiles is used. ``-march=native`` makes the
+#: build specific to this CPU (the cache key includes the CPU model and flags); 512-bit vectors
+#: are only preferred, so CPUs without AVX-512 still build with the first set.
+_FLAG_SETS = (
+    ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp"],
+    ["-O3", "-march=native", "-fopenmp"],
+    ["-O3", "-fopenmp"],
+    ["-O3"],
+)
+
+
+def _compile(source: str, compiler: str, flags: list[str], cache: Path) -> Path:
+    machine = cpu_model_name() + " ".join(sorted(cpu_flags())) + platform.machine()
+    tag = hashlib.sha256(
+        (source + " ".join(flags) + compiler + machine).encode()
+    ).hexdigest()[:16]
+    lib_path = cache / f"gcn3d_{tag}.so"
+    if lib_path.is_file():
+        return lib_path
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        src = os.path.join(tmp, "gcn3d.c")
+        out = os.path.join(tmp, "gcn3d.so")
+        with open(src, "w", encoding="utf-8") as fh:
+            fh.write(source)
+        proc = subprocess.run(
+            [compiler, *flags, "-shared", "-fPIC", "-std=c11", src, "-o", out, "-lm"],
+            capture_output=True,
+            text=True,
+            timeout=180,
+            check=False,
+        )
+        if proc.returncode != 0:
+            raise OSError(f"compiling the gcn3d kernels failed: {proc.stderr[-500:]}")
+        os.replace(out, lib_path)
+    return lib_path
+
+
+def _build_native() -> ctypes.CDLL:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise OSError("no C compiler (cc/gcc) on PATH")
+    cache = _native_cache_dir()
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        cache = Path(tempfile.gettempdir()) / "gpv_pose_kernels"
+        cache.mkdir(parents=True, exist_ok=True)
+    source = _NATIVE_SOURCE_PATH.read_text(encoding="utf-8")
+    errors = []
+    lib_path = None
+    for flags in _FLAG_SETS:
+        try:
+            lib_path = _compile(source, compiler, flags, cache)
+            break
+        except (OSError, subprocess.SubprocessError) as err:
+            errors.append(str(err))
+    if lib_path is None:
+        raise OSError(errors[-1])
+    lib = ctypes.CDLL(str(lib_path))
+    i64, ptr, c_int = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
+    lib.gpv_surface_rows.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, c_int]
+    lib.gpv_surface_rows.restype = None
+    lib.gpv_graph_rows.argtypes = [
+        ptr, ptr, ptr, i64, ptr, ptr, ptr, i64, i64, i64, i64, c_int
+    ]
+    lib.gpv_graph_rows.restype = None
+    lib.gpv_graph_rows_bf16.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
+    lib.gpv_neighbor_argmax.argtypes = [
+        ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
+    ]
+    lib.gpv_neighbor_argmax.restype = None
+    lib.gpv_neighbor_argmax_backward.argtypes = [
+        ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
+    ]
+    lib.gpv_neighbor_argmax_backward.restype = None
+    lib.gpv_graph_rows_bf16.restype = c_int
+    lib.gpv_gather_add_relu_bf16_f32.argtypes = [
+        ptr, i64, ptr, i64, ptr, ptr, i64, ptr, ptr, i64, i64, c_int
+    ]
+    lib.gpv_gather_add_relu_bf16_f32.restype = None
+    lib.gpv_smallest_k.argtypes = [ptr, i64, ptr, i64, i64, i64, ptr, c_int]
+    lib.gpv_smallest_k.restype = None
+    lib.gpv_knn.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, i64, c_int, ptr, c_int]
+    lib.gpv_knn.restype = None
+    lib.gpv_max_candidate_pairs.argtypes = [
+        ptr, i64, i64, i64, ctypes.c_float, ptr, ptr, i64, c_int
+    ]
+    lib.gpv_max_candidate_pairs.restype = i64
+    lib.gpv_pair_dots.argtypes = [ptr, i64, ptr, ptr, i64, ptr, i64, i64, ptr, c_int]
+    lib.gpv_pair_dots.restype = None
+    lib.gpv_dist_rows.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, c_int, ptr]
+    lib.gpv_dist_rows.restype = None
+    lib.gpv_amx_compiled.argtypes = []
+    lib.gpv_amx_compiled.restype = c_int
+    lib.gpv_amx_request.argtypes = []
+    lib.gpv_amx_request.restype = c_int
+    lib.gpv_amx_gemm.argtypes = [ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
+    lib.gpv_amx_gemm.restype = None
+    lib.gpv_centre_affine_relu.argtypes = [ptr, ptr, i64, ptr, ptr, ptr, i64, i64, c_int]
+    lib.gpv_centre_affine_relu.restype = None
+    lib.gpv_amx_heads.argtypes = [
+        ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, i64, c_int
+    ]
+    lib.gpv_amx_heads.restype = c_int
+    for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
+        fn = getattr(lib, name)
+        fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
+        fn.restype = None
+    return lib
+
+
+def native_kernels_status() -> str:
+    """``"ready"``, ``"untried"``, ``"disabled ..."`` or why the native kernels are unavailable."""
+    if os.environ.get("GPV_POSE_NATIVE_KERNELS", "1") == "0":
+        return "disabled by GPV_POSE_NATIVE_KERNELS=0"
+    return _native_state
+
+
+def native_kernels(enable: bool = True) -> ctypes.CDLL | None:
+    """The loaded native kernel library, building it on first use; None when unavailable.
+
+    Disabled by ``enable=False`` or the environment variable ``GPV_POSE_NATIVE_KERNELS=0``.
+    """
+    global _native_lib, _native_state
+    if not enable or os.environ.get("GPV_POSE_NATIVE_KERNELS", "1") == "0":
+        return None
+    if _native_state == "ready":
+        return _native_lib
+    if _native_state != "untried":
+        return None
+    with _native_lock:
+        if _native_state == "untried":
+            try:
+                _native_lib = _build_native()
+                _native_state = "ready"
+            except (OSError, AttributeError, subprocess.SubprocessError) as err:
+                _native_state = f"unavailable: {err}"
+                _native_lib = None
+    return _native_lib
+
+
+_amx_state: bool | None = None
+
+
+def amx_available() -> bool:
+    """Whether ``amx_mm`` can run: the CPU reports AMX tiles with bf16, the native library was
+    built for them, and Linux granted this process the tile state (asked once)."""
+    global _amx_state
+    if _amx_state is None:
+        lib = native_kernels()
+        flags = cpu_flags()
+        with _native_lock:
+            if _amx_state is None:
+                _amx_state = bool(
+                    lib is not None
+                    and {"amx_tile", "amx_bf16"} <= flags
+                    and lib.gpv_amx_compiled()
+                    and lib.gpv_amx_request()
+                )
+    return _amx_state and native_kernels() is not None
+
+
+#: Tile blocking of ``amx_mm``: rows, columns and the reduction dimension come in 32s.
+_AMX_BLOCK = 32
+
+
+def amx_pack(weights: Tensor) -> Tensor | None:
+    """``weights (K, N)`` (fp32, CPU) rounded to bf16 in the tile layout of ``amx_mm``; None
+    when AMX is unavailable or K or N is not a multiple of 32."""
+    k, n = weights.shape
+    if (
+        not amx_available()
+        or weights.device.type != "cpu"
+        or k % _AMX_BLOCK
+        or n % _AMX_BLOCK
+    ):
+        return None
+    # packed[nb, kb, r, c, h] = W[32 kb + 2 r + h, 16 nb + c]
+    tiles = weights.detach().to(torch.bfloat16).reshape(k // 32, 16, 2, n // 16, 16)
+    return tiles.permute(3, 0, 1, 4, 2).contiguous().view(k, n)
+
+
+def _tile_rows(x: Tensor) -> Tensor:
+    """``x (M, K)`` as contiguous bf16 rows padded with zero rows to a multiple of 32 (whole
+    tiles); ``x`` itself when it already is such."""
+    m, k = x.shape
+    padded = -(-m // _AMX_BLOCK) * _AMX_BLOCK
+    if padded == m and x.dtype == torch.bfloat16 and x.is_contiguous():
+        return x
+    a = torch.empty(padded, k, dtype=torch.bfloat16)
+    a[:m].copy_(x)
+    a[m:].zero_()
+    return a
+
+
+def amx_mm(x: Tensor, packed: Tensor) -> Tensor:
+    """``x (M, K) @ W`` for ``packed = amx_pack(W)``: x rounded to bf16, the products summed in
+    fp32 and returned in fp32, ``(M, N)`` (not rounded to bf16, unlike torch's bf16 matmul).
+
+    Raises ValueError for mismatched shapes; call only where ``amx_pack`` returned a tensor.
+    """
+    lib = native_kernels()
+    k, n = packed.shape
+    if x.dim() != 2 or x.shape[1] != k:
+        raise ValueError(f"amx_mm: x must be (M, {k}), got {tuple(x.shape)}")
+    if lib is None or not amx_available():
+        raise RuntimeError("amx_mm: AMX is unavailable here (check amx_pack's answer first)")
+    m = x.shape[0]
+    a = _tile_rows(x)
+    padded = a.shape[0]
+    out = torch.empty(padded, n, dtype=torch.float32)
+    lib.gpv_amx_gemm(
+        a.data_ptr(), k, packed.data_ptr(), out.data_ptr(), n, padded, n, k,
+        torch.get_num_threads(),
+    )
+    return out[:m]
+
+
+def amx_heads(
+    x: Tensor,
+    w1: Tensor,
+    a1: Tensor,
+    index1: Tensor,
+    a2: Tensor,
+    index2: Tensor,
+    w2: Tensor,
+    heads: int,
+    count: int,
+) -> Tensor:
+    """Two dense layers of ``heads`` point-wise heads and their max over each cloud's points,
+    on AMX tiles with nothing of the size of ``x`` written out: for each row ``r`` of ``x``,
+    ``hidden = bf16(ReLU(x[r] @ W1 + a1[index1[r]] + a2[index2[r]]))`` (``(H * heads,)``),
+    ``second_j = hidden[j H : (j + 1) H] @ W2_j``, and per cloud of ``count`` consecutive rows
+    the maximum of each ``second_j`` column.
+
+    Args:
+        x: ``(M, K1)`` bf16 rows, ``M`` a multiple of ``count`` (not necessarily of 32).
+        w1: ``amx_pack(W1)`` of ``W1 (K1, N1)``.
+        a1: ``(R1, N1)`` bf16; a2: ``(R2, N1)`` fp32; index1, index2: ``(M,)`` long rows.
+        w2: the heads' ``amx_pack(W2_j)`` of ``(N1 / heads, C)`` each, concatenated on dim 0.
+        heads: how many heads share the hidden layer.
+        count: rows per cloud.
+
+    Returns ``(heads, M / count, C)`` fp32. Products are summed in fp32 and the first layer's
+    terms in fp32; the hidden layer is rounded to bf16 once, the second layer not at all.
+    Raises ValueError for mismatched operands; call only where ``amx_pack`` gave ``w1``.
+    """
+    lib = native_kernels()
+    k1, n1 = w1.shape
+    h = n1 // heads if heads > 0 else 0
+    m = x.shape[0] if x.dim() == 2 else -1
+    if (
+        x.dim() != 2 or x.shape[1] != k1 or x.dtype != torch.bfloat16
+        or heads <= 0 or n1 % heads or h % _AMX_BLOCK
+        or w2.dim() != 2 or w2.shape[0] != heads * h or w2.shape[1] % _AMX_BLOCK
+        or a1.dim() != 2 or a1.shape[1] != n1 or a1.dtype != torch.bfloat16
+        or a2.dim() != 2 or a2.shape[1] != n1 or a2.dtype != torch.float32
+        or index1.shape != (m,) or index2.shape != (m,)
+        or count <= 0 or m % count
+    ):
+        raise ValueError(
+            f"amx_heads: mismatched operands x {tuple(x.shape)} {x.dtype}, w1 {tuple(w1.shape)},"
+            f" a1 {tuple(a1.shape)} {a1.dtype}, a2 {tuple(a2.shape)} {a2.dtype},"
+            f" w2 {tuple(w2.shape)}, heads {heads}, count {count}"
+        )
+    if lib is None or not amx_available():
+        raise RuntimeError("amx_heads: AMX is unavailable here (check amx_pack's answer first)")
+    for index, table in ((index1, a1), (index2, a2)):
+        if m and (int(index.min()) < 0 or int(index.max()) >= table.shape[0]):
+            raise ValueError(f"amx_heads: row index outside 0..{table.shape[0] - 1}")
+    c = w2.shape[1]
+    x = _tile_rows(x)
+    padded = x.shape[0]
+    # Padding rows read row 0 of a1 and a2; the kernel leaves them out of the maxima.
+    i1 = torch.cat([index1.to(torch.int64), index1.new_zeros(padded - m, dtype=torch.int64)])
+    i2 = torch.cat([index2.to(torch.int64), index2.new_zeros(padded - m, dtype=torch.int64)])
+    a1c, a2c = a1.contiguous(), a2.contiguous()
+    threads = torch.get_num_threads()
+    pooled = torch.full((threads, heads, m // count, c), float("-inf"))
+    ok = lib.gpv_amx_heads(
+        x.data_ptr(), padded, k1, w1.data_ptr(), n1, a1c.data_ptr(), i1.data_ptr(),
+        a2c.data_ptr(), i2.data_ptr(), w2.contiguous().data_ptr(), heads, c,
+        pooled.data_ptr(), count, m, threads,
+    )
+    if not ok:
+        raise MemoryError("amx_heads: could not allocate the per-thread hidden-row buffers")
+    return pooled.amax(dim=0)
+
+
+def _native_ok(*tensors: Tensor) -> bool:
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+
+
+def gather_add_relu(
+    a0: Tensor, a1: Tensor, index1: Tensor, a2: Tensor, index2: Tensor, out: Tensor
+) -> Tensor:
+    """``out = ReLU(a0 + a1[index1] + a2[index2])`` row-wise, written into ``out``.
+
+    Args:
+        a0: ``(R, W)``; a1 ``(R1, W)``; a2 ``(R2, W)``. fp32 throughout, or bf16 a0, a1 and
+            out with a2 in bf16 or fp32 (the native kernels; the bf16 case sums in fp32, a2
+            at full precision, and rounds once).
+        index1, index2: ``(R,)`` long row indices into a1 and a2.
+        out: ``(R, W)`` of a0's dtype.
+    """
+    dtype = a0.dtype
+    same = a1.dtype == dtype and out.dtype == dtype
+    if dtype == torch.bfloat16 and a2.dtype in (torch.bfloat16, torch.float32):
+        a2_native: Tensor | None = a2.float()
+    elif dtype == torch.float32 and a2.dtype == dtype:
+        a2_native = a2
+    else:
+        a2_native = None
+    lib = (
+        native_kernels()
+        if same and a2_native is not None and a0.device.type == "cpu"
+        else None
+    )
+    if lib is None or a2_native is None:
+        if dtype == torch.bfloat16:
+            total = a0.float() + a1.index_select(0, index1).float()
+            total += a2.index_select(0, index2).float()
+            return out.copy_(total.clamp_(min=0))
+        torch.add(a0, a1.index_select(0, index1), out=out)
+        out.add_(a2.index_select(0, index2))
+        return out.clamp_(min=0)
+    a0, a1, a2c = a0.contiguous(), a1.contiguous(), a2_native.contiguous()
+    i1, i2 = index1.to(torch.int64).contiguous(), index2.to(torch.int64).contiguous()
+    if not out.is_contiguous():
+        raise ValueError("gather_add_relu: out must be contiguous")
+    fn = lib.gpv_gather_add_relu_f32 if dtype == torch.float32 else lib.gpv_gather_add_relu_bf16
+    fn(
+        a0.data_ptr(),
+        a1.data_ptr(),
+        i1.data_ptr(),
+        a2c.data_ptr(),
+        i2.data_ptr(),
+        out.data_ptr(),
+        a0.shape[0],
+        a0.shape[1],
+        torch.get_num_threads(),
+    )
+    return out
+
+
+def centre_affine_relu(
+    act: Tensor,
+    centre: Tensor,
+    bias: Tensor,
+    scale: Tensor | None = None,
+    shift: Tensor | None = None,
+) -> Tensor:
+    """In place on ``act (R, C)``: ``act += centre + bias``, then, with ``scale`` and ``shift``
+    (``(C,)``, eval BatchNorm as ``x * scale + shift``), ``act = ReLU(act * scale + shift)``.
+
+    ``centre (R, C)`` may be a column slice (rows contiguous). One native pass on fp32 CPU
+    tensors (same sums; the affine step may be one fused multiply-add), torch ops otherwise.
+    """
+    if (scale is None) != (shift is None):
+        raise ValueError("centre_affine_relu: give both scale and shift, or neither")
+    tensors = [act, centre, bias] + ([scale, shift] if scale is not None else [])
+    lib = native_kernels() if _native_ok(*tensors) else None  # type: ignore[arg-type]
+    if lib is None or not act.is_contiguous() or centre.stride(1) != 1:
+        act.add_(torch.add(centre, bias))
+        if scale is not None and shift is not None:
+            torch.addcmul(shift, act, scale, out=act).clamp_(min=0)
+        return act
+    b = bias.contiguous()
+    sc = None if scale is None else scale.contiguous()
+    sh = None if shift is None else shift.contiguous()
+    lib.gpv_centre_affine_relu(
+        act.data_ptr(), centre.data_ptr(), centre.stride(0), b.data_ptr(),
+        None if sc is None else sc.data_ptr(), None if sh is None else sh.data_ptr(),
+        act.shape[0], act.shape[1], torch.get_num_threads(),
+    )
+    return act
+
+
+def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
+    """Column indices ``(B, R, k)`` of the ``k`` smallest entries of rows of ``dist``, nearest
+    first: the selection of ``torch.topk(dist[:, rows], k, largest=False)``.
+
+    Args:
+        dist: ``(B, V, W)`` distances (any unit).
+        k: how many; ``k <= W``.
+        rows: ``(R,)`` long row subset shared by the batch (None: all ``V`` rows).
+
+    On contiguous fp32 CPU tensors a native partial selection runs (one pass per row); rows
+    where equal distances could change the answer (a tie with the k-th, or the two nearest
+    equal), rows with NaN, and other tensors go to ``torch.topk``, so the result is always
+    ``torch.topk``'s (quantised depth gives exact ties; its tie order is its own).
+    """
+    batch, count, width = dist.shape
+    lib = native_kernels() if _native_ok(dist) and dist.is_contiguous() else None
+    if lib is None or k > width:
+        sub = dist if rows is None else dist[:, rows, :]
+        return torch.topk(sub, k=k, dim=-1, largest=False)[1]
+    base = torch.arange(batch, device=dist.device).view(batch, 1) * count
+    local = torch.arange(count, device=dist.device) if rows is None else rows.to(torch.int64)
+    sel = (base + local.view(1, -1)).reshape(-1).contiguous()
+    out = torch.empty(sel.shape[0], k, dtype=torch.int64)
+    lib.gpv_smallest_k(
+        dist.data_ptr(),
+        width,
+        sel.data_ptr(),
+        sel.shape[0],
+        width,
+        k,
+        out.data_ptr(),
+        torch.get_num_threads(),
+    )
+    flagged = out[:, -1] < 0
+    if bool(flagged.any()):
+        # Ties (or NaN) in these rows: torch.topk decides, row by row as it would in one call.
+        again = flagged.nonzero()[:, 0]
+        table = dist.view(batch * count, width).index_select(0, sel.index_select(0, again))
+        out[again] = torch.topk(table, k=k, dim=-1, largest=False)[1]
+    return out.view(batch, -1, k)
+
+
+def _knn_operands(
+    target: Tensor, source: Tensor, rows: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Contiguous operands of the native kNN: target, its squared norms, selected flat rows,
+    source as per-cloud coordinate rows ``(B, 3, V2)`` and its squared norms."""
+    batch, count, _ = target.shape
+    t = target.contiguous()
+    base = torch.arange(batch, device=t.device).view(batch, 1) * count
+    local = torch.arange(count, device=t.device) if rows is None else rows.to(torch.int64)
+    sel = (base + local.view(1, -1)).reshape(-1).contiguous()
+    return (
+        t,
+        torch.sum(t**2, dim=2).contiguous(),
+        sel,
+        source.transpose(1, 2).contiguous(),
+        torch.sum(source**2, dim=2).contiguous(),
+    )
+
+
+def _torch_sq_dist(target: Tensor, source: Tensor, same: bool) -> Tensor:
+    return self_sq_dist(source) if same else cross_sq_dist(target, source)
+
+
+_knn_exact: bool | None = None  # does the native distance arithmetic equal torch's here?
+
+
+def _native_knn_exact(lib: ctypes.CDLL) -> bool:
+    """Check once, bit for bit, that the native distance rows equal the torch tables (both
+    modes, odd sizes, mixed magnitudes); otherwise ``knn`` keeps the torch tables."""
+    global _knn_exact
+    if _knn_exact is None:
+        gen = torch.Generator().manual_seed(1234)
+        cloud = torch.randn(2, 203, 3, generator=gen) * torch.tensor([0.05, 0.3, 2.0])
+        other = cloud[:, torch.randperm(203, generator=gen)[:37], :] + 1e-3
+        ok = True
+        for target, source, same in ((cloud, cloud, True), (cloud, other, False)):
+            t, t_sq, sel, soa, s_sq = _knn_operands(target, source, None)
+            got = torch.empty(sel.shape[0], source.shape[1])
+            lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0],
+                              target.shape[1], soa.data_ptr(), s_sq.data_ptr(),
+                              source.shape[1], int(same), got.data_ptr())
+            want = _torch_sq_dist(target, source, same).reshape(-1, source.shape[1])
+            ok = ok and torch.equal(got, want)
+        _knn_exact = ok
+    return _knn_exact
+
+
+def knn(
+    target: Tensor, source: Tensor, k: int, rows: Tensor | None = None, *, same: bool
+) -> Tensor:
+    """Indices ``(B, R, k)`` of the ``k`` nearest ``source`` vertices of each ``target``
+    vertex (nearest first): ``smallest_k`` of the reference's distance table, the vertex
+    itself included when ``same``.
+
+    Args:
+        target: ``(B, V1, 3)``; with ``same=True`` it must be ``source`` itself.
+        source: ``(B, V2, 3)``.
+        k: how many; ``k <= V2``.
+        rows: ``(R,)`` long subset of target vertices shared by the batch (None: all).
+        same: distances as ``self_sq_dist`` (True) or ``cross_sq_dist`` (False).
+
+    On fp32 CPU tensors a native kernel computes each distance row in the reference's
+    arithmetic (checked once, bit for bit, against the torch tables) and selects from it,
+    without a ``(B, V1, V2)`` table; rows with ties fall back as in ``smallest_k``. Anything
+    else builds the torch table.
+    """
+    batch, _, _ = target.shape
+    width = source.shape[1]
+    lib = native_kernels() if _native_ok(target, source) and k <= width else None
+    if lib is None or not _native_knn_exact(lib):
+        return smallest_k(_torch_sq_dist(target, source, same), k, rows)
+    t, t_sq, sel, soa, s_sq = _knn_operands(target, source, rows)
+    out = torch.empty(sel.shape[0], k, dtype=torch.int64)
+    lib.gpv_knn(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0], target.shape[1],
+                soa.data_ptr(), s_sq.data_ptr(), width, k, int(same), out.data_ptr(),
+                torch.get_num_threads())
+    flagged = out[:, -1] < 0
+    if bool(flagged.any()):
+        # Ties (or NaN): torch.topk decides these rows, on their distance rows (equal to the
+        # reference table's, as checked above).
+        again = flagged.nonzero()[:, 0]
+        rows_again = sel.index_select(0, again).contiguous()
+        table = torch.empty(rows_again.shape[0], width)
+        lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), rows_again.data_ptr(),
+                          rows_again.shape[0], target.shape[1], soa.data_ptr(), s_sq.data_ptr(),
+                          width, int(same), table.data_ptr())
+        out[again] = torch.topk(table, k=k, dim=-1, largest=False)[1]
+    return out.view(batch, -1, k)
+
+
+def max_candidate_pairs(values: Tensor, batch: int, rel: float) -> tuple[Tensor, Tensor]:
+    """The (row, column) pairs of ``values (B * N, C)`` (B clouds of N rows) within
+    ``rel * |max|`` of their cloud and column's maximum (``v >= m - |m| * rel`` in fp32), in
+    row-major order: two ``(P,)`` long tensors. Native for contiguous bf16 CPU tensors."""
+    rows, width = values.shape
+    lib = (
+        native_kernels()
+        if values.dtype == torch.bfloat16 and values.device.type == "cpu"
+        and values.is_contiguous()
+        else None
+    )
+    if lib is not None:
+        capacity = max(4096, rows * width // 16)
+        for _ in range(2):
+            pair_row = torch.empty(capacity, dtype=torch.int64)
+            pair_col = torch.empty(capacity, dtype=torch.int64)
+            total = lib.gpv_max_candidate_pairs(
+                values.data_ptr(), batch, rows // batch, width, rel, pair_row.data_ptr(),
+                pair_col.data_ptr(), capacity, torch.get_num_threads()
+            )
+            if 0 <= total <= capacity:
+                return pair_row[:total], pair_col[:total]
+            if total < 0:
+                break
+            capacity = total
+    v = values.float().view(batch, rows // batch, width)
+    best = v.amax(dim=1, keepdim=True)
+    mask = (v >= best - best.abs() * rel).view(rows, width)
+    pair_row, pair_col = mask.nonzero().unbind(1)
+    return pair_row, pair_col
+
+
+def pair_dots(a: Tensor, index_a: Tensor, b: Tensor, index_b: Tensor) -> Tensor:
+    """``out[p] = a[index_a[p]] . b[index_b[p]]``: ``(P,)`` from fp32 ``a (Ra, W)``,
+    ``b (Rb, W)`` (unit column stride). Native on CPU; torch otherwise."""
+    lib = (
+        native_kernels()
+        if _native_ok(a, b) and a.stride(1) == 1 and b.stride(1) == 1
+        else None
+    )
+    if lib is None:
+        return (a.index_select(0, index_a) * b.index_select(0, index_b)).sum(dim=1)
+    ia, ib = index_a.to(torch.int64).contiguous(), index_b.to(torch.int64).contiguous()
+    out = torch.empty(ia.shape[0], dtype=torch.float32)
+    lib.gpv_pair_dots(a.data_ptr(), a.stride(0), ia.data_ptr(), b.data_ptr(), b.stride(0),
+                      ib.data_ptr(), ia.shape[0], a.shape[1], out.data_ptr(),
+                      torch.get_num_threads())
+    return out
+
+
+def gather_add_relu_f32(
+    a0: Tensor, a1: Tensor, index1: Tensor, a2: Tensor, index2: Tensor
+) -> Tensor:
+    """``ReLU(a0 + a1[index1] + a2[index2])`` in fp32 from bf16 ``a0``, ``a1``: ``(R, W)``.
+
+    Args:
+        a0: ``(R, W)``; a1 ``(R1, W)`` (bf16); a2 ``(R2, W)`` (bf16 or fp32); column slices
+            (unit column stride) are fine. CPU tensors run a native kernel; the sum is taken
+            in fp32 left to right and not rounded back.
+        index1, index2: ``(R,)`` long row indices into a1 and a2.
+    """
+    a2f = a2.float() if a2.dtype == torch.bfloat16 else a2
+    lib = (
+        native_kernels()
+        if a0.dtype == torch.bfloat16
+        and a1.dtype == torch.bfloat16
+        and a2f.dtype == torch.float32
+        and all(t.device.type == "cpu" and t.stride(1) == 1 for t in (a0, a1, a2f))
+        else None
+    )
+    if lib is None:
+        out = a0.float() + a1.index_select(0, index1).float()
+        out += a2.index_select(0, index2).float()
+        return out.clamp_(min=0)
+    rows, width = a0.shape
+    i1, i2 = index1.to(torch.int64).contiguous(), index2.to(torch.int64).contiguous()
+    out = torch.empty(rows, width, dtype=torch.float32)
+    lib.gpv_gather_add_relu_bf16_f32(
+        a0.data_ptr(),
+        a0.stride(0),
+        a1.data_ptr(),
+        a1.stride(0),
+        i1.data_ptr(),
+        a2f.data_ptr(),
+        a2f.stride(0),
+        i2.data_ptr(),
+        out.data_ptr(),
+        rows,
+        width,
+        torch.get_num_threads(),
+    )
+    return out
+
+
+def surface_rows(directions: Tensor, support_unit: Tensor, support_num: int) -> Tensor:
+    """``surface_conv_rows``, on the native kernel when it applies (see above)."""
+    lib = native_kernels() if _native_ok(directions, support_unit) else None
+    if lib is None:
+        return surface_conv_rows(directions, support_unit, support_num)
+    return surface_conv_rows_native(
+        directions.contiguous(), support_unit.contiguous(), support_num, lib
+    )
+
+
+def graph_rows(
+    directions: Tensor,
+    row_index: Tensor,
+    support_features: Tensor,
+    support_unit: Tensor,
+    support_num: int,
+    support_bias: Tensor | None = None,
+) -> Tensor:
+    """``graph_conv_rows``, on the native kernel when it applies (see above).
+
+    ``support_features`` may be fp32 or bf16 (bf16 values are widened exactly and the
+    products and maxima taken in fp32); directions, units and the result are fp32. With
+    ``support_bias (S * C,)`` the support features are ``support_features + support_bias``
+    (added as each row is read: the product ``X @ W`` need not be written with its bias).
+    """
+    if support_bias is not None and support_features.dtype != directions.dtype:
+        support_features = support_features.to(directions.dtype) + support_bias
+        support_bias = None
+    low = support_features.dtype == torch.bfloat16 and support_features.device.type == "cpu"
+    ok = _native_ok(directions, support_unit) and (low or _native_ok(support_features))
+    ok = ok and (support_bias is None or _native_ok(support_bias))
+    lib = native_kernels() if ok else None
+    if lib is None:
+        return graph_conv_rows(
+            directions,
+            row_index,
+            support_features.to(directions.dtype).contiguous(),
+            support_unit,
+            support_num,
+            support_bias,
+        )
+    if support_features.stride(1) != 1:
+        support_features = support_features.contiguous()
+    return graph_conv_rows_native(
+        directions.contiguous(),
+        row_index.to(torch.int64).contiguous(),
+        support_features,
+        support_unit.contiguous(),
+        support_num,
+        lib,
+        None if support_bias is None else support_bias.contiguous(),
+    )
+
+
+def surface_conv_rows_native(
+    directions: Tensor, support_unit: Tensor, support_num: int, lib: ctypes.CDLL
+) -> Tensor:
+    """``surface_conv_rows`` with the native kernel (fp32 contiguous CPU tensors)."""
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    out = directions.new_empty(rows, width // support_num)
+    lib.gpv_surface_rows(
+        directions.data_ptr(),
+        support_unit.data_ptr(),
+        out.data_ptr(),
+        rows,
+        k,
+        width,
+        support_num,
+        torch.get_num_threads(),
+    )
+    return out
+
+
+def graph_conv_rows_native(
+    directions: Tensor,
+    row_index: Tensor,
+    support_features: Tensor,
+    support_unit: Tensor,
+    support_num: int,
+    lib: ctypes.CDLL,
+    support_bias: Tensor | None = None,
+) -> Tensor:
+    """``graph_conv_rows`` with the native kernel; ``support_features`` (fp32 or bf16) may be
+    a column slice (rows contiguous, any row stride); ``support_bias`` (fp32 features only)
+    is added to every support row."""
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    out = directions.new_empty(rows, width // support_num)
+    head = (directions.data_ptr(), row_index.data_ptr(), support_features.data_ptr(),
+            support_features.stride(0))
+    tail = (support_unit.data_ptr(), out.data_ptr(), rows, k, width, support_num,
+            torch.get_num_threads())
+    if support_features.dtype == torch.bfloat16:
+        if support_bias is None and lib.gpv_graph_rows_bf16(*head, *tail):
+            return out
+        features = support_features.float()
+        if support_bias is not None:
+            features += support_bias
+        return graph_conv_rows_native(
+            directions, row_index, features, support_unit, support_num, lib
+        )
+    if support_bias is None:
+        support_bias = torch.zeros(width, dtype=torch.float32)
+    lib.gpv_graph_rows(*head, support_bias.data_ptr(), *tail)
+    return out
+
+
+def neighbor_argmax(
+    directions: Tensor,
+    row_index: Tensor | None,
+    support_features: Tensor | None,
+    support_unit: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None] | None:
+    """The neighbour maximum per column with its winner, natively; None where the native
+    kernels do not apply (then ``gcn3d_grad`` computes it with torch).
+
+    Args:
+        directions: ``(R, K, 3)`` unit neighbour directions, K <= 255.
+        row_index: ``(R, K)`` long rows of ``support_features`` (None: surface convolution).
+        support_features: ``(R', W)`` (rows contiguous, any row stride) or None.
+        support_unit: ``(3, W)``.
+
+    Returns:
+        ``best (R, W)`` = max over k of ``ReLU(d_k . u) * f[row_k]`` (or ``ReLU(d_k . u)``),
+        ``arg (R, W)`` uint8, the first k reaching it, and the winner's ReLU value (``best``
+        itself without features) and feature (None without features), fp32.
+    """
+    tensors = [directions, support_unit] + ([] if support_features is None else [support_features])
+    lib = native_kernels() if _native_ok(*tensors) and directions.shape[1] <= 255 else None
+    if lib is None:
+        return None
+    rows, k, _ = directions.shape
+    width = support_unit.shape[1]
+    directions = directions.detach().contiguous()
+    support_unit = support_unit.detach().contiguous()
+    best = torch.empty(rows, width, dtype=torch.float32)
+    arg = torch.empty(rows, width, dtype=torch.uint8)
+    theta_won, feat_won = best, None
+    index_ptr = features_ptr = theta_ptr = feat_won_ptr = None
+    ld = 0
+    if support_features is not None:
+        if row_index is None:
+            raise ValueError("neighbor_argmax needs row_index with support_features")
+        support_features = support_features.detach()
+        if support_features.stride(1) != 1:
+            support_features = support_features.contiguous()
+        row_index = row_index.to(torch.int64).contiguous()
+        theta_won = torch.empty(rows, width, dtype=torch.float32)
+        feat_won = torch.empty(rows, width, dtype=torch.float32)
+        index_ptr, features_ptr = row_index.data_ptr(), support_features.data_ptr()
+        theta_ptr, feat_won_ptr = theta_won.data_ptr(), feat_won.data_ptr()
+        ld = support_features.stride(0)
+    lib.gpv_neighbor_argmax(
+        directions.data_ptr(),
+        index_ptr,
+        features_ptr,
+        ld,
+        support_unit.data_ptr(),
+        best.data_ptr(),
+        arg.data_ptr(),
+        theta_ptr,
+        feat_won_ptr,
+        rows,
+        k,
+        width,
+        torch.get_num_threads(),
+    )
+    return best, arg, theta_won, feat_won
+
+
+def neighbor_argmax_backward(
+    grad: Tensor,
+    directions: Tensor,
+    row_index: Tensor | None,
+    arg: Tensor,
+    theta_won: Tensor,
+    feat_won: Tensor | None,
+    feature_rows: int | None,
+) -> tuple[Tensor, Tensor | None]:
+    """Gradients of ``neighbor_argmax``'s ``best`` for the support directions ``(3, W)`` and,
+    with features, the ``(feature_rows, W)`` support features, from ``grad (R, W)``; the
+    outputs of a native ``neighbor_argmax`` call (``arg`` uint8) and its inputs."""
+    lib = native_kernels()
+    if lib is None:  # only reachable if the forward ran natively
+        raise RuntimeError("the native kernels are not loaded")
+    rows, width = grad.shape
+    k = directions.shape[1]
+    grad = grad.contiguous()
+    grad_unit = torch.zeros(3, width, dtype=torch.float32)
+    grad_features = None
+    if feature_rows is not None:
+        if row_index is None or feat_won is None:
+            raise ValueError("feature gradients need row_index and feat_won")
+        grad_features = torch.zeros(feature_rows, width, dtype=torch.float32)
+    lib.gpv_neighbor_argmax_backward(
+        grad.data_ptr(),
+        directions.data_ptr(),
+        None if row_index is None else row_index.data_ptr(),
+        arg.data_ptr(),
+        theta_won.data_ptr(),
+        None if feat_won is None else feat_won.data_ptr(),
+        grad_unit.data_ptr(),
+        None if grad_features is None else grad_features.data_ptr(),
+        rows,
+        k,
+        width,
+        torch.get_num_threads(),
+    )
+    return grad_unit, grad_features

@@ -1,0 +1,5 @@
+"""The ROS 2 node (``pose_node``, console script ``gpv-pose-node``) and its parts: parameters
+(``params``), the input synchroniser (``sync``) and diagnostics (``diagnostics``).
+
+Importing this package imports nothing; ``pose_node`` imports rclpy and the estimator.
+"""

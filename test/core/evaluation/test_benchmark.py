@@ -1,0 +1,113 @@
+"""``gpv-pose bench`` end to end with one iteration: JSON fields and consistency of the figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+
+from gpv_pose_core.evaluation import benchmark as bench
+from gpv_pose_core.model import hardware
+from gpv_pose_core.model.ops import gcn3d_kernels
+
+pytest.importorskip("gpv_pose_core.estimator")
+pytest.importorskip("gpv_pose_core.data.synth")
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_bench_one_iteration_writes_consistent_json(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "bench.json"
+    args = _parse(
+        [
+            "--objects",
+            "1",
+            "--iterations",
+            "1",
+            "--warmup",
+            "0",
+            "--reference-iterations",
+            "1",
+            "--precision",
+            "fp32",
+            "--checkpoint",
+            str(tmp_path / "none.safetensors"),
+            "--json",
+            str(out),
+        ]
+    )
+    # A checkpoint that does not exist is a clear error, not a crash.
+    assert bench.run(args) == 1
+    assert "cannot load checkpoint" in capsys.readouterr().err
+
+    args.checkpoint = None
+    assert bench.run(args) == 0
+    printed = capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert data["cpu"] == hardware.cpu_description()
+    assert data["weights"] in printed
+    assert data["bf16_supported"] == hardware.cpu_supports_amx_bf16()
+    assert data["native_kernels"] == gcn3d_kernels.native_kernels_status()
+    assert data["load_average_start"] is None or data["load_average_start"] >= 0
+    (scene,) = data["scenes"]
+    assert scene["objects_requested"] == 1 and scene["objects"] == 1
+    names = [v["variant"] for v in scene["variants"]]
+    assert names == ["full_forward", "fast_fp32"]
+    for v in scene["variants"]:
+        assert v["iterations"] == 1
+        assert v["ms_median"] > 0 and v["ms_p95"] >= v["ms_min"] > 0
+        assert v["objects_per_s"] == pytest.approx(scene["objects"] / (v["ms_median"] / 1e3))
+        assert v["network_ms_median"] <= v["ms_median"]
+    full, fast = scene["variants"]
+    assert full["max_rotation_diff_deg"] is None
+    # Same seed, same points, same pooling draws: fp32 fast path == full forward to rounding.
+    assert fast["max_rotation_diff_deg"] < 1e-2
+    assert fast["max_translation_diff_mm"] < 1e-2
+    assert fast["max_size_diff_mm"] < 1e-2
+    # The verdict follows from the figures and the fp32 tolerance.
+    assert fast["tolerance_deg_mm"] == list(bench.FP32_TOLERANCE)
+    assert fast["within_tolerance"] is True
+    assert full["within_tolerance"] is None
+    assert data["torch_threads"] >= 1 and data["torch_interop_threads"] >= 1
+    assert data["omp_wait_policy"] in printed
+
+
+def test_bench_rejects_bad_options() -> None:
+    with pytest.raises(bench.BenchError):
+        bench.run_bench(objects=[0], iterations=1)
+    with pytest.raises(bench.BenchError):
+        bench.run_bench(objects=[1], iterations=0)
+    with pytest.raises(bench.BenchError):
+        bench.run_bench(objects=[1], precision="fp8")
+
+
+def test_hardware_flags_follow_proc_cpuinfo() -> None:
+    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    flag_lines = [ln for ln in text.splitlines() if ln.split(":")[0].strip() == "flags"]
+    flags = set(flag_lines[0].split(":", 1)[1].split()) if flag_lines else set()
+    assert hardware.cpu_flags() == frozenset(flags)
+    assert hardware.cpu_supports_avx512() == ("avx512f" in flags)
+    if not {"amx_bf16", "amx_tile"} <= flags:
+        assert not hardware.cpu_supports_amx_bf16()
+    desc = hardware.cpu_description()
+    assert hardware.cpu_model_name() in desc
+    assert ("AMX-BF16" in desc) == hardware.cpu_supports_amx_bf16()
+
+
+def test_bench_runs_a_checkpoint_at_its_training_point_count(tmp_path: Path) -> None:
+    from gpv_pose_core.model.checkpoints import save_checkpoint
+    from gpv_pose_core.model.network import GPVNet
+
+    ckpt = save_checkpoint(tmp_path / "m.safetensors", GPVNet(), {"num_points_train": 256})
+    report = bench.run_bench([1], iterations=1, warmup=0, precision="fp32", checkpoint=ckpt,
+                             include_reference=False)
+    assert report.num_points == 256
+    report = bench.run_bench([1], iterations=1, warmup=0, precision="fp32", checkpoint=ckpt,
+                             include_reference=False, num_points=512)
+    assert report.num_points == 512

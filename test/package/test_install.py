@@ -1,0 +1,80 @@
+"""A non-editable install (``pip install .``) carries the packaged model and the C sources,
+declares every folder it ships as a package, and runs from the installed copy."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+_SKIP = shutil.ignore_patterns(".git", ".venv", "build", "install", "log", "*.egg-info",
+                               "__pycache__", "demo_output", ".mypy_cache", ".ruff_cache")
+
+_RUN_INSTALLED = """
+import pathlib, sys
+import torch
+import gpv_pose_core
+from gpv_pose_core import PoseEstimator
+from gpv_pose_core.model import checkpoints
+from gpv_pose_core.model.ops import gcn3d_kernels
+assert pathlib.Path(gpv_pose_core.__file__).is_relative_to(sys.argv[1]), gpv_pose_core.__file__
+assert checkpoints.default_checkpoint_path().is_relative_to(sys.argv[1])
+est = PoseEstimator.from_checkpoint(precision="fp32")
+torch.manual_seed(0)
+points = torch.randn(2, est.num_points, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.6])
+batch = est.estimate_points(points, torch.tensor([0, 4]))
+assert tuple(batch.rotation.shape) == (2, 3, 3), batch.rotation.shape
+print("native:", gcn3d_kernels.native_kernels_status())
+"""
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    root = tmp_path_factory.mktemp("install")
+    source = root / "src"
+    shutil.copytree(REPO, source, ignore=_SKIP)
+    target = root / "site"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "-v",
+         "--target", str(target), str(source)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return target, proc.stdout + proc.stderr
+
+
+def test_install_has_model_and_native_sources(installed: tuple[Path, str]) -> None:
+    target, _ = installed
+    weights = target / "gpv_pose_core" / "model" / "weights" / "gpv_pose_default.safetensors"
+    source = REPO / "gpv_pose_core" / "model" / "weights" / "gpv_pose_default.safetensors"
+    if source.exists():
+        assert weights.exists() and weights.stat().st_size == source.stat().st_size
+    assert (target / "gpv_pose_core" / "model" / "ops" / "native" / "gcn3d_kernels.c").exists()
+    for pkg in ("gpv_pose_core/training", "gpv_pose_core/evaluation", "gpv_pose_core/data/synth",
+                "msg_adapters", "gpv_pose_ros/node", "gpv_pose_ros/bags", "gpv_pose_ros/tools"):
+        assert (target / pkg / "__init__.py").exists(), pkg
+    assert not (target / "test").exists()
+
+
+def test_install_declares_every_shipped_folder(installed: tuple[Path, str]) -> None:
+    _, log = installed
+    assert "would be ignored" not in log, [ln for ln in log.splitlines() if "ignored" in ln]
+
+
+def test_installed_copy_runs(installed: tuple[Path, str], tmp_path: Path) -> None:
+    target, _ = installed
+    if not (REPO / "gpv_pose_core" / "model" / "weights" / "gpv_pose_default.safetensors").exists():
+        pytest.skip("no packaged model in this checkout")
+    env = dict(os.environ, PYTHONPATH=str(target), XDG_CACHE_HOME=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-c", _RUN_INSTALLED, str(target)], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    if shutil.which("cc") or shutil.which("gcc"):
+        # the kernels were compiled from the installed C source, into the fresh cache
+        assert "native: ready" in proc.stdout, proc.stdout
+        assert any((tmp_path / "cache").rglob("*.so"))

@@ -1,0 +1,87 @@
+"""The packaged default model in the live node, against synthetic ground truth.
+
+Skipped while gpv_pose_core/model/weights/gpv_pose_default.safetensors is absent (it is trained and
+packaged separately). With it, the node (``checkpoint:=""``) must give the same poses as the
+estimator run directly with the same seed, and be close to the scene's ground truth.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import ros_helpers as rh  # noqa: E402
+
+from gpv_pose_core.categories import is_rotationally_symmetric  # noqa: E402
+from gpv_pose_core.model.checkpoints import default_checkpoint_path  # noqa: E402
+from msg_adapters import marker_array_to_objects  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+# Acceptance bounds for the packaged model on clean synthetic scenes (test split shapes).
+MAX_MEDIAN_TRANSLATION_ERROR_M = 0.03
+# The packaged model is short-trained: symmetric categories are a few degrees off, camera, laptop
+# and mug often tens of degrees (README), so the bound is on the median over five scenes.
+MAX_MEDIAN_ROTATION_ERROR_DEG = 30.0
+MAX_MEDIAN_SIZE_ERROR = 0.25  # relative, per axis
+
+
+def _rotation_error_deg(R_pred, R_gt, symmetric):
+    if symmetric:
+        cos = np.clip(np.dot(R_pred[:, 1], R_gt[:, 1]), -1.0, 1.0)
+    else:
+        cos = np.clip((np.trace(R_pred @ R_gt.T) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)))
+
+
+@pytest.mark.skipif(not default_checkpoint_path().is_file(),
+                    reason=f"no packaged model at {default_checkpoint_path()} "
+                           "(written by the training workflow)")
+def test_packaged_model_in_live_node_against_ground_truth(tmp_path):
+    from gpv_pose_core.data.synth import SceneConfig, generate_scene
+    from gpv_pose_core.estimator import PoseEstimator
+
+    seeds = (101, 202, 303, 404, 505)
+    scenes = [generate_scene(seed, SceneConfig(split="test")) for seed in seeds]
+    node = rh.NodeProcess(
+        params={"checkpoint": "", "precision": "fp32", "seed": 5, **rh.RELIABLE_PARAMS},
+        log_path=tmp_path / "node.log").start()
+    client = rh.RosTestClient()
+    estimator = PoseEstimator.from_checkpoint(None, precision="fp32", seed=5)
+    t_err, r_err, s_err = [], [], []
+    try:
+        client.wait_for_node(120.0, node)
+        client.request(scenes[0].depth_mm, scenes[0].instances.astype(np.uint16),
+                       scenes[0].K, timeout_s=60.0)  # the first may miss its camera info
+        for scene in scenes:
+            labels = scene.instances.astype(np.uint16)
+            out = client.request(scene.depth_mm, labels, scene.K, timeout_s=60.0)
+            assert out is not None, node.log_text()[-3000:]
+            got = {o.instance_label: o for o in marker_array_to_objects(out.markers)}
+            offline = {p.instance_label: p for p in
+                       estimator.estimate(scene.depth_mm, labels, scene.K)}
+            assert set(got) == set(offline)
+            for label, pose in offline.items():  # same seed, same model: same result
+                np.testing.assert_allclose(got[label].translation, pose.translation, atol=1e-4)
+                np.testing.assert_allclose(got[label].rotation, pose.rotation, atol=1e-4)
+                np.testing.assert_allclose(got[label].size, pose.size, atol=1e-4)
+            for gt in scene.objects:
+                if gt.instance_label not in got:
+                    continue
+                pred = got[gt.instance_label]
+                t_err.append(np.linalg.norm(pred.translation - gt.translation))
+                r_err.append(_rotation_error_deg(
+                    pred.rotation, gt.rotation,
+                    is_rotationally_symmetric(gt.category_id, gt.handle_visible)))
+                s_err.extend(np.abs(pred.size - gt.size) / gt.size)
+    finally:
+        client.close()
+        node.stop()
+    assert len(t_err) >= 3, "too few objects were estimated"
+    assert np.median(t_err) < MAX_MEDIAN_TRANSLATION_ERROR_M, t_err
+    assert np.median(r_err) < MAX_MEDIAN_ROTATION_ERROR_DEG, r_err
+    assert np.median(s_err) < MAX_MEDIAN_SIZE_ERROR, s_err
