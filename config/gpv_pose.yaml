@@ -22,6 +22,8 @@
     qos_reliability: "best_effort"  # best_effort (sensor data) | reliable
     camera_info_latched: false # true: camera info reliable + transient local (a latched publisher)
     publish_overlay: false     # always publish ~/overlay (else only while subscribed)
+    publish_tf: true           # one TF frame per object on /tf: camera frame -> <tf_prefix><category>_<n>
+    tf_prefix: ""              # prefix of the objects' TF frame names, e.g. "robot1/"
     warning_throttle_s: 5.0    # each kind of warning is logged at most once per period
     diagnostics_period_s: 1.0  # /diagnostics period (seconds)
     seed: -1                   # point-sampling seed for reproducible output; -1 = unseeded

@@ -371,6 +371,28 @@ class PoseEstimator:
             ]
         return PoseBatch(*arrays)
 
+    def warm_up(self, objects: int = 2) -> float:
+        """Run one forward on synthetic points so the first real frame pays no start-up cost.
+
+        Builds the native kernels (compiling them if no cached build fits), and lets torch and
+        the allocator set up the fast path's buffers, with ``objects`` clouds of ``num_points``
+        points (a mug and a bottle, ~0.6 m ahead, alternating). The caller's random state is
+        untouched (the draws happen inside ``torch.random.fork_rng``), so results after it are
+        the same as without it.
+
+        Returns:
+            Seconds it took.
+        """
+        start = time.perf_counter()
+        with torch.random.fork_rng(devices=[]):
+            generator = torch.Generator().manual_seed(0)
+            count = max(1, int(objects))
+            points = torch.randn(count, self.num_points, 3, generator=generator) * 0.04
+            points[..., 2] += 0.6
+            category = torch.tensor([5 if i % 2 == 0 else 0 for i in range(count)])
+            self.estimate_points(points, category)
+        return time.perf_counter() - start
+
     def estimate_points(
         self, points: np.ndarray | Tensor, category_index: np.ndarray | Tensor
     ) -> PoseBatch:

@@ -4,7 +4,8 @@ Pure, typed functions in the style of ``sensor_msgs_py.point_cloud2``; every bad
 ``AdapterError`` with what was wrong. Modules: ``image`` (Image <-> numpy), ``camera_info``
 (CameraInfo <-> K), ``poses`` (object poses <-> Pose/PoseStamped/PoseArray), ``markers``
 (object poses <-> MarkerArray in the project's marker convention), ``overlay`` (the overlay
-image).
+image), ``transforms`` (object poses -> TF frames), and ``detections`` (object poses ->
+``vision_msgs/Detection3DArray``; imported on its own, since ``vision_msgs`` may be absent).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from msg_adapters.poses import (
     object_poses_to_poses,
     pose_to_matrix,
 )
+from msg_adapters.transforms import object_frame_id, object_poses_to_transforms
 
 __all__ = [
     "AdapterError",
@@ -45,10 +47,12 @@ __all__ = [
     "marker_array_to_objects",
     "matrix_to_pose",
     "numpy_to_image",
+    "object_frame_id",
     "object_pose_to_pose_stamped",
     "object_poses_to_marker_array",
     "object_poses_to_pose_array",
     "object_poses_to_poses",
+    "object_poses_to_transforms",
     "overlay_image_msg",
     "pose_to_matrix",
     "render_overlay",

@@ -47,6 +47,8 @@ class NodeParams:
     qos_reliability: str = "best_effort"
     camera_info_latched: bool = False
     publish_overlay: bool = False
+    publish_tf: bool = True
+    tf_prefix: str = ""
     warning_throttle_s: float = 5.0
     diagnostics_period_s: float = 1.0
     seed: int = -1
@@ -128,6 +130,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
                            "latched CameraInfo published once (its publisher must be transient "
                            "local too); false: the same QoS as the images",
     "publish_overlay": "always publish ~/overlay (else only while it has subscribers)",
+    "publish_tf": "publish one TF frame per object on /tf (camera optical frame -> "
+                  "<tf_prefix><category>_<instance>)",
+    "tf_prefix": "prefix of the objects' TF frame names, e.g. 'robot1/' (default none)",
     "warning_throttle_s": "the same kind of warning is logged at most once per this period (s)",
     "diagnostics_period_s": "period of /diagnostics messages (s)",
     "seed": "seed of the point sampling (reproducible results); -1 = unseeded",

@@ -10,11 +10,15 @@ Interfaces (relative names; remap them with ``--ros-args -r depth/image:=/camera
   ``camera_info_latched`` the camera info is subscribed reliable + transient local);
 - publishes ``~/poses`` (``geometry_msgs/PoseArray``; objects sorted by instance label, the order
   of the CUBE markers), ``~/pose`` (one ``geometry_msgs/PoseStamped`` per object),
-  ``~/markers`` (``visualization_msgs/MarkerArray``, convention in :mod:`msg_adapters.markers`),
-  ``~/overlay`` (``sensor_msgs/Image`` bgr8; only when ``publish_overlay`` is true or it has
-  subscribers) and ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``, see
+  ``~/detections`` (``vision_msgs/Detection3DArray``, :mod:`msg_adapters.detections`; empty when
+  a frame has no objects), ``~/markers`` (``visualization_msgs/MarkerArray``, convention in
+  :mod:`msg_adapters.markers`), ``~/overlay`` (``sensor_msgs/Image`` bgr8; only when
+  ``publish_overlay`` is true or it has subscribers), ``/tf`` (``tf2_msgs/TFMessage``: one frame
+  per object, :mod:`msg_adapters.transforms`; ``publish_tf``, ``tf_prefix``) and
+  ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``, see
   :mod:`gpv_pose_ros.node.diagnostics`). Every output carries the depth image's header (stamp and
-  frame_id; poses are in that camera optical frame).
+  frame_id; poses are in that camera optical frame). Without the ``vision_msgs`` / ``tf2_msgs``
+  Python packages the node runs without ``~/detections`` / ``/tf`` and says so once at start.
 
 Threading: the subscription callbacks only synchronise (:mod:`gpv_pose_ros.node.sync`) and put the
 newest complete frame into a one-slot mailbox; one worker thread converts, runs the estimator
@@ -24,14 +28,19 @@ as dropped), so nothing queues without bound.
 Large images: with Fast DDS's default transports a 640x480 16-bit image does not fit the
 shared-memory segment and is fragmented over UDP, where fragments get lost (frames lost with best
 effort, 3 s stalls with reliable). Run every process of the pipeline with
-``FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds_large_data.xml`` (the launch file does).
+``FASTRTPS_DEFAULT_PROFILES_FILE=config/fastdds_large_data.xml`` (the launch file does). When
+camera info keeps arriving but the images do not, or at a fraction of its rate, the node warns
+and says so in ``/diagnostics`` (:mod:`gpv_pose_ros.node.input_monitor`).
 
 Bad input never stops the node: every problem (wrong encoding, size mismatch, bad camera info,
 missing camera info, duplicate / out-of-order stamps, objects skipped by the estimator) gives a
 warning rate-limited per kind (``warning_throttle_s``) and a ``/diagnostics`` entry.
 
-The node's subscriptions are created only after the model has loaded, so a client that sees
-them matched is talking to a ready node.
+The model is loaded and one warm-up forward run (kernels built) before the subscriptions are
+created and the node logs ready, so a client that sees them matched is talking to a ready node
+and the first frame is as fast as the others. ``GpvPoseLifecycleNode`` (``--lifecycle``) is the
+same node managed through the ROS 2 lifecycle: configure loads the model and warms up, activate
+creates the publishers and subscriptions, deactivate removes them, cleanup frees the model.
 """
 
 from __future__ import annotations
@@ -47,6 +56,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -56,8 +66,10 @@ from visualization_msgs.msg import MarkerArray
 from gpv_pose_core.estimator import EstimatorInputError, PoseEstimator
 from gpv_pose_core.model.checkpoints import CheckpointError
 from gpv_pose_ros.node.diagnostics import NodeStats, WarningThrottle, snapshot_to_diagnostics
+from gpv_pose_ros.node.input_monitor import InputMonitor
 from gpv_pose_ros.node.params import NodeParams, ParameterError, declare_node_parameters
 from gpv_pose_ros.node.sync import FrameSynchronizer, LatestMailbox, SyncedFrame, SyncProblem
+from gpv_pose_ros.node.usage import UsageError, parse_node_args, usage_error_text, usage_text
 from msg_adapters import (
     AdapterError,
     camera_info_to_K,
@@ -67,13 +79,43 @@ from msg_adapters import (
     label_image_to_array,
     object_poses_to_marker_array,
     object_poses_to_poses,
+    object_poses_to_transforms,
     overlay_image_msg,
 )
 
-__all__ = ["GpvPoseNode", "main", "NODE_NAME"]
+__all__ = ["GpvPoseLifecycleNode", "GpvPoseNode", "main", "NODE_NAME"]
 
 NODE_NAME = "gpv_pose"
 _OUTPUT_QOS_DEPTH = 10
+#: /tf as tf2_ros' TransformBroadcaster publishes it.
+_TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+_MISSING_MESSAGES_HINT = (
+    "build them with `make setup` (scripts/build_interfaces.sh), or on a full ROS install "
+    "`apt install ros-jazzy-vision-msgs ros-jazzy-tf2-msgs`"
+)
+
+
+def _optional_outputs() -> tuple[Any, Any, Any, list[str]]:
+    """(Detection3DArray or None, TFMessage or None, the detection adapter or None, what is
+    missing) — ``vision_msgs`` / ``tf2_msgs`` may not be installed."""
+    missing = []
+    detection_type = tf_type = to_detections = None
+    try:
+        from vision_msgs.msg import Detection3DArray
+
+        from msg_adapters.detections import object_poses_to_detection_array
+
+        detection_type, to_detections = Detection3DArray, object_poses_to_detection_array
+    except ImportError:
+        missing.append("~/detections (vision_msgs/Detection3DArray: vision_msgs not installed)")
+    try:
+        from tf2_msgs.msg import TFMessage
+
+        tf_type = TFMessage
+    except ImportError:
+        missing.append("/tf (tf2_msgs/TFMessage: tf2_msgs not installed)")
+    return detection_type, tf_type, to_detections, missing
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -101,44 +143,69 @@ def _check_device(device: str) -> None:
         raise ParameterError(f"device={device!r}: only 'cpu' and 'cuda[:N]' are supported")
 
 
-class GpvPoseNode(Node):
-    """The pose estimation node (module docstring: topics, threading, warnings).
+class _PoseServing:
+    """The pose pipeline of both node classes: load + warm up, start / stop serving, free.
 
-    Args:
-        estimator: use this estimator instead of loading ``checkpoint`` (for embedding).
-        node_name: the node's name (default ``gpv_pose``; ``-r __node:=NAME`` also works).
-        kwargs: passed to ``rclpy.node.Node`` (e.g. ``namespace``, ``parameter_overrides``).
-
-    Raises:
-        ParameterError: an invalid parameter value.
-        CheckpointError: the checkpoint cannot be loaded.
-        EstimatorInputError: invalid estimator settings (device, precision...).
+    The host class is an rclpy ``Node`` (or ``LifecycleNode``); ``_init_serving`` runs in its
+    constructor (parameters are declared there, read-only), then the lifecycle steps
+    ``_configure`` (model), ``_activate`` (publishers, subscriptions, worker), ``_deactivate``
+    and ``_cleanup`` run in that order, each undoing the one before it.
     """
 
-    def __init__(
-        self, estimator: PoseEstimator | None = None, node_name: str = NODE_NAME, **kwargs: Any
-    ) -> None:
-        super().__init__(node_name, **kwargs)
-        self.params: NodeParams = declare_node_parameters(self)
+    def _init_serving(self, estimator: PoseEstimator | None) -> None:
+        node: Any = self
+        self.params: NodeParams = declare_node_parameters(node)
         self._category_map = self.params.category_map
         self.stats = NodeStats()
+        self.inputs = InputMonitor()
         self._throttle = WarningThrottle(self.params.warning_throttle_s)
-        self._injected_estimator = estimator is not None
-        self.estimator = estimator if estimator is not None else self._load_estimator()
-
-        self._sync = FrameSynchronizer(self.params.sync_slop_s, self.params.sync_queue_size)
+        self._given_estimator = estimator
+        self.estimator: PoseEstimator | None = None
         self._sync_lock = threading.Lock()
-        self._mailbox: LatestMailbox[tuple[SyncedFrame, float]] = LatestMailbox()
         self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._entities: list[Any] = []
+        self._serving = False
+        self._detection_type, self._tf_type, self._to_detections, missing = _optional_outputs()
+        if not self.params.publish_tf:
+            self._tf_type = None
+            missing = [m for m in missing if not m.startswith("/tf")]
+        if missing:
+            node.get_logger().warning(
+                "not publishing " + "; ".join(missing) + ": " + _MISSING_MESSAGES_HINT)
 
-        self._pub_poses = self.create_publisher(PoseArray, "~/poses", _OUTPUT_QOS_DEPTH)
-        self._pub_pose = self.create_publisher(PoseStamped, "~/pose", _OUTPUT_QOS_DEPTH)
-        self._pub_markers = self.create_publisher(MarkerArray, "~/markers", _OUTPUT_QOS_DEPTH)
-        self._pub_overlay = self.create_publisher(Image, "~/overlay", _OUTPUT_QOS_DEPTH)
-        self._pub_diagnostics = self.create_publisher(
-            DiagnosticArray, "/diagnostics", _OUTPUT_QOS_DEPTH)
-        self._diagnostics_timer = self.create_timer(
+    # -- lifecycle steps -------------------------------------------------------------------
+
+    def _configure(self) -> None:
+        """Load the model (unless one was given) and run one warm-up forward."""
+        node: Any = self
+        self.estimator = (self._given_estimator if self._given_estimator is not None
+                          else self._load_estimator())
+        seconds = self.estimator.warm_up()
+        node.get_logger().info(f"model loaded and warmed up ({seconds:.2f} s)")
+
+    def _activate(self) -> None:
+        """Create the publishers, the worker and (last) the subscriptions."""
+        node: Any = self
+        if self.estimator is None:
+            raise RuntimeError("activate before configure")
+        self._sync = FrameSynchronizer(self.params.sync_slop_s, self.params.sync_queue_size)
+        self._mailbox: LatestMailbox[tuple[SyncedFrame, float]] = LatestMailbox()
+        self._stop.clear()
+        pub = node.create_publisher
+        self._pub_poses = pub(PoseArray, "~/poses", _OUTPUT_QOS_DEPTH)
+        self._pub_pose = pub(PoseStamped, "~/pose", _OUTPUT_QOS_DEPTH)
+        self._pub_markers = pub(MarkerArray, "~/markers", _OUTPUT_QOS_DEPTH)
+        self._pub_overlay = pub(Image, "~/overlay", _OUTPUT_QOS_DEPTH)
+        self._pub_diagnostics = pub(DiagnosticArray, "/diagnostics", _OUTPUT_QOS_DEPTH)
+        self._pub_detections = (None if self._detection_type is None
+                                else pub(self._detection_type, "~/detections", _OUTPUT_QOS_DEPTH))
+        self._pub_tf = None if self._tf_type is None else pub(self._tf_type, "/tf", _TF_QOS)
+        self._diagnostics_timer = node.create_timer(
             self.params.diagnostics_period_s, self._publish_diagnostics)
+        self._entities = [p for p in (
+            self._pub_poses, self._pub_pose, self._pub_markers, self._pub_overlay,
+            self._pub_diagnostics, self._pub_detections, self._pub_tf) if p is not None]
 
         self._worker = threading.Thread(target=self._work, name="gpv_pose_worker", daemon=True)
         self._worker.start()
@@ -149,16 +216,39 @@ class GpvPoseNode(Node):
             info_qos = QoSProfile(
                 history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._sub_depth = self.create_subscription(Image, "depth/image", self._on_depth, qos)
-        self._sub_info = self.create_subscription(
-            CameraInfo, "depth/camera_info", self._on_camera_info, info_qos)
-        self._sub_labels = self.create_subscription(Image, "instances", self._on_labels, qos)
-        self.get_logger().info(
-            f"ready: model {self._model_description()}, device {self.estimator.device}, "
-            f"precision {self.estimator.precision}; listening on "
-            f"{self._sub_depth.topic_name}, {self._sub_info.topic_name}, "
+        sub = node.create_subscription
+        self._sub_depth = sub(Image, "depth/image", self._on_depth, qos)
+        self._sub_info = sub(CameraInfo, "depth/camera_info", self._on_camera_info, info_qos)
+        self._sub_labels = sub(Image, "instances", self._on_labels, qos)
+        self._entities += [self._sub_depth, self._sub_info, self._sub_labels]
+        self._serving = True
+        node.get_logger().info(
+            f"ready: model {self._model_description()}, {self.estimator.num_points} points per "
+            f"object, device {self.estimator.device}, precision {self.estimator.precision}; "
+            f"listening on {self._sub_depth.topic_name}, {self._sub_info.topic_name}, "
             f"{self._sub_labels.topic_name}"
         )
+
+    def _deactivate(self) -> None:
+        """Stop serving: subscriptions first, then the worker, then the publishers."""
+        node: Any = self
+        if not self._serving:
+            return
+        self._serving = False
+        subs = [self._sub_depth, self._sub_info, self._sub_labels]
+        for entity in subs:
+            node.destroy_subscription(entity)
+        self.stop_worker()
+        node.destroy_timer(self._diagnostics_timer)
+        for entity in self._entities:
+            if entity not in subs:
+                node.destroy_publisher(entity)
+        self._entities = []
+
+    def _cleanup(self) -> None:
+        """Free the model (a later configure loads it again)."""
+        self._deactivate()
+        self.estimator = None
 
     # -- set-up ----------------------------------------------------------------------------
 
@@ -176,7 +266,7 @@ class GpvPoseNode(Node):
         )
 
     def _model_description(self) -> str:
-        if self._injected_estimator:
+        if self._given_estimator is not None:
             return "(estimator given by the caller)"
         return self.params.checkpoint or "packaged default"
 
@@ -195,7 +285,8 @@ class GpvPoseNode(Node):
         """Count a problem of ``kind`` and log it, at most once per ``warning_throttle_s``."""
         self.stats.record_warning(kind, message)
         if self._throttle.allow(kind):
-            self.get_logger().warning(f"[{kind}] {message}")
+            node: Any = self
+            node.get_logger().warning(f"[{kind}] {message}")
 
     def _report_sync_problems(self, problems: list[SyncProblem]) -> None:
         for problem in problems:
@@ -205,16 +296,19 @@ class GpvPoseNode(Node):
     # -- callbacks (thin: synchronise and hand over) ---------------------------------------
 
     def _on_depth(self, msg: Image) -> None:
+        self.inputs.record("depth", time.monotonic())
         with self._sync_lock:
             result = self._sync.add_depth(_stamp_ns(msg), msg.header.frame_id, msg)
         self._handle(result.frame, result.problems)
 
     def _on_labels(self, msg: Image) -> None:
+        self.inputs.record("instances", time.monotonic())
         with self._sync_lock:
             result = self._sync.add_labels(_stamp_ns(msg), msg.header.frame_id, msg)
         self._handle(result.frame, result.problems)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
+        self.inputs.record("camera_info", time.monotonic())
         with self._sync_lock:
             self._sync.add_camera_info(_stamp_ns(msg), msg.header.frame_id, msg)
 
@@ -238,7 +332,7 @@ class GpvPoseNode(Node):
             try:
                 self._process(frame, arrival_s)
             except Exception as err:  # never let one frame kill the worker
-                if self._stop.is_set() or not rclpy.ok(context=self.context):
+                if self._stop.is_set() or not rclpy.ok(context=self.context):  # type: ignore[attr-defined]
                     return
                 self.stats.record_failed()
                 self.warn("internal_error", f"{type(err).__name__}: {err}")
@@ -272,9 +366,12 @@ class GpvPoseNode(Node):
 
     def _process(self, frame: SyncedFrame, arrival_s: float) -> None:
         header = frame.depth.msg.header
+        estimator = self.estimator
+        if estimator is None:
+            return
         try:
             depth, depth_scale, labels, K = self._convert(frame)
-            result = self.estimator.estimate_frame(depth, labels, K, depth_scale=depth_scale)
+            result = estimator.estimate_frame(depth, labels, K, depth_scale=depth_scale)
         except AdapterError as err:
             self.stats.record_failed()
             self.warn("bad_message", str(err))
@@ -296,22 +393,41 @@ class GpvPoseNode(Node):
             object_poses_to_marker_array(poses, header, pose_msgs=pose_msgs))
         for pose_msg in pose_msgs:
             self._pub_pose.publish(PoseStamped(header=header, pose=pose_msg))
+        if self._pub_detections is not None and self._to_detections is not None:
+            self._pub_detections.publish(self._to_detections(poses, header, pose_msgs))
+        if self._pub_tf is not None and self._tf_type is not None and poses:
+            try:
+                transforms = object_poses_to_transforms(
+                    poses, header, self.params.tf_prefix, pose_msgs)
+            except AdapterError as err:
+                self.warn("no_tf", f"no TF frames for this frame: {err}")
+            else:
+                self._pub_tf.publish(self._tf_type(transforms=transforms))
         if self.params.publish_overlay or self._pub_overlay.get_subscription_count() > 0:
             self._pub_overlay.publish(overlay_image_msg(depth, poses, K, header, depth_scale))
         now_s = time.monotonic()
-        stamp_age_s = (self.get_clock().now().nanoseconds - frame.depth.stamp_ns) * 1e-9
+        node: Any = self
+        stamp_age_s = (node.get_clock().now().nanoseconds - frame.depth.stamp_ns) * 1e-9
         self.stats.record_processed(
             now_s - arrival_s, len(poses), len(result.skipped), stamp_age_s, now_s,
             estimator_ms=result.timings_ms.get("total"))
 
     def _publish_diagnostics(self) -> None:
-        snap = self.stats.snapshot()
+        node: Any = self
+        now_s = time.monotonic()
+        for problem in self.inputs.problems(now_s):
+            self.warn(problem.kind, problem.message)
+        snap = self.stats.snapshot(now_s)
         with self._sync_lock:
             unmatched = self._sync.unmatched
+        extra = {"messages_unmatched": str(unmatched)}
+        extra.update({f"{stream}_rate_hz": f"{hz:.2f}"
+                      for stream, hz in self.inputs.rates_hz(now_s).items()})
+        estimator = self.estimator
+        hardware = "none" if estimator is None else f"{estimator.device}/{estimator.precision}"
         msg = snapshot_to_diagnostics(
-            snap, self.get_clock().now().to_msg(), self.get_fully_qualified_name(),
-            f"{self.estimator.device}/{self.estimator.precision}",
-            extra_values={"messages_unmatched": str(unmatched)})
+            snap, node.get_clock().now().to_msg(), node.get_fully_qualified_name(), hardware,
+            extra_values=extra)
         self._pub_diagnostics.publish(msg)
 
     # -- shutdown --------------------------------------------------------------------------
@@ -319,9 +435,87 @@ class GpvPoseNode(Node):
     def stop_worker(self, timeout_s: float = 10.0) -> None:
         """Stop the worker thread (waits for the frame in progress, up to ``timeout_s``)."""
         self._stop.set()
+        if self._worker is None:
+            return
         self._mailbox.close()
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout_s)
+        self._worker = None
+
+
+class GpvPoseNode(_PoseServing, Node):
+    """The pose estimation node (module docstring: topics, threading, warnings): loads and
+    warms up the model, then serves, all in the constructor.
+
+    Args:
+        estimator: use this estimator instead of loading ``checkpoint`` (for embedding).
+        node_name: the node's name (default ``gpv_pose``; ``-r __node:=NAME`` also works).
+        kwargs: passed to ``rclpy.node.Node`` (e.g. ``namespace``, ``parameter_overrides``).
+
+    Raises:
+        ParameterError: an invalid parameter value.
+        CheckpointError: the checkpoint cannot be loaded.
+        EstimatorInputError: invalid estimator settings (device, precision...).
+    """
+
+    def __init__(
+        self, estimator: PoseEstimator | None = None, node_name: str = NODE_NAME, **kwargs: Any
+    ) -> None:
+        super().__init__(node_name, **kwargs)
+        self._init_serving(estimator)
+        self._configure()
+        self._activate()
+
+    def destroy_node(self) -> None:
+        """Stop the worker, then destroy the node's interfaces."""
+        self.stop_worker()
+        super().destroy_node()
+
+
+class GpvPoseLifecycleNode(_PoseServing, LifecycleNode):
+    """The same node, managed: ``configure`` loads the model and warms up, ``activate`` creates
+    the publishers and subscriptions, ``deactivate`` removes them, ``cleanup`` frees the model,
+    ``shutdown`` (from any state) does what is left. Drive it through the standard lifecycle
+    services (``~/change_state``, ``~/get_state``, ...). Arguments as :class:`GpvPoseNode`.
+    """
+
+    def __init__(
+        self, estimator: PoseEstimator | None = None, node_name: str = NODE_NAME, **kwargs: Any
+    ) -> None:
+        super().__init__(node_name, **kwargs)
+        self._init_serving(estimator)
+        self.get_logger().info("unconfigured: waiting for the configure transition")
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except (ParameterError, CheckpointError, EstimatorInputError) as err:
+            self.get_logger().error(f"configure failed: {type(err).__name__}: {err}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._activate()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        self.get_logger().info("inactive: not serving")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._cleanup()
+        self.get_logger().info("unconfigured: model freed")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._cleanup()
+        self.get_logger().info("finalized")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._cleanup()
+        return TransitionCallbackReturn.SUCCESS
 
     def destroy_node(self) -> None:
         """Stop the worker, then destroy the node's interfaces."""
@@ -332,13 +526,26 @@ class GpvPoseNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Console script ``gpv-pose-node``: run the node until Ctrl-C / SIGTERM.
 
-    Returns 0 after a clean shutdown, 1 when the node could not start (bad parameter or model).
+    ``--help`` prints the usage (topics, parameters) and returns 0; an unknown flag outside
+    ``--ros-args`` prints the usage and returns 2. Returns 0 after a clean shutdown, 1 when the
+    node could not start (bad parameter or model).
     """
-    rclpy.init(args=args)
-    node: GpvPoseNode | None = None
+    import sys
+
+    argv = list(sys.argv if args is None else args)
+    try:
+        options = parse_node_args(argv[1:])
+    except UsageError as err:
+        print(usage_error_text(str(err)), file=sys.stderr)
+        return 2
+    if options.help:
+        print(usage_text())
+        return 0
+    rclpy.init(args=argv)
+    node: GpvPoseNode | GpvPoseLifecycleNode | None = None
     code = 0
     try:
-        node = GpvPoseNode()
+        node = GpvPoseLifecycleNode() if options.lifecycle else GpvPoseNode()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
