@@ -348,3 +348,25 @@ def test_from_checkpoint_uses_the_training_point_count(tmp_path):
     assert PoseEstimator.from_checkpoint(trained).num_points == 256
     assert PoseEstimator.from_checkpoint(trained, num_points=512).num_points == 512
     assert PoseEstimator.from_checkpoint(plain).num_points == 1028
+
+
+def test_warm_up_runs_the_network_and_changes_no_result(random_net: GPVNet, scene) -> None:
+    from gpv_pose_core.model.ops import gcn3d_kernels
+
+    est = PoseEstimator(random_net, precision="fp32", seed=3, num_points=128)
+    want = est.estimate_frame(scene.depth_m, scene.labels, K).poses
+    state = torch.get_rng_state()
+    seconds = est.warm_up(objects=3)
+    assert seconds > 0.0
+    assert torch.equal(torch.get_rng_state(), state)  # the caller's random state is untouched
+    got = est.estimate_frame(scene.depth_m, scene.labels, K).poses
+    assert [p.instance_label for p in got] == [p.instance_label for p in want]
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a.rotation, b.rotation)
+        np.testing.assert_array_equal(a.translation, b.translation)
+    if gcn3d_kernels.native_kernels() is not None:
+        assert gcn3d_kernels.native_kernels_status() == "ready"
+    unseeded = PoseEstimator(random_net, precision="fp32", num_points=128)
+    state = torch.get_rng_state()
+    unseeded.warm_up()
+    assert torch.equal(torch.get_rng_state(), state)

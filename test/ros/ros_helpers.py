@@ -3,7 +3,7 @@
 Stable API (the bag/replay/demo tests reuse it):
 
 - ``NodeProcess(params=None, params_file=None, remaps=None, node_name="gpv_pose",
-  namespace=None, log_path=None, env=None)``: ``.start()`` runs ``python -m
+  namespace=None, log_path=None, env=None, node_args=())``: ``.start()`` runs ``python -m
   gpv_pose_ros.node.pose_node
   --ros-args ...`` (``-p name:=value`` per entry of ``params``; lists/bools written as YAML;
   ``node_command(...)`` gives the same command line), ``.stop(timeout_s=15, sig=SIGTERM)`` sends
@@ -15,7 +15,8 @@ Stable API (the bag/replay/demo tests reuse it):
   in the test process with its own ``Context`` and a background executor thread. It publishes
   on those three topics (relative names take ``namespace``; match the node's remappings)
   and records everything the node publishes on ``~/poses``, ``~/pose``, ``~/markers``,
-  ``~/overlay`` and ``/diagnostics``. Main calls:
+  ``~/overlay``, ``/diagnostics`` and, where the message packages exist, ``~/detections`` and
+  ``/tf`` (``has_detections``, ``has_tf``). Main calls:
   ``wait_for_node(timeout_s, process=None, require_camera_info=True)`` (the node's input
   subscriptions are matched, i.e. the model is loaded; raises with the node's log if the
   process died), ``frame_messages(depth, instances, K, ...) -> (depth_msg, labels_msg,
@@ -110,9 +111,11 @@ def node_command(
     remaps: Mapping[str, str] | None = None,
     node_name: str = "gpv_pose",
     namespace: str | None = None,
+    node_args: Sequence[str] = (),
 ) -> list[str]:
-    """The command line that runs the node with these ROS arguments."""
-    cmd = [sys.executable, "-m", "gpv_pose_ros.node.pose_node", "--ros-args"]
+    """The command line that runs the node with these ROS arguments (``node_args``, e.g.
+    ``["--lifecycle"]``, go before ``--ros-args``)."""
+    cmd = [sys.executable, "-m", "gpv_pose_ros.node.pose_node", *node_args, "--ros-args"]
     cmd += ["-r", f"__node:={node_name}"]
     if namespace:
         cmd += ["-r", f"__ns:=/{namespace.lstrip('/')}"]
@@ -137,8 +140,9 @@ class NodeProcess:
         namespace: str | None = None,
         log_path: str | os.PathLike[str] | None = None,
         env: Mapping[str, str] | None = None,
+        node_args: Sequence[str] = (),
     ) -> None:
-        self.command = node_command(params, params_file, remaps, node_name, namespace)
+        self.command = node_command(params, params_file, remaps, node_name, namespace, node_args)
         self.node_name = node_name
         self.namespace = namespace or ""
         self._log_path = Path(log_path) if log_path else None
@@ -221,10 +225,17 @@ class FrameOutputs:
     markers: Any = None  # visualization_msgs/MarkerArray
     pose_stamped: list[Any] = field(default_factory=list)  # geometry_msgs/PoseStamped
     overlay: Any = None  # sensor_msgs/Image
+    detections: Any = None  # vision_msgs/Detection3DArray (when vision_msgs is installed)
+    transforms: list[Any] = field(default_factory=list)  # TransformStamped received on /tf
 
 
 def _msg_stamp_ns(msg: Any) -> int:
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    return stamp_of(msg.header)
+
+
+def stamp_of(header: Any) -> int:
+    """A header's stamp in nanoseconds."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
 class RosTestClient:
@@ -273,6 +284,25 @@ class RosTestClient:
             PoseStamped, f"{self.output_prefix}/pose", self._on("pose_stamped"), out_qos)
         self.node.create_subscription(
             DiagnosticArray, "/diagnostics", self._on_diagnostics, out_qos)
+        self.has_detections = self.has_tf = False
+        try:
+            from vision_msgs.msg import Detection3DArray
+
+            self.node.create_subscription(
+                Detection3DArray, f"{self.output_prefix}/detections", self._on("detections"),
+                out_qos)
+            self.has_detections = True
+        except ImportError:
+            pass
+        try:
+            from tf2_msgs.msg import TFMessage
+
+            tf_qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+            self.node.create_subscription(TFMessage, "/tf", self._on_tf, tf_qos)
+            self.has_tf = True
+        except ImportError:
+            pass
         self._overlay_sub = None
         self._image_type = Image
         self._out_qos = out_qos
@@ -317,6 +347,12 @@ class RosTestClient:
             return
         with self._lock:
             self._entry(_msg_stamp_ns(msg.markers[0])).markers = msg
+            self._lock.notify_all()
+
+    def _on_tf(self, msg: Any) -> None:
+        with self._lock:
+            for transform in msg.transforms:
+                self._entry(_msg_stamp_ns(transform)).transforms.append(transform)
             self._lock.notify_all()
 
     def _on_diagnostics(self, msg: Any) -> None:
@@ -399,10 +435,12 @@ class RosTestClient:
         return stamp_ns
 
     def wait_for_outputs(
-        self, stamp_ns: int, timeout_s: float = 30.0, need_pose_count: int | None = None
+        self, stamp_ns: int, timeout_s: float = 30.0, need_pose_count: int | None = None,
+        need_detections: bool = False, need_transforms: int = 0,
     ) -> FrameOutputs | None:
         """Wait until the PoseArray and MarkerArray of ``stamp_ns`` arrived (and, if given,
-        ``need_pose_count`` PoseStamped); None on timeout."""
+        ``need_pose_count`` PoseStamped, the Detection3DArray, ``need_transforms`` TF frames);
+        None on timeout."""
         deadline = time.monotonic() + timeout_s
         with self._lock:
             while True:
@@ -410,6 +448,8 @@ class RosTestClient:
                 if (
                     entry is not None and entry.poses is not None and entry.markers is not None
                     and (need_pose_count is None or len(entry.pose_stamped) >= need_pose_count)
+                    and (not need_detections or entry.detections is not None)
+                    and len(entry.transforms) >= need_transforms
                 ):
                     return entry
                 left = deadline - time.monotonic()

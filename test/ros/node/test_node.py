@@ -148,6 +148,61 @@ def test_poses_markers_and_headers_match_ground_truth(client, node):
     assert got == want
 
 
+def test_detections_and_tf_frames_match_the_poses(client, node):
+    if not (client.has_detections and client.has_tf):
+        pytest.skip("vision_msgs / tf2_msgs not built: run `make setup`")
+    depth, labels, means = _expected(OBJECTS)
+    stamp = client.publish_frame(depth, labels, K, frame_id="camera_depth_optical_frame")
+    out = client.wait_for_outputs(stamp, TIMEOUT_S, need_pose_count=3, need_detections=True,
+                                  need_transforms=3)
+    assert out is not None, node.log_text()[-3000:]
+    det = out.detections
+    assert det.header.frame_id == "camera_depth_optical_frame"
+    assert rh.stamp_of(det.header) == stamp
+    labels_sorted = sorted(o.label for o in OBJECTS)
+    assert [d.id for d in det.detections] == [str(lab) for lab in labels_sorted]
+    for d, pose, label in zip(det.detections, out.poses.poses, labels_sorted, strict=True):
+        category = category_by_id(label // 1000)
+        assert d.header == det.header
+        (hyp,) = d.results
+        assert hyp.hypothesis.class_id == category.name
+        # the known checkpoint's confidences are 0.9 (y) and 0.8 (x)
+        want = 0.9 if category.name in ("bottle", "bowl", "can") else (0.9 * 0.8) ** 0.5
+        assert hyp.hypothesis.score == pytest.approx(want, abs=1e-5)
+        assert hyp.pose.pose == pose and d.bbox.center == pose
+        assert hyp.pose.covariance[0] == -1.0 and not any(hyp.pose.covariance[1:])
+        size = np.array([d.bbox.size.x, d.bbox.size.y, d.bbox.size.z])
+        np.testing.assert_allclose(size, np.array(category.mean_size_m) + RESIDUAL_M, atol=1e-5)
+        _check_pose(hyp.pose.pose, means[label], label)
+    frames = {tf.child_frame_id: tf for tf in out.transforms}
+    assert sorted(frames) == ["bottle_1", "laptop_1", "mug_2"]
+    for pose, label in zip(out.poses.poses, labels_sorted, strict=True):
+        tf = frames[f"{category_by_id(label // 1000).name}_{label % 1000}"]
+        assert tf.header.frame_id == "camera_depth_optical_frame"
+        assert rh.stamp_of(tf.header) == stamp
+        got = [tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z]
+        np.testing.assert_allclose(got, [pose.position.x, pose.position.y, pose.position.z])
+        assert tf.transform.rotation == pose.orientation
+
+
+def test_frame_without_objects_gives_empty_detections_and_no_tf(client, node):
+    if not (client.has_detections and client.has_tf):
+        pytest.skip("vision_msgs / tf2_msgs not built: run `make setup`")
+    depth_mm, labels, _ = _expected(OBJECTS[:2])
+    stamp = client.publish_frame(np.zeros_like(depth_mm), labels, K)
+    out = client.wait_for_outputs(stamp, TIMEOUT_S, need_detections=True)
+    assert out is not None, node.log_text()[-3000:]
+    assert len(out.detections.detections) == 0 and len(out.poses.poses) == 0
+    # a bad message gives nothing at all for its stamp
+    depth_msg, labels_msg, info_msg, bad_stamp = client.frame_messages(depth_mm, labels, K)
+    depth_msg.encoding = "rgb8"
+    client.publish_messages(depth_msg, labels_msg, info_msg)
+    _assert_answers_good_frame(client, node)
+    time.sleep(0.5)
+    assert bad_stamp not in client.outputs
+    assert out.transforms == []
+
+
 def test_float_metre_depth_and_8bit_category_labels(client, node):
     depth_mm, labels16, means = _expected(OBJECTS[:2])
     depth_m = depth_mm.astype(np.float32) / 1000.0
@@ -339,6 +394,24 @@ def test_stale_frames_are_dropped_not_queued(client, node):
     dropped = int(values["frames_dropped_stale"])
     assert answered < len(stamps) and dropped >= 1
     assert "camera info" not in node.log_text()[-200:]
+
+
+def test_camera_info_without_images_is_reported_as_lost_images(client, node):
+    from msg_adapters import make_camera_info
+
+    before = _warning_count(client, "lost_depth_images")
+    info = make_camera_info(K, 640, 480)
+    deadline = time.monotonic() + 8.0
+    while time.monotonic() < deadline:  # camera info at 20 Hz, no images
+        info.header.stamp.sec, info.header.stamp.nanosec = divmod(rh.next_stamp_ns(), 10**9)
+        client.pub_info.publish(info)
+        time.sleep(0.05)
+    values = _wait_warning(client, node, "lost_depth_images", before)
+    text = values["last_warning/lost_depth_images"]
+    assert "FASTRTPS_DEFAULT_PROFILES_FILE" in text and "every process" in text.lower()
+    assert float(values["camera_info_rate_hz"]) > 5.0
+    assert "lost_depth_images" in node.log_text()
+    _assert_answers_good_frame(client, node)
 
 
 def test_sigterm_shuts_down_cleanly(client, node):
