@@ -121,6 +121,20 @@ class LiveResult:
         diags = [r for r in self.received if r.topic == DIAGNOSTICS_TOPIC]
         return cdr_to_message(diags[-1].raw, DIAGNOSTICS_TYPE) if diags else None
 
+    def diagnostics_while_streaming(self) -> Any:
+        """The last ``DiagnosticArray`` received while the node was answering (at or before
+        its last ``~/poses``), whose rates describe the replay; after the replay they fall to
+        0 as the node's rate window empties. Falls back to the first one after it, or None."""
+        from gpv_pose_ros.bags.bag_io import cdr_to_message
+
+        diags = [r for r in self.received if r.topic == DIAGNOSTICS_TOPIC]
+        answers = [r.mono_s for r in self.of_topic("poses")]
+        if not diags:
+            return None
+        during = [r for r in diags if answers and r.mono_s <= answers[-1]]
+        chosen = during[-1] if during else diags[0]
+        return cdr_to_message(chosen.raw, DIAGNOSTICS_TYPE)
+
     def write_bag(self, writer: Any) -> None:
         """Write the received messages into an open BagWriter at their receipt (wall) times."""
         for r in self.received:

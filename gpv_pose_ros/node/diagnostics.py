@@ -16,7 +16,22 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NodeStats", "StatsSnapshot", "WarningThrottle", "snapshot_to_diagnostics"]
+__all__ = [
+    "NodeStats",
+    "StatsSnapshot",
+    "WarningThrottle",
+    "snapshot_to_diagnostics",
+    "window_rate_hz",
+]
+
+
+def window_rate_hz(count: int, first_s: float | None, now_s: float, window_s: float) -> float:
+    """Events per second: ``count`` events in the last ``window_s`` seconds, divided by the
+    window, or by the time since the first event ever (``first_s``, at least 1 s) while that is
+    shorter, so a stream that started 2 s ago at 10 Hz reads 10 Hz, not 4."""
+    if first_s is None:
+        return count / window_s
+    return count / min(window_s, max(now_s - first_s, 1.0))
 
 
 class WarningThrottle:
@@ -40,7 +55,8 @@ class WarningThrottle:
 
 @dataclass(frozen=True)
 class StatsSnapshot:
-    """A consistent copy of the statistics (rates in Hz over the window, latencies in ms)."""
+    """A consistent copy of the statistics (rates in Hz over the window, see
+    :func:`window_rate_hz`; latencies in ms)."""
 
     window_s: float
     input_rate_hz: float
@@ -81,6 +97,8 @@ class NodeStats:
         self._estimator_ms: deque[float] = deque(maxlen=history)
         self._objects: deque[int] = deque(maxlen=history)
         self._warning_times: deque[tuple[float, str]] = deque()
+        self._first_input_s: float | None = None
+        self._first_processed_s: float | None = None
         self.frames_in = 0
         self.frames_processed = 0
         self.frames_dropped_stale = 0
@@ -103,6 +121,8 @@ class NodeStats:
         now = time.monotonic() if now_s is None else now_s
         with self._lock:
             self.frames_in += 1
+            if self._first_input_s is None:
+                self._first_input_s = now
             self._inputs.append(now)
             self._trim(now)
 
@@ -135,6 +155,8 @@ class NodeStats:
         now = time.monotonic() if now_s is None else now_s
         with self._lock:
             self.frames_processed += 1
+            if self._first_processed_s is None:
+                self._first_processed_s = now
             self._processed.append(now)
             self._latency_s.append(float(latency_s))
             if stamp_age_s is not None:
@@ -173,8 +195,10 @@ class NodeStats:
 
             return StatsSnapshot(
                 window_s=self.window_s,
-                input_rate_hz=len(self._inputs) / self.window_s,
-                processed_rate_hz=len(self._processed) / self.window_s,
+                input_rate_hz=window_rate_hz(
+                    len(self._inputs), self._first_input_s, now, self.window_s),
+                processed_rate_hz=window_rate_hz(
+                    len(self._processed), self._first_processed_s, now, self.window_s),
                 frames_in=self.frames_in,
                 frames_processed=self.frames_processed,
                 frames_dropped_stale=self.frames_dropped_stale,

@@ -15,6 +15,8 @@ import threading
 from collections import deque
 from dataclasses import dataclass
 
+from gpv_pose_ros.node.diagnostics import window_rate_hz
+
 __all__ = ["STREAMS", "InputMonitor", "InputProblem", "LOST_IMAGE_FIX"]
 
 #: The monitored inputs, by the node's topic names.
@@ -70,17 +72,11 @@ class InputMonitor:
                 q.popleft()
 
     def rates_hz(self, now_s: float) -> dict[str, float]:
-        """Messages per second of each stream over the window (over the time since its first
-        message, at least 1 s, while that is shorter than the window)."""
+        """Messages per second of each stream over the window (``window_rate_hz``)."""
         with self._lock:
             self._trim(now_s)
-            out = {}
-            for stream, q in self._times.items():
-                first = self._first.get(stream)
-                span = self.window_s if first is None else min(
-                    self.window_s, max(now_s - first, 1.0))
-                out[stream] = len(q) / span
-            return out
+            return {stream: window_rate_hz(len(q), self._first.get(stream), now_s, self.window_s)
+                    for stream, q in self._times.items()}
 
     def problems(self, now_s: float) -> list[InputProblem]:
         """The lost-image problems visible now (empty when the inputs look healthy)."""

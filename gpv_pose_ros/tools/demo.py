@@ -111,7 +111,7 @@ def save_overlays(received: Sequence[Any], out_dir: Path, count: int) -> list[Pa
 
 
 def diagnostics_text(diag: Any) -> str:
-    """One line of the node's last ``/diagnostics`` status (rates, drops, its own latency)."""
+    """One line of a ``/diagnostics`` status of the node (rates, drops, its own latency)."""
     if diag is None or not diag.status:
         return "node diagnostics: none received"
     values = {kv.key: kv.value for kv in diag.status[0].values}
@@ -199,7 +199,7 @@ def run_demo(
     echo(f"sent {len(live.published_stamps_ns)} frames at {rate_hz * rate_factor:g} Hz, "
          f"answered {len(answered)}; achieved output {fps:.1f} frames/s")
     echo(percentile_text(latency, "end-to-end latency (last input sent -> ~/poses received)"))
-    echo(diagnostics_text(live.last_diagnostics()))
+    echo(diagnostics_text(live.diagnostics_while_streaming()))
 
     out_bag = out_dir / "output_bag"
     with BagWriter(out_bag, overwrite=True) as writer:

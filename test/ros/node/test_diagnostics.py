@@ -58,6 +58,7 @@ def test_diagnostics_message_levels_and_keys():
     assert warn.status[0].level == DiagnosticStatus.WARN
     assert "bad_message" in warn.status[0].message
     assert values["warnings/bad_message"] == "1"
+
     assert "rgb16" in values["last_warning/bad_message"]
     # once the warning has left the window the level returns to OK, the counts stay
     later = snapshot_to_diagnostics(stats.snapshot(now_s=20.0), Time(), "/gpv_pose", "cpu",
@@ -66,3 +67,17 @@ def test_diagnostics_message_levels_and_keys():
     later_values = {kv.key: kv.value for kv in later.status[0].values}
     assert later_values["warnings/bad_message"] == "1"
     assert later_values["messages_unmatched"] == "7"
+
+
+def test_rates_right_after_start_count_over_the_time_seen():
+    stats = NodeStats(window_s=5.0)
+    for i in range(11):  # 5 Hz for 2 s
+        stats.record_input(now_s=50.0 + i * 0.2)
+        stats.record_processed(0.01, 1, now_s=50.0 + i * 0.2)
+    snap = stats.snapshot(now_s=52.0)
+    assert snap.input_rate_hz == snap.processed_rate_hz == 11 / 2.0
+    fresh = NodeStats(window_s=5.0)
+    fresh.record_input(now_s=50.0)
+    fresh.record_input(now_s=50.2)
+    assert fresh.snapshot(now_s=50.2).input_rate_hz == 2 / 1.0  # over at least 1 s
+    assert stats.snapshot(now_s=60.0).input_rate_hz == 0.0  # stopped: nothing in the window

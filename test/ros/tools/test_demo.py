@@ -96,6 +96,28 @@ def test_diagnostics_text():
     assert text.endswith("node warnings (latest per kind):\n  empty_mask: label 6001: 3 points")
 
 
+def test_diagnostics_while_streaming_picks_the_last_one_before_the_last_answer():
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from geometry_msgs.msg import PoseArray
+
+    from gpv_pose_ros.bags.replay_live import DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, LiveResult
+
+    def diag(name, mono_s):
+        raw = message_to_cdr(DiagnosticArray(status=[DiagnosticStatus(name=name)]))
+        return ReceivedMessage(DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, 0, mono_s, raw)
+
+    poses = [ReceivedMessage("/gpv_pose/poses", "geometry_msgs/msg/PoseArray", 0, s,
+                             message_to_cdr(PoseArray())) for s in (1.0, 2.0, 3.0)]
+    received = [diag("before", 0.5), poses[0], diag("during", 1.5), poses[1], diag("late", 2.9),
+                poses[2], diag("after", 4.0)]
+    result = LiveResult([], {}, received, 3.0, {})
+    assert result.diagnostics_while_streaming().status[0].name == "late"
+    assert result.last_diagnostics().status[0].name == "after"
+    only_after = LiveResult([], {}, [poses[0], diag("after", 4.0)], 1.0, {})
+    assert only_after.diagnostics_while_streaming().status[0].name == "after"
+    assert LiveResult([], {}, poses, 1.0, {}).diagnostics_while_streaming() is None
+
+
 def test_quick_demo_run(tmp_path):
     """The whole demo on 3 frames with a network of known outputs (rotation = identity)."""
     torch.manual_seed(0)
@@ -130,6 +152,8 @@ def test_quick_demo_run(tmp_path):
     assert counts["/gpv_pose/poses"] == summary["frames_answered"]
     assert counts["/gpv_pose/overlay"] >= 1 and counts["/diagnostics"] >= 1
     assert "node stopped (exit code 0)" in text
+    (diag_line,) = [s for s in lines if s.startswith("node diagnostics:")]
+    assert "input_rate_hz 0.00" not in diag_line and "processed_rate_hz 0.00" not in diag_line
 
 
 def test_demo_fails_clearly_when_the_node_dies(tmp_path):
