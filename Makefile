@@ -9,12 +9,14 @@ export ROS_DOMAIN_ID ?= $(shell python3 -c "import random; print(random.randint(
 
 setup: $(STAMP)
 
-$(STAMP): setup.py requirements.txt
+$(STAMP): setup.py requirements.txt $(shell find interfaces -type f 2>/dev/null)
 	python3 -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	# torch pinned first: the CPU build of 2.13.0 (other spellings may fetch a multi-GB CUDA build)
 	$(BIN)/pip install -q -r requirements.txt
 	$(BIN)/pip install -q -e '.[test]'
+	# vision_msgs / tf2_msgs have no Jazzy wheel: built from interfaces/ (a no-op once importable)
+	bash scripts/build_interfaces.sh $(VENV)
 	touch $(STAMP)
 
 demo: setup
