@@ -1,10 +1,39 @@
 """Setup for the gpv_pose ament_python package (colcon-buildable and pip-installable)."""
 
+import importlib.util
+import sys
 from glob import glob
+from pathlib import Path
 
-from setuptools import find_namespace_packages, setup
+from setuptools import Extension, find_namespace_packages, setup
 
 PACKAGE = "gpv_pose"
+NATIVE = "gpv_pose_core/model/ops/native"
+
+
+def _native_kernels() -> list[Extension]:
+    """One shared library of the C kernels per instruction-set level of this architecture
+    (``gpv_pose_core/model/ops/isa.py``, loaded by path: torch need not be installed yet).
+    They are plain C libraries loaded with ctypes, built like extensions so that pip, colcon and
+    editable installs all compile them; ``optional``: without a compiler the install still
+    succeeds and the kernels are compiled at first use, or torch runs instead."""
+    spec = importlib.util.spec_from_file_location(
+        "_gpv_isa", Path(__file__).parent / "gpv_pose_core/model/ops/isa.py")
+    isa = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = isa  # dataclasses look their module up there
+    spec.loader.exec_module(isa)
+    return [
+        Extension(
+            f"{NATIVE.replace('/', '.')}.{isa.library_stem(level)}",
+            sources=[f"{NATIVE}/gcn3d_kernels.c"],
+            extra_compile_args=[*isa.COMMON_FLAGS, *level.compile_flags],
+            extra_link_args=["-fopenmp"],
+            libraries=["m"],
+            optional=True,
+        )
+        for level in isa.levels_for()
+    ]
+
 
 setup(
     name=PACKAGE,
@@ -24,6 +53,7 @@ setup(
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
         (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
     ],
+    ext_modules=_native_kernels(),
     python_requires=">=3.10",
     install_requires=[
         "setuptools",

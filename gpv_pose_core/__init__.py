@@ -20,6 +20,9 @@ The rooms: ``model/`` (the network, its 3D-GCN operations and native kernels, ch
 packaged weights), ``training/``, ``evaluation/`` (NOCS metrics, dataset evaluation, the speed
 benchmark), ``data/`` (the NOCS reader, the synthetic generator). Names other than
 ``categories`` load on first use, so ``import gpv_pose_core.categories`` stays light.
+
+``GPV_POSE_ISA=generic|avx2|avx512|amx`` (set before the process starts) runs the native
+kernels, oneDNN and ATen at that instruction-set level (``model.ops.isa``).
 """
 
 from __future__ import annotations
@@ -28,6 +31,10 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from gpv_pose_core.categories import CATEGORIES, Category, category_by_id, category_by_name
+from gpv_pose_core.model.ops.isa import export_torch_limits
+
+# GPV_POSE_ISA also caps oneDNN and ATen; they read their variables at torch's first CPU op.
+export_torch_limits()
 
 if TYPE_CHECKING:
     from gpv_pose_core.estimator import FrameResult, ObjectPose, PoseEstimator
@@ -55,7 +62,22 @@ _LAZY = {
     "sample_object_points": "gpv_pose_core.sampling",
 }
 
-__all__ = ["CATEGORIES", "Category", "category_by_id", "category_by_name", *_LAZY]
+__all__ = [
+    "CATEGORIES",
+    "Category",
+    "CheckpointError",
+    "FrameResult",
+    "GPVNet",
+    "ObjectPose",
+    "PoseEstimator",
+    "category_by_id",
+    "category_by_name",
+    "load_network",
+    "read_metadata",
+    "recover_pose",
+    "sample_object_points",
+    "save_checkpoint",
+]
 __version__ = "0.1.0"
 
 

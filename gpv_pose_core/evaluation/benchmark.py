@@ -102,6 +102,7 @@ class VariantResult:
     max_size_diff_mm: float | None = None
     within_tolerance: bool | None = None
     tolerance_deg_mm: tuple[float, float] | None = None
+    isa: str = ""  # instruction-set level of the native kernels this row ran
 
 
 @dataclass
@@ -129,6 +130,7 @@ class BenchReport:
     num_points: int
     bf16_supported: bool
     native_kernels: str
+    isa: str = ""
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -202,7 +204,23 @@ def _native_status(dev: torch.device) -> str:
     if dev.type != "cpu":
         return "not used (device is not the CPU)"
     gcn3d_kernels.native_kernels()
-    return gcn3d_kernels.native_kernels_status()
+    info = gcn3d_kernels.native_kernels_info()
+    status = gcn3d_kernels.native_kernels_status()
+    if status == "ready" and info:
+        return f"ready, level {info['level']} ({info['how']})"
+    return status
+
+
+def isa_text() -> str:
+    """The instruction-set levels in use: native kernels, ATen, oneDNN's cap."""
+    info = gcn3d_kernels.native_kernels_info()
+    level = info.get("level", "none (torch path)")
+    capability = torch.backends.cpu.get_cpu_capability()
+    onednn = os.environ.get("ONEDNN_MAX_CPU_ISA", "uncapped")
+    mkl = os.environ.get("MKL_ENABLE_INSTRUCTIONS", "uncapped")
+    forced = os.environ.get("GPV_POSE_ISA", "")
+    return (f"native kernels {level}, ATen {capability}, oneDNN max ISA {onednn}, MKL {mkl}"
+            + (f" (GPV_POSE_ISA={forced})" if forced else ""))
 
 
 def report_device(dev: torch.device) -> str:
@@ -327,6 +345,7 @@ def run_bench(
         num_points=points_per_object,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
+        isa=isa_text(),
         load_average_start=_load_average(),
     )
     seed = 1234
@@ -352,6 +371,8 @@ def run_bench(
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
             median = statistics.median(wall)
             result = VariantResult(
+                isa=gcn3d_kernels.native_kernels_info().get("level", "torch")
+                if estimator.device.type == "cpu" else estimator.device.type,
                 variant=name,
                 precision=prec,
                 iterations=iters,
@@ -392,7 +413,8 @@ def _format_row(scene: SceneResult, v: VariantResult) -> str:
             verdict = "within" if v.within_tolerance else "OUTSIDE"
             acc += f" ({verdict} {v.tolerance_deg_mm[0]:g} deg / {v.tolerance_deg_mm[1]:g} mm)"
     return (
-        f"{scene.objects:>3} obj  {v.variant:<13} {v.ms_median:9.1f} ms median "
+        f"{scene.objects:>3} obj  {v.variant:<13} {'[' + v.isa + '/' + v.precision + ']':<14}"
+        f"{v.ms_median:9.1f} ms median "
         f"{v.ms_p95:9.1f} ms p95  {v.objects_per_s:7.1f} obj/s "
         f"(sampling {v.sampling_ms_median:.1f} ms, network {v.network_ms_median:.1f} ms){acc}"
     )
@@ -405,6 +427,7 @@ def format_report(report: BenchReport) -> str:
         f"device: {report.device}; weights: {report.weights}; "
         f"{report.num_points} points per object; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
+        f"instruction sets: {report.isa}",
         f"load average (1 min) at start / end: {report.load_average_start} / "
         f"{report.load_average_end}",
         f"torch threads: {report.torch_threads} (interop {report.torch_interop_threads}); "

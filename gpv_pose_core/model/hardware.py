@@ -2,7 +2,9 @@
 description; and the heap setting that keeps CPU inference from page-faulting every frame.
 
 Linux reads ``/proc/cpuinfo``; elsewhere the flag checks answer False. bf16 support also needs
-PyTorch's oneDNN (mkldnn) backend to report bf16 support.
+PyTorch's oneDNN (mkldnn) backend to report bf16 support. A level forced lower with
+``GPV_POSE_ISA`` (``ops.isa``) counts as what the CPU has: ``GPV_POSE_ISA=avx2`` on an AMX
+machine answers like an AVX2 machine.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from pathlib import Path
 
 import torch
 
+from gpv_pose_core.model.ops import isa
+
 __all__ = [
     "keep_freed_heap_memory",
     "heap_tuning_status",
@@ -24,6 +28,7 @@ __all__ = [
     "cpu_supports_amx_bf16",
     "cpu_supports_avx512",
     "cpu_description",
+    "isa_level",
 ]
 
 _CPUINFO = Path("/proc/cpuinfo")
@@ -39,11 +44,12 @@ def _read_cpuinfo() -> str:
 
 def cpu_flags() -> frozenset[str]:
     """The CPU feature flags of the first processor in ``/proc/cpuinfo`` (empty if unknown)."""
-    for line in _read_cpuinfo().splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):
-            return frozenset(value.split())
-    return frozenset()
+    return isa.cpu_flags(_read_cpuinfo())
+
+
+def isa_level() -> isa.IsaLevel:
+    """The instruction-set level this process runs (``isa.selected_level``)."""
+    return isa.selected_level(cpu_flags())
 
 
 def cpu_model_name() -> str:
@@ -73,15 +79,17 @@ def _mkldnn_bf16_supported() -> bool:
 
 
 def cpu_supports_amx_bf16() -> bool:
-    """True when the CPU has AMX tiles with bf16 (flags ``amx_bf16`` and ``amx_tile``) and
-    PyTorch's oneDNN backend reports bf16 support."""
+    """True when the CPU has AMX tiles with bf16 (flags ``amx_bf16`` and ``amx_tile``), the
+    selected level is ``amx`` and PyTorch's oneDNN backend reports bf16 support."""
     flags = cpu_flags()
-    return {"amx_bf16", "amx_tile"} <= flags and _mkldnn_bf16_supported()
+    return ({"amx_bf16", "amx_tile"} <= flags and isa_level().name == "amx"
+            and _mkldnn_bf16_supported())
 
 
 def cpu_supports_avx512() -> bool:
-    """True when the CPU reports AVX-512 Foundation (flag ``avx512f``)."""
-    return "avx512f" in cpu_flags()
+    """True when the CPU reports AVX-512 Foundation (flag ``avx512f``) and the selected level
+    uses it."""
+    return "avx512f" in cpu_flags() and isa_level().name in ("avx512", "amx")
 
 
 def cpu_description() -> str:
@@ -96,6 +104,9 @@ def cpu_description() -> str:
     except AttributeError:
         cores = os.cpu_count() or 1
     feature_text = ", ".join(feats) if feats else "no AVX-512/AMX"
+    forced = os.environ.get(isa.ISA_ENV)
+    if forced:
+        feature_text += f"; {isa.ISA_ENV}={forced}"
     return (
         f"{cpu_model_name()} ({cores} cores usable, torch threads {torch.get_num_threads()}, "
         f"{feature_text}; torch {torch.__version__})"

@@ -1,5 +1,6 @@
-"""A non-editable install (``pip install .``) carries the packaged model and the C sources,
-declares every folder it ships as a package, and runs from the installed copy."""
+"""A non-editable install (``pip install .``) carries the packaged model, the C sources and
+the kernels built for every instruction-set level, declares every folder it ships as a
+package, and runs from the installed copy without compiling anything at first use."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import torch
 import gpv_pose_core
 from gpv_pose_core import PoseEstimator
 from gpv_pose_core.model import checkpoints
-from gpv_pose_core.model.ops import gcn3d_kernels
+from gpv_pose_core.model.ops import gcn3d_kernels, isa
 assert pathlib.Path(gpv_pose_core.__file__).is_relative_to(sys.argv[1]), gpv_pose_core.__file__
 assert checkpoints.default_checkpoint_path().is_relative_to(sys.argv[1])
 est = PoseEstimator.from_checkpoint(precision="fp32")
@@ -29,7 +30,9 @@ torch.manual_seed(0)
 points = torch.randn(2, est.num_points, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.6])
 batch = est.estimate_points(points, torch.tensor([0, 4]))
 assert tuple(batch.rotation.shape) == (2, 3, 3), batch.rotation.shape
-print("native:", gcn3d_kernels.native_kernels_status())
+info = gcn3d_kernels.native_kernels_info()
+print("native:", gcn3d_kernels.native_kernels_status(), info.get("how"), info.get("level"))
+print("selected:", isa.selected_level().name)
 """
 
 
@@ -54,7 +57,13 @@ def test_install_has_model_and_native_sources(installed: tuple[Path, str]) -> No
     source = REPO / "gpv_pose_core" / "model" / "weights" / "gpv_pose_default.safetensors"
     if source.exists():
         assert weights.exists() and weights.stat().st_size == source.stat().st_size
-    assert (target / "gpv_pose_core" / "model" / "ops" / "native" / "gcn3d_kernels.c").exists()
+    native = target / "gpv_pose_core" / "model" / "ops" / "native"
+    assert (native / "gcn3d_kernels.c").exists()
+    if shutil.which("cc") or shutil.which("gcc"):  # built at install, one library per level
+        from gpv_pose_core.model.ops import isa
+
+        for level in isa.levels_for():
+            assert list(native.glob(f"{isa.library_stem(level)}*.so")), level.name
     for pkg in ("gpv_pose_core/training", "gpv_pose_core/evaluation", "gpv_pose_core/data/synth",
                 "msg_adapters", "gpv_pose_ros/node", "gpv_pose_ros/bags", "gpv_pose_ros/tools"):
         assert (target / pkg / "__init__.py").exists(), pkg
@@ -68,13 +77,15 @@ def test_install_declares_every_shipped_folder(installed: tuple[Path, str]) -> N
 
 def test_installed_copy_runs(installed: tuple[Path, str], tmp_path: Path) -> None:
     target, _ = installed
-    if not (REPO / "gpv_pose_core" / "model" / "weights" / "gpv_pose_default.safetensors").exists():
+    if not (REPO / "gpv_pose_core/model/weights/gpv_pose_default.safetensors").exists():
         pytest.skip("no packaged model in this checkout")
     env = dict(os.environ, PYTHONPATH=str(target), XDG_CACHE_HOME=str(tmp_path / "cache"))
     proc = subprocess.run([sys.executable, "-c", _RUN_INSTALLED, str(target)], cwd=tmp_path,
                           env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     if shutil.which("cc") or shutil.which("gcc"):
-        # the kernels were compiled from the installed C source, into the fresh cache
-        assert "native: ready" in proc.stdout, proc.stdout
-        assert any((tmp_path / "cache").rglob("*.so"))
+        # the installed library of this CPU's level runs; the first use compiled nothing
+        level = proc.stdout.split("selected:")[1].split()[0]
+        assert f"native: ready built at install {level}" in proc.stdout, proc.stdout
+        assert "not built at install" not in proc.stderr
+        assert not list((tmp_path / "cache").rglob("*.so"))

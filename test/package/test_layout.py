@@ -72,6 +72,7 @@ def test_public_api_from_short_paths() -> None:
 
     for name in gpv_pose_core.__all__:
         assert getattr(gpv_pose_core, name) is not None, name
+    assert set(gpv_pose_core._LAZY) <= set(gpv_pose_core.__all__)
     with pytest.raises(AttributeError, match="no attribute 'nothing_here'"):
         gpv_pose_core.nothing_here  # noqa: B018
 

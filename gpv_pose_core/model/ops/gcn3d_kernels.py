@@ -1,16 +1,21 @@
-"""Fast row kernels behind ``GPVNet.forward_pose``: small C loops compiled at first use, with
-dispatch to the torch references of ``reference`` wherever they do not apply.
+"""Fast row kernels behind ``GPVNet.forward_pose``: small C loops (``native/``), with dispatch
+to the torch references of ``reference`` wherever they do not apply.
 
-``native_kernels()`` builds the library once per process (system C compiler, ``-O3
--march=native``, OpenMP; cached under ``~/.cache/gpv_pose/kernels``) and returns None where
-that is impossible or disabled (``GPV_POSE_NATIVE_KERNELS=0``); every public function here
-then falls back to torch with the same results (to float rounding).
+The C source is compiled once per instruction-set level when the package is installed
+(``setup.py``; levels and flags in ``isa``). ``native_kernels()`` loads, once per process, the
+library of the level this CPU runs (``isa.selected_level``: the highest it has, or
+``GPV_POSE_ISA``); where that library was not built at install it compiles it with the system
+C compiler, saying so in a log line (cached under ``~/.cache/gpv_pose/kernels``). It returns
+None where that is impossible or disabled (``GPV_POSE_NATIVE_KERNELS=0``); every public
+function here then falls back to torch with the same results (to float rounding).
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import importlib.machinery
+import logging
 import os
 import platform
 import shutil
@@ -22,7 +27,9 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from gpv_pose_core.model.hardware import cpu_flags, cpu_model_name
+from gpv_pose_core.model import hardware
+from gpv_pose_core.model.hardware import cpu_flags
+from gpv_pose_core.model.ops import isa
 from gpv_pose_core.model.ops.reference import (
     cross_sq_dist,
     graph_conv_rows,
@@ -63,6 +70,8 @@ _NATIVE_SOURCE_PATH = Path(__file__).with_name("native") / "gcn3d_kernels.c"
 _native_lock = threading.Lock()
 _native_lib: ctypes.CDLL | None = None
 _native_state = "untried"  # "untried" | "ready" | reason it is unavailable
+_native_info: dict[str, str] = {}
+_log = logging.getLogger("gpv_pose")
 
 
 def _native_cache_dir() -> Path:
@@ -70,21 +79,9 @@ def _native_cache_dir() -> Path:
     return Path(base) / "gpv_pose" / "kernels"
 
 
-#: Compiler flag sets tried in order; the first that compiles is used. ``-march=native`` makes the
-#: build specific to this CPU (the cache key includes the CPU model and flags); 512-bit vectors
-#: are only preferred, so CPUs without AVX-512 still build with the first set.
-_FLAG_SETS = (
-    ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp"],
-    ["-O3", "-march=native", "-fopenmp"],
-    ["-O3", "-fopenmp"],
-    ["-O3"],
-)
-
-
 def _compile(source: str, compiler: str, flags: list[str], cache: Path) -> Path:
-    machine = cpu_model_name() + " ".join(sorted(cpu_flags())) + platform.machine()
     tag = hashlib.sha256(
-        (source + " ".join(flags) + compiler + machine).encode()
+        (source + " ".join(flags) + compiler + platform.machine()).encode()
     ).hexdigest()[:16]
     lib_path = cache / f"gcn3d_{tag}.so"
     if lib_path.is_file():
@@ -95,7 +92,7 @@ def _compile(source: str, compiler: str, flags: list[str], cache: Path) -> Path:
         with open(src, "w", encoding="utf-8") as fh:
             fh.write(source)
         proc = subprocess.run(
-            [compiler, *flags, "-shared", "-fPIC", "-std=c11", src, "-o", out, "-lm"],
+            [compiler, *flags, "-shared", src, "-o", out, "-lm"],
             capture_output=True,
             text=True,
             timeout=180,
@@ -107,7 +104,17 @@ def _compile(source: str, compiler: str, flags: list[str], cache: Path) -> Path:
     return lib_path
 
 
-def _build_native() -> ctypes.CDLL:
+def packaged_library(level: isa.IsaLevel) -> Path | None:
+    """The library of ``level`` built at install time (beside the C source), if present."""
+    folder = _NATIVE_SOURCE_PATH.parent
+    for suffix in (*importlib.machinery.EXTENSION_SUFFIXES, ".so"):
+        path = folder / f"{isa.library_stem(level)}{suffix}"
+        if path.is_file():
+            return path
+    return None
+
+
+def _compile_at_first_use(level: isa.IsaLevel) -> Path:
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
         raise OSError("no C compiler (cc/gcc) on PATH")
@@ -118,16 +125,40 @@ def _build_native() -> ctypes.CDLL:
         cache = Path(tempfile.gettempdir()) / "gpv_pose_kernels"
         cache.mkdir(parents=True, exist_ok=True)
     source = _NATIVE_SOURCE_PATH.read_text(encoding="utf-8")
+    flags = [*isa.COMMON_FLAGS, *level.compile_flags]
+    try:
+        return _compile(source, compiler, flags, cache)
+    except (OSError, subprocess.SubprocessError):
+        # e.g. a compiler without OpenMP: the kernels then run single-threaded
+        return _compile(source, compiler, [f for f in flags if f != "-fopenmp"], cache)
+
+
+def _build_native() -> ctypes.CDLL:
+    """Load the library of the selected level: the one built at install, else (with a log line)
+    compiled now into the cache; a level that is absent and cannot be compiled falls back to
+    the next lower one."""
+    global _native_info
+    chosen = hardware.isa_level()
     errors = []
     lib_path = None
-    for flags in _FLAG_SETS:
+    for level in isa.levels_up_to(chosen):
+        packaged = packaged_library(level)
+        if packaged is not None:
+            lib_path, how = packaged, "built at install"
+            break
+        _log.warning(
+            "gpv_pose: the %s native kernels were not built at install (pip install / colcon "
+            "build / make setup compile them); compiling them now (once, cached in %s)",
+            level.name, _native_cache_dir())
         try:
-            lib_path = _compile(source, compiler, flags, cache)
+            lib_path, how = _compile_at_first_use(level), "compiled at first use"
             break
         except (OSError, subprocess.SubprocessError) as err:
-            errors.append(str(err))
+            errors.append(f"{level.name}: {err}")
     if lib_path is None:
-        raise OSError(errors[-1])
+        raise OSError("; ".join(errors))
+    _native_info = {"level": level.name, "selected": chosen.name, "how": how,
+                    "path": str(lib_path)}
     lib = ctypes.CDLL(str(lib_path))
     i64, ptr, c_int = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
     lib.gpv_surface_rows.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, c_int]
@@ -179,6 +210,12 @@ def _build_native() -> ctypes.CDLL:
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
         fn.restype = None
     return lib
+
+
+def native_kernels_info() -> dict[str, str]:
+    """Which library runs: ``level`` (loaded), ``selected`` (asked for), ``how`` ("built at
+    install" | "compiled at first use"), ``path``; empty before the first use or without one."""
+    return dict(_native_info)
 
 
 def native_kernels_status() -> str:

@@ -19,7 +19,8 @@ from msg_adapters import make_camera_info  # noqa: E402
 pytestmark = pytest.mark.ros
 
 K = np.array([[591.0, 0.0, 322.5], [0.0, 590.0, 244.0], [0.0, 0.0, 1.0]])
-OBJECTS = [rh.FlatObject(1001, (100, 100, 160, 220), 0.8), rh.FlatObject(6002, (300, 250, 380, 320), 1.0)]
+OBJECTS = [rh.FlatObject(1001, (100, 100, 160, 220), 0.8),
+           rh.FlatObject(6002, (300, 250, 380, 320), 1.0)]
 ENCODINGS = ["16UC1", "32FC1", "mono16", "8UC1", "mono8", "rgb8", "bgr8", "16SC1", "32SC1",
              "64FC1", "bayer_rggb8", "", "nonsense", "16UC3", "8UC4"]
 MESSAGES = 150

@@ -17,7 +17,8 @@ import ros_helpers as rh  # noqa: E402
 pytestmark = pytest.mark.ros
 
 K = np.array([[591.0, 0.0, 322.5], [0.0, 590.0, 244.0], [0.0, 0.0, 1.0]])
-OBJECTS = [rh.FlatObject(1001, (100, 100, 160, 220), 0.8), rh.FlatObject(6002, (300, 250, 380, 320), 1.0)]
+OBJECTS = [rh.FlatObject(1001, (100, 100, 160, 220), 0.8),
+           rh.FlatObject(6002, (300, 250, 380, 320), 1.0)]
 TIMEOUT_S = 30.0
 
 

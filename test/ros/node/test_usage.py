@@ -29,7 +29,8 @@ def test_parse_node_args(argv, want):
     assert parse_node_args(argv) == want
 
 
-@pytest.mark.parametrize("argv", [["--bogus"], ["stray"], ["--ros-args", "-p", "a:=1", "--", "-x"]])
+@pytest.mark.parametrize(
+    "argv", [["--bogus"], ["stray"], ["--ros-args", "-p", "a:=1", "--", "-x"]])
 def test_unknown_arguments_are_errors(argv):
     with pytest.raises(UsageError):
         parse_node_args(argv)
