@@ -524,7 +524,7 @@ def run(args: argparse.Namespace) -> int:
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)
         return 1
-    print("\n".join(format_report(report).split("\n")[:4]))
+    print("\n".join(format_report(report).split("\n")[:5]))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report.to_json(), indent=2) + "\n")

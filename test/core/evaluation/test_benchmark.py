@@ -53,7 +53,12 @@ def test_bench_one_iteration_writes_consistent_json(tmp_path: Path, capsys) -> N
     assert data["cpu"] == hardware.cpu_description()
     assert data["weights"] in printed
     assert data["bf16_supported"] == hardware.cpu_supports_amx_bf16()
-    assert data["native_kernels"] == gcn3d_kernels.native_kernels_status()
+    status = gcn3d_kernels.native_kernels_status()
+    assert data["native_kernels"].startswith(status)
+    level = gcn3d_kernels.native_kernels_info().get("level")
+    if status == "ready":
+        assert f"level {level}" in data["native_kernels"]
+        assert f"native kernels {level}" in data["isa"] and "ATen" in data["isa"]
     assert data["load_average_start"] is None or data["load_average_start"] >= 0
     (scene,) = data["scenes"]
     assert scene["objects_requested"] == 1 and scene["objects"] == 1
@@ -61,6 +66,8 @@ def test_bench_one_iteration_writes_consistent_json(tmp_path: Path, capsys) -> N
     assert names == ["full_forward", "fast_fp32"]
     for v in scene["variants"]:
         assert v["iterations"] == 1
+        assert v["isa"] == (level or "torch") and v["precision"] == "fp32"
+        assert f"[{v['isa']}/fp32]" in printed
         assert v["ms_median"] > 0 and v["ms_p95"] >= v["ms_min"] > 0
         assert v["objects_per_s"] == pytest.approx(scene["objects"] / (v["ms_median"] / 1e3))
         assert v["network_ms_median"] <= v["ms_median"]
