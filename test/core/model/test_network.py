@@ -249,7 +249,7 @@ def test_forward_pose_bf16_close_to_fp32(amx_convs: bool, monkeypatch) -> None:
     """bf16 graph convolutions and the heads' first two layers with fp32 sums on AMX tiles
     where the native kernels have them, else conv_4 only as a torch bf16 product and the
     heads in torch bf16 products: both within 0.5 degrees and 2 mm of fp32."""
-    from gpv_pose_core.model.network import _fast_weights
+    from gpv_pose_core.model.fast_path import _fast_weights
     from gpv_pose_core.model.ops import gcn3d_kernels
 
     if not amx_convs:
