@@ -4,6 +4,9 @@ Layout (the widely used preprocessed layout of SPD / GPV-Pose; our synthetic dat
 
 - ``ROOT/camera.json`` with ``fx, fy, cx, cy, width, height`` (optional; when absent the CAMERA25
   intrinsics are used if the root path contains "CAMERA", else the REAL275 ones).
+- Optional per image ``PREFIX_camera.json`` (same keys; our synthetic data writes it when the
+  scenes draw their camera from several models): the camera of that image, preferred over
+  ``ROOT/camera.json``.
 - ``ROOT/train_list.txt`` / ``ROOT/test_list.txt``: one image prefix per line, relative to ROOT.
 - Per image ``PREFIX_depth.png`` (uint16 millimetres), ``PREFIX_mask.png`` (uint8 instance id per
   pixel, 255 background; for 3-channel files the last channel, as the NOCS tools read it) and
@@ -42,6 +45,7 @@ __all__ = [
     "NocsFrame",
     "safe_load_pickle",
     "read_intrinsics",
+    "read_frame_intrinsics",
     "list_frames",
     "load_frame",
     "load_detections",
@@ -117,17 +121,30 @@ def read_intrinsics(root: str | os.PathLike[str]) -> np.ndarray:
     root = Path(root)
     camera_file = root / "camera.json"
     if camera_file.exists():
-        try:
-            cam = json.loads(camera_file.read_text())
-            fx, fy, cx, cy = (float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise NocsDataError(
-                f"bad {camera_file}: {err!r}; it must be a JSON object with fx, fy, cx, cy"
-            ) from None
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return _camera_matrix(camera_file)
     if "CAMERA" in str(root.resolve()):
         return CAMERA25_K.copy()
     return REAL275_K.copy()
+
+
+def _camera_matrix(camera_file: Path) -> np.ndarray:
+    try:
+        cam = json.loads(camera_file.read_text())
+        fx, fy, cx, cy = (float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise NocsDataError(
+            f"bad {camera_file}: {err!r}; it must be a JSON object with fx, fy, cx, cy"
+        ) from None
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def read_frame_intrinsics(root: str | os.PathLike[str], prefix: str) -> np.ndarray:
+    """Camera matrix (3, 3) float64 of one image (pixels): ``ROOT/PREFIX_camera.json`` when
+    present, else :func:`read_intrinsics` of the root."""
+    camera_file = Path(f"{Path(root) / prefix}_camera.json")
+    if camera_file.exists():
+        return _camera_matrix(camera_file)
+    return read_intrinsics(root)
 
 
 def list_frames(root: str | os.PathLike[str], split: str) -> list[str]:
@@ -281,7 +298,8 @@ def load_frame(root: str | os.PathLike[str], prefix: str, *,
     Args:
         root: dataset root.
         prefix: image prefix relative to root (a line of the list file).
-        K: camera matrix to use; read with :func:`read_intrinsics` when None.
+        K: camera matrix to use; when None, the image's own ``PREFIX_camera.json`` or else the
+            root's (:func:`read_frame_intrinsics`). An explicit K wins over both.
 
     Raises:
         NocsDataError: a file is missing or corrupt, or the label is inconsistent.
@@ -345,7 +363,7 @@ def load_frame(root: str | os.PathLike[str], prefix: str, *,
         prefix=prefix,
         depth_mm=depth,
         mask=mask,
-        K=read_intrinsics(root) if K is None else np.asarray(K, dtype=np.float64),
+        K=read_frame_intrinsics(root, prefix) if K is None else np.asarray(K, dtype=np.float64),
         class_ids=class_ids,
         instance_ids=instance_ids,
         rotations=rotations,

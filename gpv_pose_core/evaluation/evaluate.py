@@ -10,7 +10,10 @@ Two modes:
   extents, ``pred_scores`` the mean of the two rotation confidences) and scores it.
 
 Both print the paper's Table 1 columns per category and the mean over categories, in percent.
-The trainer calls :func:`evaluate_dataset` directly.
+When some ground-truth mug has its handle hidden, two more rows follow (also in the JSON):
+``mug (handle visible)`` and ``mug (handle hidden)``, the mugs scored in two groups (see
+:func:`~gpv_pose_core.evaluation.nocs_metrics.mug_handle_summary`; the JSON rows carry their
+``num_gt``). They are not part of the mean. The trainer calls :func:`evaluate_dataset` directly.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from gpv_pose_core.evaluation.nocs_metrics import (
     ResultFormatError,
     compute_nocs_aps,
     make_result_entry,
+    mug_handle_summary,
     summarize,
 )
 
@@ -41,6 +45,7 @@ __all__ = [
     "find_detection_file",
     "format_table",
     "frame_result_entry",
+    "handle_rows",
     "instances_from_detections",
     "mask_bbox",
     "predict_dataset",
@@ -75,15 +80,20 @@ class _FrameEstimator(Protocol):
 
 
 def format_table(
-    summary: Mapping[str, Mapping[str, float]], num_gt: Sequence[int] | None = None
+    summary: Mapping[str, Mapping[str, float]],
+    num_gt: Sequence[int] | None = None,
+    extra_rows: Mapping[str, Mapping[str, float]] | None = None,
 ) -> str:
     """The Table 1 columns as fixed-width text, one row per category and the mean (percent).
 
     Args:
         summary: as returned by ``evaluate_results`` / ``summarize``.
         num_gt: optional (6,) ground-truth counts per category, shown as a last column.
+        extra_rows: optional rows printed after the mean (e.g. :func:`handle_rows`); their
+            ``num_gt`` entry fills the count column.
     """
-    header = f"{'category':<10}" + "".join(f"{title:>9}" for title in TABLE_COLUMNS.values())
+    width = max([10] + [len(name) + 1 for name in extra_rows or {}])
+    header = f"{'category':<{width}}" + "".join(f"{title:>9}" for title in TABLE_COLUMNS.values())
     if num_gt is not None:
         header += f"{'#gt':>7}"
     lines = [header]
@@ -94,11 +104,36 @@ def format_table(
             f"{'-':>9}" if _is_nan(values[key]) else f"{values[key]:>9.1f}"
             for key in TABLE_COLUMNS
         )
-        line = f"{name:<10}{cells}"
+        line = f"{name:<{width}}{cells}"
         if num_gt is not None:
             line += f"{int(num_gt[row]):>7}" if row < len(num_gt) else f"{int(sum(num_gt)):>7}"
         lines.append(line)
+    for name, values in (extra_rows or {}).items():
+        cells = "".join(
+            f"{'-':>9}" if _is_nan(values[key]) else f"{values[key]:>9.1f}"
+            for key in TABLE_COLUMNS
+        )
+        line = f"{name:<{width}}{cells}"
+        if num_gt is not None and "num_gt" in values:
+            line += f"{int(values['num_gt']):>7}"
+        lines.append(line)
     return "\n".join(lines)
+
+
+def handle_rows(
+    results: Sequence[Mapping[str, Any]], corrected_iou: bool = False
+) -> dict[str, dict[str, float]]:
+    """The ``mug (handle visible)`` / ``mug (handle hidden)`` rows, or {} when no ground-truth
+    mug has a hidden handle (then the first row is the mug row and the second is empty)."""
+    mug_id = next(c.id for c in CATEGORIES if c.name == "mug")
+    for entry in results:
+        ids = np.asarray(entry["gt_class_ids"]).reshape(-1)
+        handles = entry.get("gt_handle_visibility")
+        if handles is None:
+            continue
+        if (np.asarray(handles).reshape(-1)[ids == mug_id] == 0).any():
+            return mug_handle_summary(results, corrected_iou=corrected_iou)
+    return {}
 
 
 def _is_nan(value: float) -> bool:
@@ -106,10 +141,14 @@ def _is_nan(value: float) -> bool:
 
 
 def write_json(summary: Mapping[str, Mapping[str, float]], path: str | Path) -> Path:
-    """Write the summary as JSON ({"mean"/category: {key: percent}}); nan becomes null."""
+    """Write the summary as JSON ({"mean"/category: {key: percent}}); nan becomes null, an
+    integer count (``num_gt``) stays an integer."""
     path = Path(path)
     clean = {
-        name: {k: (None if _is_nan(float(v)) else float(v)) for k, v in values.items()}
+        name: {
+            k: (v if isinstance(v, int) else None if _is_nan(float(v)) else float(v))
+            for k, v in values.items()
+        }
         for name, values in summary.items()
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -126,17 +165,23 @@ def _print(text: str) -> None:
     print(text)
 
 
-def _report(evaluation: NocsEvaluation, json_path: str | None, plots_dir: str | None) -> None:
+def _report(
+    evaluation: NocsEvaluation,
+    json_path: str | None,
+    plots_dir: str | None,
+    results: Sequence[Mapping[str, Any]] = (),
+) -> None:
     summary = summarize(evaluation)
+    extra = handle_rows(results, corrected_iou=evaluation.corrected_iou)
     iou_mode = (
         "corrected IoU (per-axis camera-frame bounds; NOT comparable with published numbers)"
         if evaluation.corrected_iou
         else "NOCS reference IoU (per-corner bounds quirk, as published numbers)"
     )
     _print(f"NOCS average precision (%), 3D IoU: {iou_mode}")
-    _print(format_table(summary, evaluation.num_gt.tolist()))
+    _print(format_table(summary, evaluation.num_gt.tolist(), extra))
     if json_path:
-        print(f"wrote {write_json(summary, json_path)}")
+        print(f"wrote {write_json({**summary, **extra}, json_path)}")
     if plots_dir:
         from gpv_pose_core.evaluation.ap_plots import save_ap_plots
 
@@ -453,7 +498,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{len(results)} images of {args.data} ({args.split})")
             if args.out:
                 print(f"wrote {args.out}")
-        _report(evaluation, args.json, args.plots)
+        _report(evaluation, args.json, args.plots, results)
     except (ValueError, FileNotFoundError) as err:
         # ResultFormatError, NocsDataError, CheckpointError, EstimatorInputError are ValueErrors.
         print(f"gpv-pose eval: {err}", file=sys.stderr)

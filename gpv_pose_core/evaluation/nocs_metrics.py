@@ -44,6 +44,7 @@ __all__ = [
     "IOU_THRESHOLDS",
     "SHIFT_THRESHOLDS_CM",
     "METRIC_KEYS",
+    "MUG_HANDLE_ROWS",
     "NocsEvaluation",
     "ResultFormatError",
     "average_precision",
@@ -54,8 +55,10 @@ __all__ = [
     "make_result_entry",
     "match_by_iou",
     "match_by_pose",
+    "mug_handle_summary",
     "normalize_result_entry",
     "pose_errors",
+    "split_mugs_by_handle",
     "summarize",
 ]
 
@@ -714,3 +717,100 @@ def evaluate_results(
         see :func:`summarize`.
     """
     return summarize(compute_nocs_aps(results, corrected_iou=corrected_iou))
+
+
+# --------------------------------------------------------------------------------------------
+# Mugs by handle visibility
+# --------------------------------------------------------------------------------------------
+
+# Row names of the handle split, in (visible, hidden) order.
+MUG_HANDLE_ROWS = ("mug (handle visible)", "mug (handle hidden)")
+
+
+def _empty_like(entry: Mapping[str, Any]) -> dict[str, Any]:
+    return {
+        "gt_class_ids": np.zeros(0, np.int64),
+        "gt_RTs": np.zeros((0, 4, 4)),
+        "gt_scales": np.zeros((0, 3)),
+        "gt_handle_visibility": np.zeros(0, np.int64),
+        "pred_class_ids": np.zeros(0, np.int64),
+        "pred_RTs": np.zeros((0, 4, 4)),
+        "pred_scales": np.zeros((0, 3)),
+        "pred_scores": np.zeros(0),
+        **({"image_path": entry["image_path"]} if "image_path" in entry else {}),
+    }
+
+
+def split_mugs_by_handle(
+    results: Sequence[Mapping[str, Any]], corrected_iou: bool = False
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Two mug-only result lists: ground-truth mugs with the handle visible / hidden.
+
+    Every mug prediction goes with one ground-truth mug of its image: the one it overlaps most in
+    3D (IoU with the symmetry rule of that ground truth, ``corrected_iou`` as in the evaluation),
+    or, when it overlaps none, the one whose centre is nearest. In an image without ground-truth
+    mugs, mug predictions are false positives of both lists. Other categories are dropped.
+
+    Returns:
+        (visible, hidden): result lists in the format of :func:`make_result_entry` (one entry
+        per input image, possibly empty), to be scored by :func:`compute_nocs_aps`.
+    """
+    visible: list[dict[str, Any]] = []
+    hidden: list[dict[str, Any]] = []
+    for raw in results:
+        entry = normalize_result_entry(raw)
+        g_sel = entry["gt_class_ids"] == _MUG_ID
+        p_sel = entry["pred_class_ids"] == _MUG_ID
+        g_rts, g_scales = entry["gt_RTs"][g_sel], entry["gt_scales"][g_sel]
+        p_rts, p_scales = entry["pred_RTs"][p_sel], entry["pred_scales"][p_sel]
+        handle = entry["gt_handle_visibility"][g_sel] != 0
+        if len(g_rts) and len(p_rts):
+            overlaps = iou_3d(p_rts, p_scales, g_rts, g_scales, ~handle, corrected=corrected_iou)
+            distance = np.linalg.norm(p_rts[:, None, :3, 3] - g_rts[None, :, :3, 3], axis=-1)
+            owner = np.where(
+                overlaps.max(axis=1) > 0, overlaps.argmax(axis=1), distance.argmin(axis=1)
+            )
+            pred_group = handle[owner]
+        else:
+            pred_group = None  # no ground-truth mug: false positives of both lists
+        for group, out in ((True, visible), (False, hidden)):
+            part = _empty_like(entry)
+            g_keep = handle == group
+            p_keep = (
+                np.ones(len(p_rts), bool) if pred_group is None else pred_group == group
+            )
+            part.update(
+                gt_class_ids=np.full(int(g_keep.sum()), _MUG_ID, np.int64),
+                gt_RTs=g_rts[g_keep],
+                gt_scales=g_scales[g_keep],
+                gt_handle_visibility=np.full(int(g_keep.sum()), int(group), np.int64),
+                pred_class_ids=np.full(int(p_keep.sum()), _MUG_ID, np.int64),
+                pred_RTs=p_rts[p_keep],
+                pred_scales=p_scales[p_keep],
+                pred_scores=entry["pred_scores"][p_sel][p_keep],
+            )
+            out.append(part)
+    return visible, hidden
+
+
+def mug_handle_summary(
+    results: Sequence[Mapping[str, Any]], corrected_iou: bool = False
+) -> dict[str, dict[str, float]]:
+    """The Table 1 metrics (percent) of mugs split by handle visibility.
+
+    Returns:
+        {``"mug (handle visible)"``, ``"mug (handle hidden)"``: {the :data:`METRIC_KEYS`
+        (nan when the group has no ground truth), ``"num_gt"``: count of ground-truth mugs}},
+        scored by :func:`compute_nocs_aps` on the lists of :func:`split_mugs_by_handle` (a
+        hidden-handle mug is symmetric about y, as in the full evaluation).
+    """
+    mug = next(c for c in CATEGORIES if c.id == _MUG_ID)
+    rows: dict[str, dict[str, float]] = {}
+    for name, part in zip(
+        MUG_HANDLE_ROWS, split_mugs_by_handle(results, corrected_iou), strict=True
+    ):
+        evaluation = compute_nocs_aps(part, corrected_iou=corrected_iou)
+        values = dict(summarize(evaluation)[mug.name])
+        values["num_gt"] = int(evaluation.num_gt[mug.index])
+        rows[name] = values
+    return rows

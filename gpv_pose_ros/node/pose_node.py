@@ -153,8 +153,7 @@ class _PoseServing:
     """
 
     def _init_serving(self, estimator: PoseEstimator | None) -> None:
-        node: Any = self
-        self.params: NodeParams = declare_node_parameters(node)
+        self.params: NodeParams = declare_node_parameters(self)
         self._category_map = self.params.category_map
         self.stats = NodeStats()
         self.inputs = InputMonitor()
@@ -164,35 +163,34 @@ class _PoseServing:
         self._sync_lock = threading.Lock()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
-        self._entities: list[Any] = []
+        self._publishers: list[Any] = []
+        self._subscriptions: list[Any] = []
         self._serving = False
         self._detection_type, self._tf_type, self._to_detections, missing = _optional_outputs()
         if not self.params.publish_tf:
             self._tf_type = None
             missing = [m for m in missing if not m.startswith("/tf")]
         if missing:
-            node.get_logger().warning(
+            self.get_logger().warning(
                 "not publishing " + "; ".join(missing) + ": " + _MISSING_MESSAGES_HINT)
 
     # -- lifecycle steps -------------------------------------------------------------------
 
     def _configure(self) -> None:
         """Load the model (unless one was given) and run one warm-up forward."""
-        node: Any = self
         self.estimator = (self._given_estimator if self._given_estimator is not None
                           else self._load_estimator())
         seconds = self.estimator.warm_up()
-        node.get_logger().info(f"model loaded and warmed up ({seconds:.2f} s)")
+        self.get_logger().info(f"model loaded and warmed up ({seconds:.2f} s)")
 
     def _activate(self) -> None:
         """Create the publishers, the worker and (last) the subscriptions."""
-        node: Any = self
         if self.estimator is None:
             raise RuntimeError("activate before configure")
         self._sync = FrameSynchronizer(self.params.sync_slop_s, self.params.sync_queue_size)
         self._mailbox: LatestMailbox[tuple[SyncedFrame, float]] = LatestMailbox()
         self._stop.clear()
-        pub = node.create_publisher
+        pub = self.create_publisher
         self._pub_poses = pub(PoseArray, "~/poses", _OUTPUT_QOS_DEPTH)
         self._pub_pose = pub(PoseStamped, "~/pose", _OUTPUT_QOS_DEPTH)
         self._pub_markers = pub(MarkerArray, "~/markers", _OUTPUT_QOS_DEPTH)
@@ -201,9 +199,9 @@ class _PoseServing:
         self._pub_detections = (None if self._detection_type is None
                                 else pub(self._detection_type, "~/detections", _OUTPUT_QOS_DEPTH))
         self._pub_tf = None if self._tf_type is None else pub(self._tf_type, "/tf", _TF_QOS)
-        self._diagnostics_timer = node.create_timer(
+        self._diagnostics_timer = self.create_timer(
             self.params.diagnostics_period_s, self._publish_diagnostics)
-        self._entities = [p for p in (
+        self._publishers = [p for p in (
             self._pub_poses, self._pub_pose, self._pub_markers, self._pub_overlay,
             self._pub_diagnostics, self._pub_detections, self._pub_tf) if p is not None]
 
@@ -216,13 +214,13 @@ class _PoseServing:
             info_qos = QoSProfile(
                 history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        sub = node.create_subscription
+        sub = self.create_subscription
         self._sub_depth = sub(Image, "depth/image", self._on_depth, qos)
         self._sub_info = sub(CameraInfo, "depth/camera_info", self._on_camera_info, info_qos)
         self._sub_labels = sub(Image, "instances", self._on_labels, qos)
-        self._entities += [self._sub_depth, self._sub_info, self._sub_labels]
+        self._subscriptions = [self._sub_depth, self._sub_info, self._sub_labels]
         self._serving = True
-        node.get_logger().info(
+        self.get_logger().info(
             f"ready: model {self._model_description()}, {self.estimator.num_points} points per "
             f"object, device {self.estimator.device}, precision {self.estimator.precision}; "
             f"listening on {self._sub_depth.topic_name}, {self._sub_info.topic_name}, "
@@ -231,19 +229,16 @@ class _PoseServing:
 
     def _deactivate(self) -> None:
         """Stop serving: subscriptions first, then the worker, then the publishers."""
-        node: Any = self
         if not self._serving:
             return
         self._serving = False
-        subs = [self._sub_depth, self._sub_info, self._sub_labels]
-        for entity in subs:
-            node.destroy_subscription(entity)
+        for subscription in self._subscriptions:
+            self.destroy_subscription(subscription)
         self.stop_worker()
-        node.destroy_timer(self._diagnostics_timer)
-        for entity in self._entities:
-            if entity not in subs:
-                node.destroy_publisher(entity)
-        self._entities = []
+        self.destroy_timer(self._diagnostics_timer)
+        for publisher in self._publishers:
+            self.destroy_publisher(publisher)
+        self._publishers, self._subscriptions = [], []
 
     def _cleanup(self) -> None:
         """Free the model (a later configure loads it again)."""
@@ -285,8 +280,7 @@ class _PoseServing:
         """Count a problem of ``kind`` and log it, at most once per ``warning_throttle_s``."""
         self.stats.record_warning(kind, message)
         if self._throttle.allow(kind):
-            node: Any = self
-            node.get_logger().warning(f"[{kind}] {message}")
+            self.get_logger().warning(f"[{kind}] {message}")
 
     def _report_sync_problems(self, problems: list[SyncProblem]) -> None:
         for problem in problems:
@@ -332,7 +326,7 @@ class _PoseServing:
             try:
                 self._process(frame, arrival_s)
             except Exception as err:  # never let one frame kill the worker
-                if self._stop.is_set() or not rclpy.ok(context=self.context):  # type: ignore[attr-defined]
+                if self._stop.is_set() or not rclpy.ok(context=self.context):
                     return
                 self.stats.record_failed()
                 self.warn("internal_error", f"{type(err).__name__}: {err}")
@@ -406,14 +400,12 @@ class _PoseServing:
         if self.params.publish_overlay or self._pub_overlay.get_subscription_count() > 0:
             self._pub_overlay.publish(overlay_image_msg(depth, poses, K, header, depth_scale))
         now_s = time.monotonic()
-        node: Any = self
-        stamp_age_s = (node.get_clock().now().nanoseconds - frame.depth.stamp_ns) * 1e-9
+        stamp_age_s = (self.get_clock().now().nanoseconds - frame.depth.stamp_ns) * 1e-9
         self.stats.record_processed(
             now_s - arrival_s, len(poses), len(result.skipped), stamp_age_s, now_s,
             estimator_ms=result.timings_ms.get("total"))
 
     def _publish_diagnostics(self) -> None:
-        node: Any = self
         now_s = time.monotonic()
         for problem in self.inputs.problems(now_s):
             self.warn(problem.kind, problem.message)
@@ -426,7 +418,7 @@ class _PoseServing:
         estimator = self.estimator
         hardware = "none" if estimator is None else f"{estimator.device}/{estimator.precision}"
         msg = snapshot_to_diagnostics(
-            snap, node.get_clock().now().to_msg(), node.get_fully_qualified_name(), hardware,
+            snap, self.get_clock().now().to_msg(), self.get_fully_qualified_name(), hardware,
             extra_values=extra)
         self._pub_diagnostics.publish(msg)
 

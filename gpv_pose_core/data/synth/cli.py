@@ -3,15 +3,23 @@
 Train images use seeds ``S .. S+N-1`` and test images ``S+N .. S+N+M-1`` (disjoint), and the two
 splits draw their shape parameters from disjoint ranges (see
 :mod:`gpv_pose_core.data.synth.shapes`).
+
+Harder data (see :mod:`gpv_pose_core.data.synth.presets`): ``--hard`` switches on every effect
+(the ``hard`` test split: ``gpv-pose synth DATA_HARD --train 0 --test 300 --seed 91000 --hard``),
+``--effect NAME ...`` only the named ones; ``--cameras``, ``--tilt`` and ``--occluders`` set
+those effects by hand (applied after ``--hard`` / ``--effect``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 
+from gpv_pose_core.data.synth.cameras import ALL_CAMERA_PRESETS, CAMERA_PRESETS
 from gpv_pose_core.data.synth.nocs_writer import write_nocs_dataset
+from gpv_pose_core.data.synth.presets import EFFECTS, apply_effects, hard_scene_config
 from gpv_pose_core.data.synth.scene import SceneConfig
 from gpv_pose_core.data.synth.sensor_noise import SensorNoiseConfig
 from gpv_pose_core.data.synth.shapes import SynthError
@@ -64,7 +72,56 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "about 12 kB per object at 1024)",
     )
     parser.add_argument("--no-noise", action="store_true", help="clean depth (quantised only)")
+    parser.add_argument(
+        "--hard",
+        action="store_true",
+        help="switch on every data effect (" + ", ".join(EFFECTS) + "): the hard split",
+    )
+    parser.add_argument(
+        "--effect",
+        nargs="+",
+        default=[],
+        choices=sorted(EFFECTS),
+        metavar="NAME",
+        help="switch on single data effects: " + ", ".join(EFFECTS),
+    )
+    parser.add_argument(
+        "--cameras",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="draw each scene's camera from these presets ('all' = "
+        + ", ".join(CAMERA_PRESETS)
+        + ")",
+    )
+    parser.add_argument(
+        "--tilt", type=float, default=None, metavar="DEG", help="tilt objects by up to DEG"
+    )
+    parser.add_argument(
+        "--occluders",
+        type=float,
+        default=None,
+        metavar="P",
+        help="chance per object of an occluder between it and the camera",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _with_effects(config: SceneConfig, args: argparse.Namespace) -> SceneConfig:
+    """``config`` with ``--hard``, ``--effect``, ``--cameras``, ``--tilt``, ``--occluders``."""
+    if getattr(args, "hard", False):
+        config = hard_scene_config(config)
+    config = apply_effects(config, getattr(args, "effect", []) or [])
+    cameras = getattr(args, "cameras", None)
+    if cameras:
+        names = ALL_CAMERA_PRESETS if cameras == ["all"] else tuple(cameras)
+        config = dataclasses.replace(config, camera_presets=names)
+    if getattr(args, "tilt", None) is not None:
+        config = dataclasses.replace(config, tilt_max_deg=float(args.tilt), tilt_probability=1.0)
+    if getattr(args, "occluders", None) is not None:
+        config = dataclasses.replace(config, occluder_probability=float(args.occluders))
+    config.validate()
+    return config
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,6 +139,11 @@ def run(args: argparse.Namespace) -> int:
         model_points=max(0, args.model_points),
         noise=SensorNoiseConfig(enabled=not args.no_noise),
     )
+    try:
+        config = _with_effects(config, args)
+    except SynthError as err:
+        print(f"gpv-pose synth: {err}", file=sys.stderr)
+        return 2
     train_seeds, test_seeds = split_seeds(args.seed, args.train, args.test)
     try:
         for split, seeds in (("train", train_seeds), ("test", test_seeds)):

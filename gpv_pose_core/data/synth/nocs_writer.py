@@ -2,7 +2,10 @@
 
 Layout written under ROOT (contract 7):
 
-- ``camera.json``: {"fx", "fy", "cx", "cy", "width", "height"} of the scenes.
+- ``camera.json``: {"fx", "fy", "cx", "cy", "width", "height"} of the scenes. When the config
+  draws cameras per scene (``SceneConfig.camera_presets``) it also says ``"per_image_camera":
+  true`` and each image has ``PREFIX_camera.json`` ({"name", "fx", "fy", "cx", "cy", "width",
+  "height"}), which :func:`gpv_pose_core.data.nocs.load_frame` prefers.
 - ``{split}_list.txt``: one image prefix per line, ``{split}/scene_XXXX/YYYY`` (100 images per
   scene folder, numbered by the position of the seed in ``seeds``).
 - Per image: ``PREFIX_depth.png`` (uint16 mm), ``PREFIX_mask.png`` (uint8 instance id per pixel,
@@ -106,6 +109,12 @@ def _write_one(job: tuple[str, str, int, SceneConfig]) -> tuple[str, int, dict[s
     mask, label = scene_label(scene)
     _write_image(Path(f"{base}_depth.png"), scene.depth_mm)
     _write_image(Path(f"{base}_mask.png"), mask)
+    if config.camera_presets:
+        fx, fy, cx, cy = (float(v) for v in scene.K[[0, 1, 0, 1], [0, 1, 2, 2]])
+        height, width = scene.depth_mm.shape
+        camera = {"name": scene.camera_name, "fx": fx, "fy": fy, "cx": cx, "cy": cy,
+                  "width": width, "height": height}
+        Path(f"{base}_camera.json").write_text(json.dumps(camera) + "\n")
     with open(f"{base}_label.pkl", "wb") as f:
         pickle.dump(label, f, protocol=pickle.HIGHEST_PROTOCOL)
     models = {}
@@ -133,8 +142,16 @@ def _write_camera(root: Path, config: SceneConfig) -> None:
                 f"{path} holds other intrinsics ({existing}) than this config ({camera}); "
                 "write to a new root or use the same intrinsics"
             )
+        if bool(existing.get("per_image_camera", False)) != bool(config.camera_presets):
+            raise SynthError(
+                f"{path}: one split draws a camera per image and the other does not; "
+                "write to a new root"
+            )
         return
-    path.write_text(json.dumps(camera, indent=2) + "\n")
+    content: dict[str, object] = dict(camera)
+    if config.camera_presets:
+        content["per_image_camera"] = True
+    path.write_text(json.dumps(content, indent=2) + "\n")
 
 
 def _results(

@@ -10,6 +10,17 @@ Outputs are in the camera optical frame (x right, y down, z forward, metres):
 cylinder, see :mod:`gpv_pose_core.data.synth.shapes`). Labels follow the panoptic convention
 ``category_id * 1000 + instance_number`` (instance numbers 1, 2, ... per category), 0 =
 background, table and clutter.
+
+Harder scenes (all off by default; a default config draws exactly the scenes it drew before
+they existed): per-scene camera models from :mod:`gpv_pose_core.data.synth.cameras`
+(``camera_presets``), objects tilted from upright (``tilt_max_deg``), occluders between the
+camera and the objects (``occluder_probability``), segmenter-like mask errors (``mask_errors``,
+see :mod:`gpv_pose_core.data.synth.mask_errors`) and the optional sensor effects of
+:class:`SensorNoiseConfig`. Each of them draws from its own random stream (derived from the seed),
+so switching one on leaves the draws of the others unchanged; tilt and occluders do move the
+later placements (footprints change), camera presets change the image.
+``presets.hard_scene_config`` switches them all on. Ground truth stays exact: poses, sizes and the
+mug's handle visibility come from the rendered geometry, not from the perturbed masks.
 """
 
 from __future__ import annotations
@@ -21,17 +32,33 @@ import numpy as np
 import trimesh
 
 from gpv_pose_core.categories import UnknownCategoryError, category_by_id
+from gpv_pose_core.data.synth.cameras import CameraModel, camera_preset
+from gpv_pose_core.data.synth.mask_errors import MaskErrorConfig, MaskPerturbation, perturb_masks
 from gpv_pose_core.data.synth.render import render_scene
+from gpv_pose_core.data.synth.scene_effects import (
+    footprint_radius,
+    make_occluder,
+    resting_height,
+    tilt_rotation,
+)
 from gpv_pose_core.data.synth.sensor_noise import SensorNoiseConfig, apply_sensor_noise
-from gpv_pose_core.data.synth.shapes import SPLITS, SynthError, make_distractor, make_shape
+from gpv_pose_core.data.synth.shapes import (
+    SPLITS,
+    ShapeModel,
+    SynthError,
+    make_distractor,
+    make_shape,
+)
 
 __all__ = [
     "REAL275_INTRINSICS",
     "SceneConfig",
+    "SceneLayout",
     "SceneObject",
     "SyntheticScene",
     "generate_scene",
     "intrinsics_matrix",
+    "render_layout",
 ]
 
 REAL275_INTRINSICS = (591.0125, 590.16775, 322.525, 244.11084)  # fx, fy, cx, cy (640 x 480)
@@ -62,6 +89,15 @@ class SceneConfig:
         noise: the depth-sensor noise model.
         model_points: number of surface points of each model stored in ``SceneObject``
             (0 = none, else >= 7: the 6 extreme vertices plus surface samples).
+        camera_presets: names of :data:`~gpv_pose_core.data.synth.cameras.CAMERA_PRESETS`; when
+            given, each scene draws its camera (image size and intrinsics) uniformly from them
+            and ``width``, ``height`` and ``intrinsics`` are not used. () = those fields.
+        tilt_max_deg: objects are tilted from upright by up to this angle (degrees) about a
+            random axis in the table plane and rest on their lowest point. 0 = upright.
+        tilt_probability: share of the objects that are tilted when ``tilt_max_deg`` > 0.
+        occluder_probability: chance per labelled object that an unlabelled post or plank
+            stands between it and the camera (see ``scene_effects.make_occluder``).
+        mask_errors: segmenter-like errors of the labelled masks (exact masks by default).
     """
 
     split: str = "train"
@@ -82,6 +118,11 @@ class SceneConfig:
     mask_morph_px: tuple[int, int] = (0, 0)
     noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
     model_points: int = 1024
+    camera_presets: tuple[str, ...] = ()
+    tilt_max_deg: float = 0.0
+    tilt_probability: float = 1.0
+    occluder_probability: float = 0.0
+    mask_errors: MaskErrorConfig = field(default_factory=MaskErrorConfig)
 
     def validate(self) -> None:
         """Raise :class:`SynthError` when a field is out of range."""
@@ -115,6 +156,15 @@ class SceneConfig:
             raise SynthError(f"distance_m {self.distance_m} must be 0 < min <= max")
         if self.mask_morph_px[0] > self.mask_morph_px[1]:
             raise SynthError(f"mask_morph_px {self.mask_morph_px} must be (min, max)")
+        for name in self.camera_presets:
+            camera_preset(name)
+        if not 0.0 <= self.tilt_max_deg <= 60.0:
+            raise SynthError(f"tilt_max_deg {self.tilt_max_deg} must be in [0, 60]")
+        for name in ("tilt_probability", "occluder_probability"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise SynthError(f"{name} {getattr(self, name)} must be in [0, 1]")
+        self.mask_errors.validate()
+        self.noise.validate()
 
 
 @dataclass
@@ -131,6 +181,9 @@ class SceneObject:
         model_name: unique name of the procedural model.
         visible_pixels: number of labelled pixels in the exact (unmorphed) mask.
         model_points_m: (P, 3) float32 surface samples in the object frame, metres (or None).
+        tilt_deg: angle between the object's y axis and the table normal, degrees.
+        mask_perturbation: the segmenter-like errors drawn for its mask (None = exact mask,
+            ``SceneConfig.mask_errors`` off).
     """
 
     category_id: int
@@ -142,6 +195,8 @@ class SceneObject:
     model_name: str
     visible_pixels: int = 0
     model_points_m: np.ndarray | None = None
+    tilt_deg: float = 0.0
+    mask_perturbation: MaskPerturbation | None = None
 
 
 @dataclass
@@ -157,6 +212,9 @@ class SyntheticScene:
         split: "train" or "test".
         camera_to_world: (4, 4) float64 pose of the camera in the internal world frame
             (y up, table top at y = 0).
+        camera_name: the camera preset the scene was drawn with ("" = the config's own
+            ``width``, ``height`` and ``intrinsics``).
+        exact_instances: (H, W) int32 labels before mask errors (None when they are off).
     """
 
     depth_mm: np.ndarray
@@ -166,6 +224,31 @@ class SyntheticScene:
     seed: int = 0
     split: str = "train"
     camera_to_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    camera_name: str = ""
+    exact_instances: np.ndarray | None = None
+
+
+@dataclass
+class SceneLayout:
+    """A scene before rendering, in the internal world frame (y up, table top y = 0, metres).
+
+    Attributes:
+        camera_to_world: (3, 3) camera -> world rotation (columns: optical x, y, z in world).
+        camera_position: (3,) camera centre in the world frame.
+        camera: the camera model (image size and intrinsics).
+        shapes: the labelled objects' models (canonical frames).
+        poses: per shape (rotation (3, 3) object -> world, position (3,) of the box centre).
+        clutter: unlabelled meshes already in the world frame (distractors, occluders, table).
+        tilts_deg: per shape, the tilt from upright in degrees.
+    """
+
+    camera_to_world: np.ndarray
+    camera_position: np.ndarray
+    camera: CameraModel
+    shapes: list[ShapeModel]
+    poses: list[tuple[np.ndarray, np.ndarray]]
+    clutter: list[trimesh.Trimesh]
+    tilts_deg: list[float] = field(default_factory=list)
 
 
 def intrinsics_matrix(intrinsics: tuple[float, float, float, float]) -> np.ndarray:
@@ -273,6 +356,17 @@ def _model_points(
     return np.concatenate([np.asarray(sampled), extremes]).astype(np.float32)
 
 
+def _effect_rng(seed: int, split: str, stream: int) -> np.random.Generator:
+    """The random stream of one optional effect (0 camera, 1 tilt, 2 occluders, 3 masks)."""
+    return np.random.default_rng(
+        np.random.SeedSequence([int(seed), SPLITS.index(split), 1, stream])
+    )
+
+
+def _config_camera(config: SceneConfig) -> CameraModel:
+    return CameraModel("", config.width, config.height, *config.intrinsics)
+
+
 def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticScene:
     """Generate one random scene; a deterministic function of ``(seed, config)``.
 
@@ -292,7 +386,13 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
     if int(seed) < 0:
         raise SynthError(f"seed must be a non-negative integer, got {seed}")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), SPLITS.index(config.split)]))
-    K = intrinsics_matrix(config.intrinsics)
+    camera = _config_camera(config)
+    if config.camera_presets:
+        camera_rng = _effect_rng(seed, config.split, 0)
+        names = config.camera_presets
+        camera = camera_preset(names[int(camera_rng.integers(0, len(names)))])
+    tilt_rng = _effect_rng(seed, config.split, 1) if config.tilt_max_deg > 0 else None
+    occluder_rng = _effect_rng(seed, config.split, 2) if config.occluder_probability > 0 else None
 
     # Camera.
     distance = rng.uniform(*config.distance_m)
@@ -314,11 +414,23 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
     n_objects = int(rng.integers(config.objects_min, config.objects_max + 1))
     categories = rng.choice(np.asarray(config.categories), size=n_objects)
     placed: list[tuple[float, float, float]] = []
-    shapes, poses = [], []
+    shapes: list[ShapeModel] = []
+    poses: list[tuple[np.ndarray, np.ndarray]] = []
+    tilts: list[float] = []
     for category_id in categories:
         shape = make_shape(int(category_id), rng, config.split)
         yaw = rng.uniform(0.0, 2.0 * np.pi)
-        footprint = 0.5 * float(np.hypot(shape.size_m[0], shape.size_m[2]))
+        rotation = _rot_y(yaw)
+        tilt_deg = 0.0
+        if tilt_rng is not None and tilt_rng.uniform() < config.tilt_probability:
+            tilt, tilt_deg = tilt_rotation(tilt_rng, config.tilt_max_deg)
+            rotation = tilt @ rotation
+            vertices = np.asarray(shape.mesh.vertices)
+            footprint = footprint_radius(vertices, rotation)
+            height = resting_height(vertices, rotation)
+        else:
+            footprint = 0.5 * float(np.hypot(shape.size_m[0], shape.size_m[2]))
+            height = shape.size_m[1] / 2.0
         spot = None
         for grow in (1.0, 1.3, 1.7):
             spot = _place(rng, area * grow, footprint, placed, tries=20)
@@ -326,12 +438,13 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
                 break
         if spot is None:
             continue
-        centre = np.array([spot[0], shape.size_m[1] / 2.0, spot[1]])
+        centre = np.array([spot[0], height, spot[1]])
         if np.linalg.norm(centre - position) < footprint + 0.25:  # stay in sensor range
             continue
         placed.append((spot[0], spot[1], footprint))
         shapes.append(shape)
-        poses.append((_rot_y(yaw), centre))
+        poses.append((rotation, centre))
+        tilts.append(tilt_deg)
     meshes: list[trimesh.Trimesh] = []
     n_distractors = int(rng.integers(config.distractors_min, config.distractors_max + 1))
     for _ in range(n_distractors):
@@ -347,11 +460,75 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
         )
         mesh.apply_translation((spot[0], 0.0, spot[1]))
         meshes.append(mesh)
+    if occluder_rng is not None:
+        meshes += _occluders(occluder_rng, config, shapes, poses, placed, position)
     reach = max((float(np.hypot(x, z)) + r for x, z, r in placed), default=0.0)
     meshes += _table_meshes(rng, reach, azimuth)
+    layout = SceneLayout(cam_to_world, position, camera, shapes, poses, meshes, tilts)
+    mask_rng = _effect_rng(seed, config.split, 3) if config.mask_errors.active else None
+    return render_layout(layout, config, rng, mask_rng, seed=int(seed))
+
+
+def _occluders(
+    rng: np.random.Generator,
+    config: SceneConfig,
+    shapes: list[ShapeModel],
+    poses: list[tuple[np.ndarray, np.ndarray]],
+    placed: list[tuple[float, float, float]],
+    camera_position: np.ndarray,
+) -> list[trimesh.Trimesh]:
+    """Occluders in front of the objects (appends their footprints to ``placed``)."""
+    meshes = []
+    for shape, (rotation, centre) in zip(shapes, poses, strict=True):
+        if rng.uniform() >= config.occluder_probability:
+            continue
+        vertices = np.asarray(shape.mesh.vertices)
+        for _ in range(6):  # tries: it must not stand inside another object
+            made = make_occluder(
+                rng,
+                (float(centre[0]), float(centre[2])),
+                footprint_radius(vertices, rotation),
+                float(centre[1]),
+                camera_position,
+            )
+            if made is None:
+                break
+            mesh, (x, z, r) = made
+            if all(np.hypot(x - px, z - pz) >= r + pr + 0.003 for px, pz, pr in placed):
+                placed.append((x, z, r))
+                meshes.append(mesh)
+                break
+    return meshes
+
+
+def render_layout(
+    layout: SceneLayout,
+    config: SceneConfig,
+    rng: np.random.Generator,
+    mask_rng: np.random.Generator | None = None,
+    seed: int = 0,
+) -> SyntheticScene:
+    """Render a layout: depth with sensor noise, labels, ground truth in the camera frame.
+
+    Args:
+        layout: the scene (world frame).
+        config: labelling, masks, noise and model-point settings (its camera fields are not
+            used: the layout's camera is).
+        rng: random generator for model points, ``mask_morph_px`` and the sensor noise.
+        mask_rng: random generator for ``config.mask_errors`` (None = exact masks).
+        seed: recorded in the result.
+
+    Returns:
+        A :class:`SyntheticScene`.
+    """
+    camera = layout.camera
+    K = camera.matrix()
+    position = layout.camera_position
+    shapes, poses = layout.shapes, layout.poses
+    tilts = layout.tilts_deg or [0.0] * len(shapes)
 
     # One triangle soup in the camera frame; per-face owner (object index or -1) and handle flag.
-    world_to_cam = cam_to_world.T
+    world_to_cam = layout.camera_to_world.T
     vertex_blocks, face_blocks, owner_blocks, handle_blocks = [], [], [], []
     offset = 0
     for index, (shape, (rot, centre)) in enumerate(zip(shapes, poses, strict=True)):
@@ -361,14 +538,14 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
         owner_blocks.append(np.full(len(shape.mesh.faces), index))
         handle_blocks.append(shape.handle_faces)
         offset += len(shape.mesh.vertices)
-    for mesh in meshes:
+    for mesh in layout.clutter:
         vertex_blocks.append((np.asarray(mesh.vertices) - position) @ world_to_cam.T)
         face_blocks.append(np.asarray(mesh.faces) + offset)
         owner_blocks.append(np.full(len(mesh.faces), -1))
         handle_blocks.append(np.zeros(len(mesh.faces), dtype=bool))
         offset += len(mesh.vertices)
     render = render_scene(
-        np.concatenate(vertex_blocks), np.concatenate(face_blocks), K, config.width, config.height
+        np.concatenate(vertex_blocks), np.concatenate(face_blocks), K, camera.width, camera.height
     )
     hit = render.face_index >= 0
     owner = np.where(hit, np.concatenate(owner_blocks)[render.face_index], -1)
@@ -404,6 +581,7 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
                 model_name=shape.name,
                 visible_pixels=int(pixel_counts[index]),
                 model_points_m=points,
+                tilt_deg=float(tilts[index]),
             )
         )
     instances = label_of_owner[owner].astype(np.int32)
@@ -416,9 +594,19 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
             if obj.instance_label not in present:
                 obj.visible_pixels = 0
         objects = [o for o in objects if o.instance_label in present]
+    exact = None
+    if mask_rng is not None:
+        exact = instances
+        instances, drawn = perturb_masks(
+            instances, [o.instance_label for o in objects], mask_rng, config.mask_errors
+        )
+        present = set(np.unique(instances).tolist())
+        for obj in objects:
+            obj.mask_perturbation = drawn[obj.instance_label]
+        objects = [o for o in objects if o.instance_label in present]
     depth_mm = apply_sensor_noise(render.depth_m, render.cos_incidence, rng, config.noise)
     cam_pose = np.eye(4)
-    cam_pose[:3, :3] = cam_to_world
+    cam_pose[:3, :3] = layout.camera_to_world
     cam_pose[:3, 3] = position
     return SyntheticScene(
         depth_mm=depth_mm,
@@ -428,4 +616,6 @@ def generate_scene(seed: int, config: SceneConfig | None = None) -> SyntheticSce
         seed=int(seed),
         split=config.split,
         camera_to_world=cam_pose,
+        camera_name=camera.name,
+        exact_instances=exact,
     )
