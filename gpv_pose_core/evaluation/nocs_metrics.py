@@ -747,8 +747,9 @@ def split_mugs_by_handle(
     """Two mug-only result lists: ground-truth mugs with the handle visible / hidden.
 
     Every mug prediction goes with one ground-truth mug of its image: the one it overlaps most in
-    3D (IoU with the symmetry rule of that ground truth, ``corrected_iou`` as in the evaluation),
-    or, when it overlaps none, the one whose centre is nearest. In an image without ground-truth
+    3D when that IoU is at least 0.1 (the threshold for entering the pose matching; IoU with the
+    symmetry rule of that ground truth, ``corrected_iou`` as in the evaluation), else the one
+    whose centre is nearest. In an image without ground-truth
     mugs, mug predictions are false positives of both lists. Other categories are dropped.
 
     Returns:
@@ -768,7 +769,7 @@ def split_mugs_by_handle(
             overlaps = iou_3d(p_rts, p_scales, g_rts, g_scales, ~handle, corrected=corrected_iou)
             distance = np.linalg.norm(p_rts[:, None, :3, 3] - g_rts[None, :, :3, 3], axis=-1)
             owner = np.where(
-                overlaps.max(axis=1) > 0, overlaps.argmax(axis=1), distance.argmin(axis=1)
+                overlaps.max(axis=1) >= 0.1, overlaps.argmax(axis=1), distance.argmin(axis=1)
             )
             pred_group = handle[owner]
         else:

@@ -41,7 +41,7 @@ from gpv_pose_core.categories import (
     UnknownCategoryError,
     category_by_name,
 )
-from gpv_pose_core.data.nocs import NocsFrame, list_frames, load_frame, read_intrinsics
+from gpv_pose_core.data.nocs import NocsFrame, list_frames, load_frame
 from gpv_pose_core.training.augment import AugmentConfig, augment
 
 __all__ = [
@@ -156,12 +156,12 @@ def _frame_rng(seed: int, frame_index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(frame_index)])
 
 
-def _sample_frame(root: Path, prefix: str, frame_index: int, K: np.ndarray, num_points: int,
+def _sample_frame(root: Path, prefix: str, frame_index: int, num_points: int,
                   min_points: int, seed: int
                   ) -> tuple[list[tuple[int, np.ndarray]], int, NocsFrame]:
     from gpv_pose_core.sampling import SamplingError, depth_to_metres, sample_object_points
 
-    frame = load_frame(root, prefix, K=K)
+    frame = load_frame(root, prefix)  # the image's own camera (PREFIX_camera.json) or the root's
     depth_m = depth_to_metres(frame.depth_mm)
     rng = _frame_rng(seed, frame_index)
     sampled: list[tuple[int, np.ndarray]] = []
@@ -178,16 +178,16 @@ def _sample_frame(root: Path, prefix: str, frame_index: int, K: np.ndarray, num_
 
 
 class _FrameJobs(Dataset):
-    def __init__(self, root: Path, prefixes: Sequence[str], K: np.ndarray, num_points: int,
+    def __init__(self, root: Path, prefixes: Sequence[str], num_points: int,
                  min_points: int, seed: int) -> None:
-        self.root, self.prefixes, self.K = root, list(prefixes), K
+        self.root, self.prefixes = root, list(prefixes)
         self.num_points, self.min_points, self.seed = num_points, min_points, seed
 
     def __len__(self) -> int:
         return len(self.prefixes)
 
     def __getitem__(self, index: int) -> dict:
-        sampled, skipped, frame = _sample_frame(self.root, self.prefixes[index], index, self.K,
+        sampled, skipped, frame = _sample_frame(self.root, self.prefixes[index], index,
                                                 self.num_points, self.min_points, self.seed)
         keep = [i for i, _ in sampled]
         return {
@@ -230,7 +230,7 @@ def extract_object_samples(root: str | os.PathLike[str], split: str = "train",
         prefixes = prefixes[:max_frames]
     if not prefixes:
         raise TrainDataError(f"{root}/{split}_list.txt lists no frames")
-    jobs = _FrameJobs(root, prefixes, read_intrinsics(root), cache_points, min_points, seed)
+    jobs = _FrameJobs(root, prefixes, cache_points, min_points, seed)
     loader = DataLoader(jobs, batch_size=None, shuffle=False, num_workers=num_workers,
                         generator=torch.Generator().manual_seed(seed))
     items = iter(loader)
@@ -314,7 +314,6 @@ class FrameObjectSource:
                  min_points: int = 50) -> None:
         self.root = Path(root)
         self.samples = samples
-        self.K = read_intrinsics(self.root)
         self.min_points = min_points
 
     def points(self, index: int, num_points: int, rng: np.random.Generator) -> np.ndarray:
@@ -322,7 +321,7 @@ class FrameObjectSource:
         from gpv_pose_core.sampling import depth_to_metres, sample_object_points
 
         prefix = self.samples.prefixes[int(self.samples.frame_index[index])]
-        frame = load_frame(self.root, prefix, K=self.K)
+        frame = load_frame(self.root, prefix)
         mask = frame.object_mask(int(self.samples.object_index[index]))
         return sample_object_points(depth_to_metres(frame.depth_mm), mask, frame.K,
                                     num_points=num_points, min_points=self.min_points, rng=rng)

@@ -308,3 +308,44 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     metrics = json.loads((tmp_path / "m.json").read_text())
     assert set(metrics["mean"]) == TABLE1_KEYS
     assert metrics["mean"] == pytest.approx(evaluate_results(results)["mean"])
+
+
+def test_cli_reports_mugs_by_handle_visibility(tmp_path, capsys):
+    """Image 0: a visible-handle mug predicted exactly; image 1: a hidden-handle mug predicted
+    36 deg about y off (right: symmetric) and a visible one predicted 36 deg off (wrong)."""
+    mug = category_by_name("mug")
+    size = np.array(mug.mean_size_m)
+    t = np.array([[0.0, 0.0, 0.8], [0.3, 0.0, 0.9]])
+    gt = np.tile(np.eye(4), (2, 1, 1))
+    gt[:, :3, 3] = t
+    spun = gt.copy()
+    spun[:, :3, :3] = _rot_y(36.0)
+    results = [
+        make_result_entry([6], gt[:1], size[None], [1], [6], gt[:1], size[None], [0.9]),
+        make_result_entry(
+            [6, 6], gt, np.stack([size, size]), [0, 1], [6, 6], spun, np.stack([size, size]),
+            [0.8, 0.7],
+        ),
+    ]
+    rows = ev.handle_rows(results)
+    assert list(rows) == ["mug (handle visible)", "mug (handle hidden)"]
+    assert rows["mug (handle visible)"]["num_gt"] == 2
+    assert rows["mug (handle hidden)"]["num_gt"] == 1
+    assert rows["mug (handle hidden)"]["5deg2cm"] == pytest.approx(100.0)
+    assert rows["mug (handle visible)"]["5deg2cm"] == pytest.approx(50.0)
+    pkl = save_results(tmp_path / "res.pkl", results)
+    out_json = tmp_path / "m.json"
+    assert cli_main(["eval", "--results", str(pkl), "--json", str(out_json)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    visible_line = next(line for line in printed if line.startswith("mug (handle visible)"))
+    hidden_line = next(line for line in printed if line.startswith("mug (handle hidden)"))
+    assert visible_line.split()[-1] == "2" and hidden_line.split()[-1] == "1"
+    assert float(hidden_line.split()[3 + 3]) == pytest.approx(100.0)  # the 5°2cm column
+    metrics = json.loads(out_json.read_text())
+    assert metrics["mug (handle hidden)"]["num_gt"] == 1
+    assert metrics["mug (handle visible)"]["5deg2cm"] == pytest.approx(50.0)
+    assert set(metrics["mug (handle hidden)"]) == TABLE1_KEYS | {"num_gt"}
+    # The mean stays the mean over the six categories.
+    assert metrics["mean"] == pytest.approx(evaluate_results(results)["mean"], nan_ok=True)
+    # Without a hidden-handle mug there are no extra rows.
+    assert ev.handle_rows(results[:1]) == {}

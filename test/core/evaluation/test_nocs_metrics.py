@@ -366,3 +366,73 @@ def test_missing_handle_visibility_counts_as_visible():
     entry = _entry([(MUG, _rt(np.eye(3), T0), SIZE)], [])
     del entry["gt_handle_visibility"]
     assert nm.normalize_result_entry(entry)["gt_handle_visibility"].tolist() == [1]
+
+
+# ------------------------------------------------------------------- mugs by handle visibility
+
+
+def _handle_results():
+    """Two images with mugs: C (visible, exact), D (visible, 36 deg about y off), A (hidden,
+    36 deg about y off: right under symmetry), B (hidden, its prediction turned 90 deg about
+    x: wrong even for a symmetric mug), plus an
+    image whose only mug is a false positive next to a camera."""
+    a, b, c, d = T0, T0 + [0.3, 0, 0], T0 + [-0.3, 0, 0.1], T0 + [0, 0.3, 0.2]
+    spun = _rot_y(36)
+    return [
+        _entry(
+            [(MUG, _rt(np.eye(3), c), SIZE), (MUG, _rt(np.eye(3), a), SIZE), (CAMERA,
+              _rt(np.eye(3), d), SIZE)],
+            [(MUG, _rt(spun, a), SIZE, 0.9), (MUG, _rt(np.eye(3), c), SIZE, 0.7),
+             (CAMERA, _rt(np.eye(3), d), SIZE, 0.5)],
+            [1, 0, 1],
+        ),
+        _entry(
+            [(MUG, _rt(np.eye(3), b), SIZE), (MUG, _rt(np.eye(3), d), SIZE)],
+            [(MUG, _rt(_rot_x(90), b), SIZE, 0.8),
+             (MUG, _rt(spun, d), SIZE, 0.6)],
+            [0, 1],
+        ),
+        _entry([(CAMERA, _rt(np.eye(3), a), SIZE)], [(MUG, _rt(np.eye(3), b), SIZE, 0.05)]),
+    ]
+
+
+def test_split_mugs_by_handle_assigns_predictions_to_their_ground_truth():
+    visible, hidden = nm.split_mugs_by_handle(_handle_results())
+    assert [len(e["gt_class_ids"]) for e in visible] == [1, 1, 0]
+    assert [len(e["gt_class_ids"]) for e in hidden] == [1, 1, 0]
+    # Scores tell the predictions apart: A's (0.9) and the far one next to B (0.8) are hidden.
+    def scores(entries):
+        return [[round(float(x), 4) for x in e["pred_scores"]] for e in entries]
+
+    assert scores(hidden) == [[0.9], [0.8], [0.05]]
+    assert scores(visible) == [[0.7], [0.6], [0.05]]
+    assert all((e["gt_handle_visibility"] == 0).all() for e in hidden)
+    assert all(set(e["gt_class_ids"].tolist()) <= {MUG} for e in visible + hidden)
+
+
+def test_mug_handle_summary_by_hand():
+    rows = nm.mug_handle_summary(_handle_results())
+    assert list(rows) == list(nm.MUG_HANDLE_ROWS)
+    vis, hid = rows["mug (handle visible)"], rows["mug (handle hidden)"]
+    assert vis["num_gt"] == 2 and hid["num_gt"] == 2
+    # Hidden: A right (symmetric about y, 0.9), B wrong (0.8: turned about x); the 0.05 false
+    # positive ranks last. Recall 1/2 at precision 1: AP 50 %.
+    assert hid["iou75"] == pytest.approx(50.0)
+    assert hid["5deg2cm"] == pytest.approx(50.0)
+    assert hid["10deg10cm"] == pytest.approx(50.0)
+    # Visible: C exact (0.7), D 36 deg off (0.6, no spin search for a visible handle).
+    assert vis["5deg2cm"] == pytest.approx(50.0)
+    assert vis["10deg10cm"] == pytest.approx(50.0)
+    assert vis["iou25"] == pytest.approx(100.0)
+    # The full evaluation's mug row mixes both groups: 0.9 A right, 0.8 B wrong, 0.7 C right,
+    # 0.6 D wrong at 5 degrees, over 4 mugs: 1/4 * 1 + 1/4 * 2/3.
+    full = nm.evaluate_results(_handle_results())["mug"]
+    assert full["5deg2cm"] == pytest.approx(100.0 * (0.25 + 0.25 * 2.0 / 3.0))
+
+
+def test_mug_handle_summary_without_hidden_mugs_has_an_empty_hidden_row():
+    entry = _entry([(MUG, _rt(np.eye(3), T0), SIZE)], [(MUG, _rt(np.eye(3), T0), SIZE, 0.5)])
+    rows = nm.mug_handle_summary([entry])
+    assert rows["mug (handle visible)"]["10deg5cm"] == pytest.approx(100.0)
+    assert rows["mug (handle hidden)"]["num_gt"] == 0
+    assert math.isnan(rows["mug (handle hidden)"]["10deg5cm"])

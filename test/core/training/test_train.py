@@ -96,6 +96,28 @@ def test_extracted_samples_match_the_rendered_geometry(tmp_path):
     np.testing.assert_array_equal(samples.category_index[1::2], [2, 2, 2])
 
 
+def test_samples_use_each_images_own_camera(tmp_path):
+    """A frame with its own PREFIX_camera.json (mixed-camera synthetic data) is back-projected
+    with that camera, not the root's."""
+    import json
+
+    prefixes = _dataset(tmp_path)
+    # Frame 1's pixels are the same as frame 0's for the second box (same place in every
+    # frame); declaring twice the focal length for frame 1 must halve its points' x and y.
+    fx = 2 * FX
+    (tmp_path / f"{prefixes[1]}_camera.json").write_text(
+        json.dumps({"fx": fx, "fy": fx, "cx": CX, "cy": CY, "width": 64, "height": 48}))
+    samples = extract_object_samples(tmp_path, "train", cache_points=200, min_points=20)
+    second = samples.category_index == 2
+    root_pts = samples.points[second & (samples.frame_index == 0)][0]
+    own_pts = samples.points[second & (samples.frame_index == 1)][0]
+    np.testing.assert_allclose(own_pts[:, 2], root_pts[:, 2].mean(), atol=1e-3)
+    scaled = own_pts[:, :2] * fx / FX  # back to the root camera's geometry
+    lo, hi = root_pts[:, :2].min(axis=0), root_pts[:, :2].max(axis=0)
+    assert np.all((scaled >= lo - 1e-3) & (scaled <= hi + 1e-3))
+    assert own_pts[:, 0].max() < 0.75 * root_pts[:, 0].max()
+
+
 def test_cache_round_trip_and_staleness(tmp_path):
     _dataset(tmp_path / "data")
     cache = tmp_path / "cache.npz"
