@@ -8,7 +8,7 @@
     # "" = the packaged default model (gpv_pose_core/model/weights/gpv_pose_default.safetensors).
     checkpoint: ""
     device: "cpu"              # torch device, e.g. "cpu" or "cuda:0"
-    precision: "auto"          # auto | fp32 | bf16 (auto: bf16 on CPUs with AMX / capable GPUs)
+    precision: "auto"          # auto | fp32 | bf16 | int8 (auto: bf16 on CPUs with AMX / capable GPUs)
     num_points: 0              # points per object mask; 0 = as the checkpoint was trained
     min_valid_points: 50       # masks with fewer valid depth pixels are skipped with a warning
     max_objects: 0             # most objects per frame (largest masks first); 0 = no limit

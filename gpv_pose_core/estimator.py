@@ -20,8 +20,9 @@ category) skip that object with a reason (``FrameResult.skipped``); frame-level 
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
-without AMX it still works, only slower); ``"auto"`` = bf16 on CUDA devices that support it
-and on CPUs where ``gpv_pose_core.model.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise.
+without AMX it still works, only slower); ``"int8"`` (the heads' per-point layers in int8 on
+the native kernels, ``GPVNet`` only); ``"auto"`` = bf16 on CUDA devices that support it and on
+CPUs where ``gpv_pose_core.model.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise.
 Importing this module changes no global torch setting; ``num_threads`` sets
 ``torch.set_num_threads`` only when given.
 """
@@ -80,7 +81,7 @@ __all__ = [
 
 #: ``label = category_id * LABEL_CATEGORY_FACTOR + instance_number``.
 LABEL_CATEGORY_FACTOR = 1000
-Precision = Literal["fp32", "bf16", "auto"]
+Precision = Literal["fp32", "bf16", "int8", "auto"]
 _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 
 
@@ -176,10 +177,14 @@ class _FloatPose(NamedTuple):
     size_residual: Tensor
 
 
-def resolve_precision(precision: str, device: torch.device) -> Literal["fp32", "bf16"]:
-    """Turn ``"fp32" | "bf16" | "auto"`` into the precision used on ``device`` (module doc)."""
-    if precision not in ("fp32", "bf16", "auto"):
-        raise EstimatorInputError(f"precision must be 'fp32', 'bf16' or 'auto', got {precision!r}")
+def resolve_precision(
+    precision: str, device: torch.device
+) -> Literal["fp32", "bf16", "int8"]:
+    """Turn ``"fp32" | "bf16" | "int8" | "auto"`` into the precision used on ``device`` (module
+    doc)."""
+    if precision not in ("fp32", "bf16", "int8", "auto"):
+        raise EstimatorInputError(
+            f"precision must be 'fp32', 'bf16', 'int8' or 'auto', got {precision!r}")
     if precision != "auto":
         return precision  # type: ignore[return-value]
     if device.type == "cuda":
@@ -271,6 +276,9 @@ class PoseEstimator:
         except (TypeError, ValueError):
             parameters = {}
         self._native_precision = "precision" in parameters
+        if self.precision == "int8" and not self._native_precision:
+            raise EstimatorInputError(
+                "precision='int8' needs a network whose forward_pose takes a precision (GPVNet)")
         self.num_points = int(num_points)
         self.min_points = int(min_points)
         self.max_objects = max_objects

@@ -60,6 +60,8 @@ VARIANTS = ("full_forward", "fast_fp32", "fast_bf16")
 #: Largest accepted pose differences against the full forward: (degrees, millimetres).
 FP32_TOLERANCE = (1e-2, 1e-2)
 BF16_TOLERANCE = (0.5, 2.0)
+#: int8 against the full forward: its 7-bit activations move poses a little more than bf16.
+INT8_TOLERANCE = (1.5, 3.0)
 
 
 class BenchError(RuntimeError):
@@ -284,7 +286,8 @@ def run_bench(
         objects: object counts per frame, e.g. ``[1, 5, 10]``.
         iterations: timed frames per fast variant; ``warmup`` untimed frames before them.
         reference_iterations: timed frames of the (slow) full forward.
-        precision: ``"all"`` (fp32 and, where supported, bf16), ``"fp32"``, ``"bf16"`` or
+        precision: ``"all"`` (fp32, where supported bf16, and int8), ``"fp32"``, ``"bf16"``,
+            ``"int8"`` or
             ``"auto"`` (bf16 where supported, else fp32) for the fast path.
         device: torch device string.
         checkpoint: model file; None = the packaged model if present, else random weights.
@@ -305,8 +308,8 @@ def run_bench(
         raise BenchError("iterations and reference iterations must be >= 1, warmup >= 0")
     if not objects or min(objects) < 1:
         raise BenchError(f"object counts must be >= 1, got {objects}")
-    if precision not in ("all", "fp32", "bf16", "auto"):
-        raise BenchError(f"precision must be all, fp32, bf16 or auto, got {precision!r}")
+    if precision not in ("all", "fp32", "bf16", "int8", "auto"):
+        raise BenchError(f"precision must be all, fp32, bf16, int8 or auto, got {precision!r}")
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
@@ -322,7 +325,7 @@ def run_bench(
     if points_per_object < 128:
         raise BenchError(f"num_points must be >= 128, got {points_per_object}")
     if precision == "all":
-        fast = ["fp32", "bf16"] if bf16_ok else ["fp32"]
+        fast = ["fp32", "bf16", "int8"] if bf16_ok else ["fp32", "int8"]
     elif precision == "auto":
         fast = ["bf16"] if bf16_ok else ["fp32"]
     elif precision == "bf16" and not bf16_ok:
@@ -363,7 +366,7 @@ def run_bench(
             estimator = PoseEstimator(
                 model,
                 device=device,
-                precision="bf16" if prec == "bf16" else "fp32",
+                precision=prec,  # type: ignore[arg-type]  # one of fp32 / bf16 / int8
                 seed=seed,
                 num_points=points_per_object,
             )
@@ -391,7 +394,7 @@ def run_bench(
                 result.max_rotation_diff_deg = rot
                 result.max_translation_diff_mm = trans
                 result.max_size_diff_mm = size
-                tol = BF16_TOLERANCE if prec == "bf16" else FP32_TOLERANCE
+                tol = {"bf16": BF16_TOLERANCE, "int8": INT8_TOLERANCE}.get(prec, FP32_TOLERANCE)
                 result.tolerance_deg_mm = tol
                 result.within_tolerance = rot <= tol[0] and max(trans, size) <= tol[1]
             entry.variants.append(result)
@@ -471,9 +474,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--precision",
-        choices=("all", "fp32", "bf16", "auto"),
+        choices=("all", "fp32", "bf16", "int8", "auto"),
         default="all",
-        help="fast-path precisions: all = fp32 and bf16 where supported",
+        help="fast-path precisions: all = fp32, bf16 where supported, and int8",
     )
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument(

@@ -375,7 +375,7 @@ def evaluate_dataset(
     out: str | Path | None = None,
     corrected_iou: bool = False,
     device: str = "cpu",
-    precision: Literal["fp32", "bf16", "auto"] = "auto",
+    precision: Literal["fp32", "bf16", "int8", "auto"] = "auto",
     seed: int | None = 0,
     max_frames: int | None = None,
     progress: bool = True,
@@ -449,7 +449,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--device", default="cpu", help="with --data: torch device (default cpu)")
     parser.add_argument(
-        "--precision", default="auto", choices=("auto", "fp32", "bf16"),
+        "--precision", default="auto", choices=("auto", "fp32", "bf16", "int8"),
         help="with --data: estimator precision (default auto)",
     )
     parser.add_argument("--seed", type=int, default=0, help="with --data: point-sampling seed")

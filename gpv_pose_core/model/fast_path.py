@@ -132,6 +132,9 @@ class _FastWeights(NamedTuple):
     amx_conv: tuple[Tensor, ...] | None
     # bf16: (w01p padded, the heads' w2 one after another) packed for gcn3d_kernels.amx_heads
     amx_heads: tuple[Tensor, Tensor] | None
+    # int8: the heads' first layer on [f0 f1] and each head's second layer, per-column int8
+    i8_w01: gcn3d_kernels.I8Weights | None = None
+    i8_w2: tuple[gcn3d_kernels.I8Weights, ...] | None = None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -163,7 +166,9 @@ def _cache_key(net: nn.Module) -> tuple[object, ...]:
     return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
 
 
-def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _FastWeights:
+def _build_fast_weights(
+    net: GPVNet, key: tuple[object, ...], low: bool, int8: bool = False
+) -> _FastWeights:
     enc = net.posenet.face_recon
     convs = (enc.conv_1, enc.conv_2, enc.conv_3, enc.conv_4)
     units = tuple(F.normalize(c.directions, dim=0).contiguous() for c in (enc.conv_0, *convs))
@@ -236,6 +241,8 @@ def _build_fast_weights(net: GPVNet, key: tuple[object, ...], low: bool) -> _Fas
         ),
         amx_conv=amx_conv,
         amx_heads=amx_heads,
+        i8_w01=gcn3d_kernels.i8_quantize_weights(w01p[:256]) if int8 else None,
+        i8_w2=tuple(gcn3d_kernels.i8_quantize_weights(hd.w2) for hd in heads) if int8 else None,
     )
 
 
@@ -244,12 +251,12 @@ def _padded_k(k: int) -> int:
     return -(-k // 32) * 32
 
 
-def _fast_weights(net: GPVNet, low: bool) -> _FastWeights:
-    key = (low, *_cache_key(net))
+def _fast_weights(net: GPVNet, low: bool, int8: bool = False) -> _FastWeights:
+    key = (low, int8, *_cache_key(net))
     cached = net._fast_cache
     if isinstance(cached, _FastWeights) and cached.key == key:
         return cached
-    built = _build_fast_weights(net, key, low)
+    built = _build_fast_weights(net, key, low, int8)
     net._fast_cache = built
     return built
 
@@ -409,7 +416,8 @@ def fast_pose(
 ) -> PoseOutput:
     """The restructured inference computation behind ``GPVNet.forward_pose`` (eval mode)."""
     low = precision == "bf16"
-    fw = _fast_weights(net, low)
+    int8 = precision == "int8"
+    fw = _fast_weights(net, low, int8)
     batch, count, _ = points.shape
     device = points.device
     mean = points.mean(dim=1, keepdim=True)
@@ -468,7 +476,8 @@ def fast_pose(
         # weights, so only its product is bf16 and the sum stays fp32 (below).
         w4 = fw.low[2]
     else:
-        x01p = torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
+        # (int8 quantises [f0 f1] itself and takes the point term apart, below)
+        x01p = centred if int8 else torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
         w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
         w2s = tuple(h.w2 for h in fw.heads)
     # First layers: W F = [f0 f1 p] W01p + gather1(A1) + gather2(A2), then ReLU. In bf16 the
@@ -482,7 +491,16 @@ def fast_pose(
     a2 = a2.view(batch, count2, -1).add_(onehot_bias.unsqueeze(1))
     a2 = a2.view(batch * count2, -1)
 
-    if low and fw.amx_heads is not None:
+    if int8 and fw.i8_w01 is not None and fw.i8_w2 is not None:
+        # Both per-point layers in int8 (7-bit activations with a scale per row, int8 weights
+        # with a scale per column, exact int32 sums), the point term and the level-1/2 terms
+        # in fp32, and the max over points, in one pass (gcn3d_kernels.i8_heads).
+        xq, sx = gcn3d_kernels.i8_quantize_rows(torch.cat([f0, f1], dim=1))
+        pooled_heads = list(gcn3d_kernels.i8_heads(
+            xq, sx, fw.i8_w01, centred.reshape(batch * count, 3), fw.w01p[256:], a1, up1, a2,
+            up2, fw.i8_w2, count,
+        ).unbind(0))
+    elif low and fw.amx_heads is not None:
         # Both layers and the max over points in one pass over blocks of rows on AMX tiles:
         # neither layer is written out, the first is summed in fp32 before its one rounding
         # and the second not rounded, so no refinement of the max is needed (as accurate as

@@ -394,7 +394,10 @@ class GPVNet(nn.Module):
                 heads' per-point first- and second-layer products in bfloat16 with fp32 sums;
                 the level-2 first-layer term, kNN and graph convolutions stay in the
                 network's dtype, and each head's max over points is recomputed in fp32 at the
-                candidate points the bf16 products nominate; see the module's notes).
+                candidate points the bf16 products nominate; see the module's notes) or
+                ``"int8"`` (the heads' per-point layers in int8: 7-bit activations with a scale
+                per row, int8 weights with a scale per column, exact int32 sums; everything
+                else fp32; ``gcn3d_kernels.i8_heads``).
 
         In training mode it returns the pose fields of the straightforward computation
         (BatchNorm then uses, and updates, batch statistics as in ``forward``). Runs without
@@ -404,8 +407,9 @@ class GPVNet(nn.Module):
             NetworkInputError: wrong shapes, dtypes, device, category indices or precision.
         """
         validate_inputs(points, category_index)
-        if precision not in ("fp32", "bf16"):
-            raise NetworkInputError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if precision not in ("fp32", "bf16", "int8"):
+            raise NetworkInputError(
+                f"precision must be 'fp32', 'bf16' or 'int8', got {precision!r}")
         param = next(self.parameters())
         if points.device != param.device:
             raise NetworkInputError(

@@ -280,7 +280,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path,
                         help="offline: model file (default: the packaged model)")
     parser.add_argument("--device", default="cpu", help="offline: torch device")
-    parser.add_argument("--precision", default="auto", help="offline: auto, fp32 or bf16")
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "int8"),
+                        help="offline: estimator precision (default auto)")
     parser.add_argument("--slop", type=float, default=0.02,
                         help="offline: sync slop between depth and labels in seconds")
 

@@ -83,8 +83,9 @@ class NodeParams:
 
     def validate(self) -> None:
         """Raise ParameterError naming the first invalid value."""
-        if self.precision not in ("auto", "fp32", "bf16"):
-            raise ParameterError(f"precision={self.precision!r}: use 'auto', 'fp32' or 'bf16'")
+        if self.precision not in ("auto", "fp32", "bf16", "int8"):
+            raise ParameterError(
+                f"precision={self.precision!r}: use 'auto', 'fp32', 'bf16' or 'int8'")
         if self.qos_reliability not in ("best_effort", "reliable"):
             raise ParameterError(
                 f"qos_reliability={self.qos_reliability!r}: use 'best_effort' or 'reliable'")
@@ -111,8 +112,8 @@ class NodeParams:
 PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "checkpoint": "model file (.safetensors of ours or the authors' .pth); '' = packaged model",
     "device": "torch device for inference, e.g. 'cpu' or 'cuda:0'",
-    "precision": "inference precision: auto | fp32 | bf16 (auto: bf16 where the CPU has AMX or "
-                 "on capable GPUs, else fp32)",
+    "precision": "inference precision: auto | fp32 | bf16 | int8 (auto: bf16 where the CPU has "
+                 "AMX or on capable GPUs, else fp32; int8: the heads in int8, CPU)",
     "num_points": "points sampled per object mask; 0 = the checkpoint's training point count "
                   "(1028 for the authors' models); otherwise >= 128",
     "min_valid_points": "objects whose mask has fewer valid depth pixels are skipped (warning)",

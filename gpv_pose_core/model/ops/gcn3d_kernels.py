@@ -23,6 +23,7 @@ import subprocess
 import tempfile
 import threading
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -41,8 +42,12 @@ __all__ = [
     "amx_available",
     "amx_mm",
     "amx_pack",
+    "I8Weights",
     "gather_add_relu",
     "gather_add_relu_f32",
+    "i8_heads",
+    "i8_quantize_rows",
+    "i8_quantize_weights",
     "graph_rows",
     "knn",
     "max_candidate_pairs",
@@ -205,6 +210,11 @@ def _build_native() -> ctypes.CDLL:
         ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, i64, i64, c_int
     ]
     lib.gpv_amx_heads.restype = c_int
+    lib.gpv_i8_heads.argtypes = [
+        ptr, ptr, i64, i64, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, ptr,
+        i64, i64, c_int,
+    ]
+    lib.gpv_i8_heads.restype = c_int
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
@@ -393,6 +403,138 @@ def amx_heads(
     )
     if not ok:
         raise MemoryError("amx_heads: could not allocate the per-thread hidden-row buffers")
+    return pooled.amax(dim=0)
+
+
+#: 7-bit activations: u8 values 0..127, so AVX2's pairwise u8 x s8 sums (vpmaddubsw) never
+#: saturate their int16 lanes (2 x 127 x 127 < 2^15).
+_I8_ACT_MAX = 127.0
+#: Symmetric int8 weights, -127..127.
+_I8_WEIGHT_MAX = 127.0
+
+
+class I8Weights(NamedTuple):
+    """A weight matrix ``W (K, N)`` in int8 with one scale per output column:
+    ``W ~= q * scale``; ``packed`` is ``q`` in the layout of the native kernel (for each block
+    of 8 columns, for each quad of 4 rows, 8 x 4 bytes)."""
+
+    q: Tensor  # (K, N) int8
+    packed: Tensor  # (N / 8, K / 4, 8, 4) int8
+    scale: Tensor  # (N,) fp32
+
+
+def i8_quantize_weights(weights: Tensor) -> I8Weights:
+    """``weights (K, N)`` fp32 (K a multiple of 4, N of 16) as per-column symmetric int8."""
+    k, n = weights.shape
+    if k % 4 or n % 16:
+        raise ValueError(f"i8_quantize_weights: need K % 4 == 0 and N % 16 == 0, got {(k, n)}")
+    w = weights.detach().float()
+    scale = w.abs().amax(dim=0) / _I8_WEIGHT_MAX
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    q = torch.round(w / scale).clamp_(-_I8_WEIGHT_MAX, _I8_WEIGHT_MAX).to(torch.int8)
+    packed = q.view(k // 4, 4, n // 8, 8).permute(2, 0, 3, 1).contiguous()
+    return I8Weights(q.contiguous(), packed, scale.contiguous())
+
+
+def i8_quantize_rows(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Non-negative rows ``x (M, K)`` fp32 as 7-bit unsigned integers with one scale per row
+    (its maximum / 127; 1 for an all-zero row): ``(q (M, K) uint8, scale (M,) fp32)``."""
+    if x.dim() != 2 or x.dtype != torch.float32:
+        raise ValueError(f"i8_quantize_rows: need (M, K) fp32, got {tuple(x.shape)} {x.dtype}")
+    scale = x.amax(dim=1) / _I8_ACT_MAX
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    q = torch.round(x / scale[:, None]).clamp_(0, _I8_ACT_MAX).to(torch.uint8)
+    return q, scale
+
+
+def _i8_heads_reference(
+    xq: Tensor, sx: Tensor, w1: I8Weights, p: Tensor, pw: Tensor, a1: Tensor, index1: Tensor,
+    a2: Tensor, index2: Tensor, w2: tuple[I8Weights, ...], count: int,
+) -> Tensor:
+    """Torch reference of ``i8_heads`` (same arithmetic: the integer products are exact in
+    fp32, every sum below 2^24)."""
+    acc1 = xq.float() @ w1.q.float()
+    z = acc1 * sx[:, None] * w1.scale
+    z = z + p @ pw
+    z = z + a1.index_select(0, index1) + a2.index_select(0, index2)
+    hidden = z.clamp_(min=0)
+    batch = xq.shape[0] // count
+    width = hidden.shape[1] // len(w2)
+    out = []
+    for j, head in enumerate(w2):
+        h = hidden[:, j * width : (j + 1) * width]
+        hq, sh = i8_quantize_rows(h.contiguous())
+        second = (hq.float() @ head.q.float()) * sh[:, None] * head.scale
+        out.append(second.view(batch, count, -1).amax(dim=1))
+    return torch.stack(out)
+
+
+def i8_heads(
+    xq: Tensor, sx: Tensor, w1: I8Weights, p: Tensor, pw: Tensor, a1: Tensor, index1: Tensor,
+    a2: Tensor, index2: Tensor, w2: tuple[I8Weights, ...], count: int,
+) -> Tensor:
+    """The heads' two per-point layers in int8 and their max over each cloud's points.
+
+    For each row ``r``: ``hidden = ReLU(xq[r] @ W1 * sx[r] * w1.scale + p[r] @ pw +
+    a1[index1[r]] + a2[index2[r]])`` (``(heads * H,)``), quantised per row and head to 7 bits
+    (``i8_quantize_rows``), ``second_j = hq_j @ W2_j`` rescaled, and per cloud of ``count``
+    consecutive rows the maximum of each ``second_j`` column. Integer products are exact
+    (int32 sums); the rescaling and the other terms are fp32.
+
+    Args:
+        xq, sx: ``i8_quantize_rows`` of the per-point inputs ``(M, K1)``.
+        w1: ``i8_quantize_weights`` of ``W1 (K1, N1)``; pw: ``(3, N1)`` fp32, p: ``(M, 3)``.
+        a1: ``(R1, N1)``, a2: ``(R2, N1)`` fp32; index1, index2: ``(M,)`` long rows.
+        w2: each head's ``i8_quantize_weights`` of ``(N1 / heads, C)``.
+        count: rows per cloud (``M`` a multiple of it).
+
+    Returns ``(heads, M / count, C)`` fp32, on the native kernel where it is built (else the
+    torch reference, same arithmetic).
+    """
+    m, k1 = xq.shape
+    n1 = w1.q.shape[1]
+    heads = len(w2)
+    c = w2[0].q.shape[1] if heads else 0
+    if (
+        xq.dtype != torch.uint8 or sx.shape != (m,) or w1.q.shape[0] != k1 or k1 % 4
+        or heads == 0 or n1 % heads or any(h.q.shape != (n1 // heads, c) for h in w2)
+        or c % 16 or (n1 // heads) % 4 or p.shape != (m, 3) or pw.shape != (3, n1)
+        or a1.dim() != 2 or a1.shape[1] != n1 or a2.dim() != 2 or a2.shape[1] != n1
+        or index1.shape != (m,) or index2.shape != (m,) or count <= 0 or m % count
+    ):
+        raise ValueError(
+            f"i8_heads: mismatched operands xq {tuple(xq.shape)} {xq.dtype}, w1 "
+            f"{tuple(w1.q.shape)}, heads {heads} x {c}, p {tuple(p.shape)}, a1 "
+            f"{tuple(a1.shape)}, a2 {tuple(a2.shape)}, count {count}")
+    for index, table in ((index1, a1), (index2, a2)):
+        if m and (int(index.min()) < 0 or int(index.max()) >= table.shape[0]):
+            raise ValueError(f"i8_heads: row index outside 0..{table.shape[0] - 1}")
+    lib = native_kernels() if xq.device.type == "cpu" else None
+    if lib is None:
+        return _i8_heads_reference(xq, sx, w1, p, pw, a1, index1, a2, index2, w2, count)
+    rows = -(-m // 4) * 4  # the kernel takes rows in fours; padding rows are left out of maxima
+    if rows != m:
+        xq = torch.cat([xq, xq.new_zeros(rows - m, k1)])
+        sx = torch.cat([sx, sx.new_ones(rows - m)])
+        p = torch.cat([p, p.new_zeros(rows - m, 3)])
+        index1 = torch.cat([index1, index1.new_zeros(rows - m)])
+        index2 = torch.cat([index2, index2.new_zeros(rows - m)])
+    xq, sx, p = xq.contiguous(), sx.float().contiguous(), p.float().contiguous()
+    i1 = index1.to(torch.int64).contiguous()
+    i2 = index2.to(torch.int64).contiguous()
+    a1c, a2c, pwc = a1.float().contiguous(), a2.float().contiguous(), pw.float().contiguous()
+    w2_packed = torch.cat([h.packed.reshape(-1) for h in w2])
+    sw2 = torch.stack([h.scale for h in w2]).contiguous()
+    threads = torch.get_num_threads()
+    pooled = torch.full((threads, heads, m // count, c), float("-inf"))
+    ok = lib.gpv_i8_heads(
+        xq.data_ptr(), sx.data_ptr(), rows, k1, w1.packed.data_ptr(), w1.scale.data_ptr(), n1,
+        p.data_ptr(), pwc.data_ptr(), a1c.data_ptr(), i1.data_ptr(), a2c.data_ptr(),
+        i2.data_ptr(), w2_packed.data_ptr(), sw2.data_ptr(), heads, c, pooled.data_ptr(),
+        count, m, threads,
+    )
+    if not ok:
+        raise MemoryError("i8_heads: could not allocate the per-thread hidden-row buffers")
     return pooled.amax(dim=0)
 
 

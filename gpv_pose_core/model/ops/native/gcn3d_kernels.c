@@ -8,7 +8,7 @@
 #ifdef _OPENMP
 #include <omp.h>
 #endif
-#ifdef __AVX512F__
+#if defined(__AVX2__) || defined(__AVX512F__)
 #include <immintrin.h>
 #endif
 
@@ -873,3 +873,203 @@ int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, 
     return 0;
 }
 #endif
+
+/* ---- int8 heads: both per-point layers of the pose heads and their max over each cloud -----
+   u8 activations (7-bit: 0..127, so vpmaddubsw's pairwise sums cannot saturate) times s8
+   weights with exact int32 sums, in the layout gpv_i8_pack makes: for each block of 8 output
+   columns, for each quad of 4 inputs, 8 columns x 4 bytes. Per row r of x (K1 inputs):
+     z[n]   = acc1[r, n] * sx[r] * sw1[n] + p[r] . pw[:, n] + a1[i1[r], n] + a2[i2[r], n]
+     h      = ReLU(z), quantised per row and head to 7 bits with scale sh = max(h) / 127
+     s_j[c] = acc2_j[r, c] * sh[r, j] * sw2[j, c]      (H inputs per head)
+   and per cloud of `count` consecutive rows the maximum of each s_j column goes to
+   pooled[thread][j][cloud][c] (the caller takes the max over threads). Rows are taken in
+   blocks of 32 per thread; each block's hidden layer stays in the thread's buffer. */
+void gpv_i8_pack(const int8_t *w, int64_t k, int64_t n, int8_t *out) {
+    for (int64_t nb = 0; nb < n / 8; ++nb)
+        for (int64_t kq = 0; kq < k / 4; ++kq)
+            for (int64_t l = 0; l < 8; ++l)
+                for (int64_t i = 0; i < 4; ++i)
+                    out[((nb * (k / 4) + kq) * 8 + l) * 4 + i] = w[(kq * 4 + i) * n + nb * 8 + l];
+}
+
+/* acc (4 x 16 int32, row-major) = a (4 rows, lda bytes apart) x packed columns [16 nb, +16) */
+static inline void i8_tile_4x16(const uint8_t *a, int64_t lda, const int8_t *packed, int64_t k,
+                                int64_t nb16, int32_t *acc) {
+    const int64_t kq = k / 4;
+    const int8_t *b0 = packed + (2 * nb16) * kq * 32, *b1 = packed + (2 * nb16 + 1) * kq * 32;
+#if defined(__AVX2__)
+    const __m256i ones = _mm256_set1_epi16(1);
+    __m256i c00 = _mm256_setzero_si256(), c01 = c00, c10 = c00, c11 = c00;
+    __m256i c20 = c00, c21 = c00, c30 = c00, c31 = c00;
+    for (int64_t q = 0; q < kq; ++q) {
+        const __m256i v0 = _mm256_loadu_si256((const __m256i *)(b0 + q * 32));
+        const __m256i v1 = _mm256_loadu_si256((const __m256i *)(b1 + q * 32));
+        int32_t w;
+#define GPV_I8_ROW(i, lo, hi)                                                                  \
+        memcpy(&w, a + (i) * lda + q * 4, 4);                                                  \
+        {                                                                                      \
+            const __m256i av = _mm256_set1_epi32(w);                                           \
+            lo = _mm256_add_epi32(lo, _mm256_madd_epi16(_mm256_maddubs_epi16(av, v0), ones));  \
+            hi = _mm256_add_epi32(hi, _mm256_madd_epi16(_mm256_maddubs_epi16(av, v1), ones));  \
+        }
+        GPV_I8_ROW(0, c00, c01) GPV_I8_ROW(1, c10, c11) GPV_I8_ROW(2, c20, c21)
+        GPV_I8_ROW(3, c30, c31)
+#undef GPV_I8_ROW
+    }
+    _mm256_storeu_si256((__m256i *)(acc + 0), c00); _mm256_storeu_si256((__m256i *)(acc + 8), c01);
+    _mm256_storeu_si256((__m256i *)(acc + 16), c10); _mm256_storeu_si256((__m256i *)(acc + 24), c11);
+    _mm256_storeu_si256((__m256i *)(acc + 32), c20); _mm256_storeu_si256((__m256i *)(acc + 40), c21);
+    _mm256_storeu_si256((__m256i *)(acc + 48), c30); _mm256_storeu_si256((__m256i *)(acc + 56), c31);
+#else
+    for (int i = 0; i < 64; ++i) acc[i] = 0;
+    for (int64_t q = 0; q < kq; ++q)
+        for (int half = 0; half < 2; ++half) {
+            const int8_t *b = (half ? b1 : b0) + q * 32;
+            for (int i = 0; i < 4; ++i)
+                for (int l = 0; l < 8; ++l) {
+                    int32_t s = 0;
+                    for (int t = 0; t < 4; ++t) s += (int32_t)a[i * lda + q * 4 + t] * b[l * 4 + t];
+                    acc[i * 16 + half * 8 + l] += s;
+                }
+        }
+#endif
+}
+
+/* o[0..16) = ReLU(acc * s * sw + p . pw[:, col] + y + z), left to right (pw rows ld apart) */
+static inline void i8_first_epilogue(const int32_t *acc, float s, const float *sw,
+                                     const float *p, const float *pw, int64_t ld,
+                                     const float *y, const float *z, float *o) {
+#if defined(__AVX2__)
+    const __m256 vs = _mm256_set1_ps(s), p0 = _mm256_set1_ps(p[0]);
+    const __m256 p1 = _mm256_set1_ps(p[1]), p2 = _mm256_set1_ps(p[2]);
+    const __m256 zero = _mm256_setzero_ps();
+    for (int l = 0; l < 16; l += 8) {
+        __m256 v = _mm256_cvtepi32_ps(_mm256_loadu_si256((const __m256i *)(acc + l)));
+        v = _mm256_mul_ps(_mm256_mul_ps(v, vs), _mm256_loadu_ps(sw + l));
+        __m256 t = _mm256_mul_ps(p0, _mm256_loadu_ps(pw + l));
+        t = _mm256_add_ps(t, _mm256_mul_ps(p1, _mm256_loadu_ps(pw + ld + l)));
+        t = _mm256_add_ps(t, _mm256_mul_ps(p2, _mm256_loadu_ps(pw + 2 * ld + l)));
+        v = _mm256_add_ps(v, t);
+        v = _mm256_add_ps(_mm256_add_ps(v, _mm256_loadu_ps(y + l)), _mm256_loadu_ps(z + l));
+        _mm256_storeu_ps(o + l, _mm256_max_ps(v, zero));
+    }
+#else
+    for (int l = 0; l < 16; ++l) {
+        float v = ((float)acc[l] * s) * sw[l];
+        v += (p[0] * pw[l] + p[1] * pw[ld + l]) + p[2] * pw[2 * ld + l];
+        v = (v + y[l]) + z[l];
+        o[l] = v > 0.0f ? v : 0.0f;
+    }
+#endif
+}
+
+/* q[0..n) = round(h / scale) with scale = max(h) / 127 (1 for an all-zero row); returns the
+   scale. h >= 0; n a multiple of 32. Rounds half to even, as torch.round. */
+static inline float i8_quantize_row(const float *h, int64_t n, uint8_t *q) {
+    float top = 0.0f;
+#if defined(__AVX2__)
+    __m256 vmax = _mm256_setzero_ps();
+    for (int64_t t = 0; t < n; t += 8) vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(h + t));
+    float lanes[8];
+    _mm256_storeu_ps(lanes, vmax);
+    for (int l = 0; l < 8; ++l) top = lanes[l] > top ? lanes[l] : top;
+#else
+    for (int64_t t = 0; t < n; ++t) top = h[t] > top ? h[t] : top;
+#endif
+    const float scale = top > 0.0f ? top / 127.0f : 1.0f;
+#if defined(__AVX2__)
+    const __m256 inv = _mm256_set1_ps(1.0f / scale);
+    const __m256i order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    for (int64_t t = 0; t < n; t += 32) {
+        const __m256i v0 = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_loadu_ps(h + t), inv));
+        const __m256i v1 = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_loadu_ps(h + t + 8), inv));
+        const __m256i v2 = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_loadu_ps(h + t + 16), inv));
+        const __m256i v3 = _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_loadu_ps(h + t + 24), inv));
+        const __m256i b = _mm256_packus_epi16(_mm256_packs_epi32(v0, v1),
+                                              _mm256_packs_epi32(v2, v3));
+        _mm256_storeu_si256((__m256i *)(q + t), _mm256_permutevar8x32_epi32(b, order));
+    }
+#else
+    const float inv = 1.0f / scale;
+    for (int64_t t = 0; t < n; ++t) q[t] = (uint8_t)lrintf(h[t] * inv);
+#endif
+    return scale;
+}
+
+/* best[0..16) = max(best, acc * s * sw) */
+static inline void i8_second_max(const int32_t *acc, float s, const float *sw, float *best) {
+#if defined(__AVX2__)
+    const __m256 vs = _mm256_set1_ps(s);
+    for (int l = 0; l < 16; l += 8) {
+        __m256 v = _mm256_cvtepi32_ps(_mm256_loadu_si256((const __m256i *)(acc + l)));
+        v = _mm256_mul_ps(_mm256_mul_ps(v, vs), _mm256_loadu_ps(sw + l));
+        _mm256_storeu_ps(best + l, _mm256_max_ps(_mm256_loadu_ps(best + l), v));
+    }
+#else
+    for (int l = 0; l < 16; ++l) {
+        const float v = ((float)acc[l] * s) * sw[l];
+        best[l] = v > best[l] ? v : best[l];
+    }
+#endif
+}
+
+int gpv_i8_heads(const uint8_t *x, const float *sx, int64_t m, int64_t k1, const int8_t *w1,
+                 const float *sw1, int64_t n1, const float *p, const float *pw,
+                 const float *a1, const int64_t *i1, const float *a2, const int64_t *i2,
+                 const int8_t *w2, const float *sw2, int64_t heads, int64_t c, float *pooled,
+                 int64_t count, int64_t valid, int threads) {
+    const int64_t batch = count > 0 ? (valid + count - 1) / count : 0;
+    const int64_t block = 32, h = n1 / heads;
+    const int64_t nblocks = (m + block - 1) / block;
+    int failed = 0;
+    #pragma omp parallel num_threads(threads) reduction(|| : failed)
+    {
+        float *hid = aligned_alloc(64, (size_t)(block * n1) * sizeof(float));
+        uint8_t *hq = aligned_alloc(64, (size_t)(block * n1));
+        float *sh = malloc((size_t)(block * heads) * sizeof(float));
+        int32_t acc[64];
+#ifdef _OPENMP
+        float *mine = pooled + omp_get_thread_num() * heads * batch * c;
+#else
+        float *mine = pooled;
+#endif
+        if (hid == NULL || hq == NULL || sh == NULL) failed = 1;
+        #pragma omp for schedule(dynamic, 1)
+        for (int64_t blk = 0; blk < nblocks; ++blk) {
+            if (failed) continue;
+            const int64_t r0 = blk * block, rows = m - r0 < block ? m - r0 : block;
+            /* first layer, its epilogue and ReLU: fp32 hidden rows in hid */
+            for (int64_t nb = 0; nb < n1 / 16; ++nb)
+                for (int64_t rr = 0; rr < rows; rr += 4) {
+                    i8_tile_4x16(x + (r0 + rr) * k1, k1, w1, k1, nb, acc);
+                    for (int i = 0; i < 4; ++i) {
+                        const int64_t row = r0 + rr + i, col = nb * 16;
+                        i8_first_epilogue(acc + i * 16, sx[row], sw1 + col, p + row * 3,
+                                          pw + col, n1, a1 + i1[row] * n1 + col,
+                                          a2 + i2[row] * n1 + col, hid + (rr + i) * n1 + col);
+                    }
+                }
+            /* 7-bit quantisation of each row's hidden values, per head */
+            for (int64_t rr = 0; rr < rows; ++rr)
+                for (int64_t j = 0; j < heads; ++j)
+                    sh[rr * heads + j] = i8_quantize_row(hid + rr * n1 + j * h, h,
+                                                         hq + rr * n1 + j * h);
+            /* second layers and the max over each cloud's rows */
+            for (int64_t j = 0; j < heads; ++j)
+                for (int64_t nb = 0; nb < c / 16; ++nb)
+                    for (int64_t rr = 0; rr < rows; rr += 4) {
+                        i8_tile_4x16(hq + rr * n1 + j * h, n1, w2 + j * h * c, h, nb, acc);
+                        for (int i = 0; i < 4 && r0 + rr + i < valid; ++i) {
+                            const int64_t row = r0 + rr + i, obj = row / count;
+                            i8_second_max(acc + i * 16, sh[(rr + i) * heads + j],
+                                          sw2 + j * c + nb * 16,
+                                          mine + (j * batch + obj) * c + nb * 16);
+                        }
+                    }
+        }
+        free(hid);
+        free(hq);
+        free(sh);
+    }
+    return !failed;
+}

@@ -1,0 +1,120 @@
+"""int8 heads: quantisation against independent arithmetic, the native kernel against its
+torch reference, and the int8 fast path against fp32."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gpv_pose_core.model.network import GPVNet
+from gpv_pose_core.model.ops import gcn3d_kernels as k
+
+
+def test_weight_quantisation_per_column_and_packing():
+    gen = torch.Generator().manual_seed(0)
+    w = torch.randn(8, 32, generator=gen)
+    w[:, 3] = 0.0  # an all-zero column keeps scale 1
+    q = k.i8_quantize_weights(w)
+    want_scale = np.abs(w.numpy()).max(axis=0) / 127.0
+    want_scale[3] = 1.0
+    np.testing.assert_allclose(q.scale.numpy(), want_scale, rtol=1e-6)
+    np.testing.assert_array_equal(q.q.numpy(), np.rint(w.numpy() / want_scale).astype(np.int8))
+    assert q.q.abs().max() <= 127
+    # packed[nb, kq, l, i] = q[4 kq + i, 8 nb + l]
+    for nb, kq, lane, i in [(0, 0, 0, 0), (3, 1, 7, 3), (2, 0, 5, 2)]:
+        assert q.packed[nb, kq, lane, i] == q.q[4 * kq + i, 8 * nb + lane]
+    with pytest.raises(ValueError, match="K % 4"):
+        k.i8_quantize_weights(torch.randn(6, 32))
+
+
+def test_row_quantisation_is_seven_bit_and_round_half_even():
+    x = torch.tensor([[0.0, 1.0, 2.0, 0.5], [0.0, 0.0, 0.0, 0.0], [1.27, 0.005, 0.015, 0.0]])
+    q, s = k.i8_quantize_rows(x)
+    assert q.dtype == torch.uint8 and int(q.max()) <= 127
+    np.testing.assert_allclose(s.numpy(), [2.0 / 127, 1.0, 1.27 / 127], rtol=1e-6)
+    np.testing.assert_array_equal(q[0].numpy(), [0, 64, 127, 32])  # 63.5 -> 64 (even), 31.75
+    assert q[1].sum() == 0
+    np.testing.assert_array_equal(q[2].numpy(), [127, 0, 2, 0])  # 0.5 -> 0, 1.5 -> 2
+
+
+def _operands(seed: int, batch: int = 3, count: int = 130, k1: int = 64, width: int = 32):
+    gen = torch.Generator().manual_seed(seed)
+    m, n1, c = batch * count, 3 * width, 16
+    x = torch.rand(m, k1, generator=gen) * torch.rand(m, 1, generator=gen) * 3
+    xq, sx = k.i8_quantize_rows(x)
+    w1 = k.i8_quantize_weights(torch.randn(k1, n1, generator=gen) * 0.1)
+    w2 = tuple(k.i8_quantize_weights(torch.randn(width, c, generator=gen) * 0.1)
+               for _ in range(3))
+    p = torch.randn(m, 3, generator=gen) * 0.05
+    pw = torch.randn(3, n1, generator=gen)
+    a1 = torch.randn(40, n1, generator=gen) * 0.3
+    a2 = torch.randn(9, n1, generator=gen) * 0.3
+    i1 = torch.randint(0, 40, (m,), generator=gen)
+    i2 = torch.randint(0, 9, (m,), generator=gen)
+    return (xq, sx, w1, p, pw, a1, i1, a2, i2, w2, count), x
+
+
+@pytest.mark.parametrize("count", [130, 128, 7])
+def test_native_heads_equal_the_torch_reference(count):
+    args, _ = _operands(1, count=count)
+    got = k.i8_heads(*args)
+    want = k._i8_heads_reference(*args)
+    assert got.shape == (3, 3, 16)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_reference_heads_against_float_arithmetic():
+    """The reference is the stated arithmetic: dequantised first layer, ReLU, 7-bit hidden
+    rows, dequantised second layer, max over each cloud (float64 here)."""
+    (xq, sx, w1, p, pw, a1, i1, a2, i2, w2, count), _ = _operands(2)
+    z = (xq.double() @ w1.q.double()) * sx.double()[:, None] * w1.scale.double()
+    z = z + p.double() @ pw.double() + a1.double()[i1] + a2.double()[i2]
+    h = z.clamp(min=0)
+    got = k._i8_heads_reference(xq, sx, w1, p, pw, a1, i1, a2, i2, w2, count)
+    width = h.shape[1] // 3
+    for j, head in enumerate(w2):
+        hj = h[:, j * width : (j + 1) * width]
+        scale = hj.max(dim=1).values / 127
+        scale[scale == 0] = 1
+        hq = torch.round(hj / scale[:, None])
+        want = ((hq @ head.q.double()) * scale[:, None] * head.scale.double())
+        want = want.view(-1, count, want.shape[1]).amax(dim=1)
+        torch.testing.assert_close(got[j].double(), want, rtol=1e-4, atol=1e-5)
+
+
+def test_heads_refuse_mismatched_operands():
+    args, _ = _operands(3)
+    bad = list(args)
+    bad[-1] = 7  # rows not a multiple of the cloud size
+    with pytest.raises(ValueError, match="mismatched"):
+        k.i8_heads(*bad)
+    bad = list(args)
+    bad[6] = bad[6] + 100  # index outside a1
+    with pytest.raises(ValueError, match="row index"):
+        k.i8_heads(*bad)
+
+
+def test_int8_fast_path_close_to_fp32():
+    torch.manual_seed(0)
+    net = GPVNet().eval()
+    with torch.no_grad():  # realistic BatchNorm statistics
+        for module in net.modules():
+            if isinstance(module, torch.nn.BatchNorm1d):
+                module.running_var.uniform_(0.5, 2.0)
+                module.running_mean.uniform_(-0.2, 0.2)
+    gen = torch.Generator().manual_seed(5)
+    points = torch.randn(4, 256, 3, generator=gen) * torch.tensor([0.04, 0.06, 0.03])
+    points += torch.tensor([0.05, -0.02, 0.7])
+    category = torch.tensor([0, 2, 4, 5])
+    outs = {}
+    for precision in ("fp32", "int8"):
+        torch.manual_seed(11)  # the same pooling draws
+        outs[precision] = net.forward_pose(points, category, precision=precision)
+    fp32, int8 = outs["fp32"], outs["int8"]
+    for name in ("rot_y", "rot_x"):
+        cos = (getattr(fp32, name) * getattr(int8, name)).sum(dim=1).clamp(-1, 1)
+        assert torch.rad2deg(torch.acos(cos)).max() < 2.0, name
+    assert (fp32.translation - int8.translation).abs().max() < 3e-3
+    assert (fp32.size_residual - int8.size_residual).abs().max() < 3e-3
+    torch.testing.assert_close(int8.conf_y, fp32.conf_y, atol=0.02, rtol=0)
