@@ -22,7 +22,9 @@ Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")`
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
 without AMX it still works, only slower); ``"int8"`` (the heads' per-point layers in int8 on
 the native kernels, ``GPVNet`` only); ``"auto"`` = bf16 on CUDA devices that support it and on
-CPUs where ``gpv_pose_core.model.hardware.cpu_supports_amx_bf16()`` is true, fp32 otherwise.
+CPUs where ``gpv_pose_core.model.hardware.cpu_supports_amx_bf16()`` is true, int8 on AVX2 /
+AVX-512 CPUs without AMX that have the native kernels, fp32 otherwise (the fastest precision
+whose NOCS metrics stay within 1.0 of fp32 on each, measured in docs/performance.md).
 Importing this module changes no global torch setting; ``num_threads`` sets
 ``torch.set_num_threads`` only when given.
 """
@@ -49,7 +51,12 @@ from gpv_pose_core.model.checkpoints import (
     load_network,
     read_metadata,
 )
-from gpv_pose_core.model.hardware import cpu_supports_amx_bf16, keep_freed_heap_memory
+from gpv_pose_core.model.hardware import (
+    cpu_supports_amx_bf16,
+    isa_level,
+    keep_freed_heap_memory,
+)
+from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.sampling import (
     CATEGORY_BAND_FLOOR_M,
     DEFAULT_MAX_DEPTH_M,
@@ -82,6 +89,8 @@ __all__ = [
 #: ``label = category_id * LABEL_CATEGORY_FACTOR + instance_number``.
 LABEL_CATEGORY_FACTOR = 1000
 Precision = Literal["fp32", "bf16", "int8", "auto"]
+#: Instruction-set levels on which ``precision="auto"`` takes int8 (no AMX there).
+INT8_LEVELS = frozenset({"avx2", "avx512"})
 _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 
 
@@ -190,7 +199,12 @@ def resolve_precision(
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     if device.type == "cpu":
-        return "bf16" if cpu_supports_amx_bf16() else "fp32"
+        if cpu_supports_amx_bf16():
+            return "bf16"
+        # Without AMX the int8 heads are the fastest path that meets the accuracy limits on
+        # AVX2 / AVX-512 CPUs (docs/performance.md); the scalar C build of other CPUs is not.
+        if isa_level().name in INT8_LEVELS and gcn3d_kernels.native_kernels() is not None:
+            return "int8"
     return "fp32"
 
 

@@ -327,7 +327,9 @@ def run_bench(
     if precision == "all":
         fast = ["fp32", "bf16", "int8"] if bf16_ok else ["fp32", "int8"]
     elif precision == "auto":
-        fast = ["bf16"] if bf16_ok else ["fp32"]
+        from gpv_pose_core.estimator import resolve_precision
+
+        fast = [resolve_precision("auto", dev)]
     elif precision == "bf16" and not bf16_ok:
         raise BenchError(f"bf16 requested but {report_device(dev)} does not support it")
     else:

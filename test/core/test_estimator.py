@@ -295,13 +295,32 @@ def test_bf16_runs_and_stays_close_to_fp32(fixed_net: GPVNet, scene) -> None:
         np.testing.assert_allclose(np.linalg.det(b.rotation), 1.0, atol=1e-5)
 
 
-def test_precision_auto_follows_the_hardware() -> None:
-    from gpv_pose_core.model.hardware import cpu_supports_amx_bf16
+def test_precision_auto_follows_the_hardware(monkeypatch) -> None:
+    from gpv_pose_core import estimator
+    from gpv_pose_core.model.hardware import cpu_supports_amx_bf16, isa_level
+    from gpv_pose_core.model.ops import gcn3d_kernels, isa
 
-    want = "bf16" if cpu_supports_amx_bf16() else "fp32"
+    native = gcn3d_kernels.native_kernels() is not None
+    if cpu_supports_amx_bf16():
+        want = "bf16"
+    elif isa_level().name in ("avx2", "avx512") and native:
+        want = "int8"
+    else:
+        want = "fp32"
     assert resolve_precision("auto", torch.device("cpu")) == want
-    assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
-    assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
+    for precision in ("fp32", "bf16", "int8"):
+        assert resolve_precision(precision, torch.device("cpu")) == precision
+    # mocked CPUs: AMX -> bf16; AVX2 or AVX-512 without AMX -> int8; anything else -> fp32
+    levels = {level.name: level for level in isa.LEVELS}
+    monkeypatch.setattr(estimator, "cpu_supports_amx_bf16", lambda: False)
+    for name, expected in (("avx2", "int8"), ("avx512", "int8"), ("generic", "fp32")):
+        monkeypatch.setattr(estimator, "isa_level", lambda name=name: levels[name])
+        got = resolve_precision("auto", torch.device("cpu"))
+        assert got == (expected if native else "fp32"), name
+    monkeypatch.setattr(estimator, "cpu_supports_amx_bf16", lambda: True)
+    assert resolve_precision("auto", torch.device("cpu")) == "bf16"
+    with pytest.raises(EstimatorInputError, match="int8"):
+        resolve_precision("fp16", torch.device("cpu"))
 
 
 def test_from_checkpoint(tmp_path: Path, fixed_net: GPVNet, scene, monkeypatch) -> None:
