@@ -80,6 +80,8 @@ __all__ = ["fast_pose"]
 # The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
 
 _HEAD_WIDTH = 1024
+#: int8: reorder the heads' rows by their nearest pooled vertices (see ``fast_pose``).
+_GROUP_HEAD_ROWS = True
 #: Rows per chunk of the heads' per-point layers. fp32: the (rows, 3072) activations stay in
 #: cache. bf16: oneDNN's AMX products have a fixed per-call cost (weight packing), so larger
 #: chunks win (measured 256 rows: 40 ms, 2048 rows: 20 ms per 5 objects, 1 thread).
@@ -456,6 +458,18 @@ def fast_pose(
     arange_b = torch.arange(batch, device=device).view(batch, 1)
     up1 = (_nearest(centred, v1) + arange_b * count1).reshape(-1)
     up2 = (_nearest(centred, v2) + arange_b * count2).reshape(-1)
+    # The heads only need each object's max over its points, so their rows may come in any
+    # order within an object: grouped by nearest level-2, then level-1 vertex, consecutive rows
+    # gather the same rows of a1 / a2 (each 12 KB) from cache instead of memory. Measured
+    # (AVX2 level, 1028 points, 5 objects): the int8 heads kernel alone 74 -> 50 ms, the frame
+    # 212 -> 196 ms; the fp32 path gains nothing (242 -> 253 ms), so only int8 reorders.
+    # Objects keep their blocks of rows (up2 grows with the object).
+    point_rows = centred.reshape(batch * count, 3)
+    if int8 and _GROUP_HEAD_ROWS:
+        order = torch.argsort(up2 * (batch * count1) + up1)
+        up1, up2 = up1.index_select(0, order), up2.index_select(0, order)
+        f0, f1 = f0.index_select(0, order), f1.index_select(0, order)
+        point_rows = point_rows.index_select(0, order)
 
     x23 = torch.cat([f2, f3], dim=1)
     onehot_bias = fw.onehot_bias.index_select(0, category_index.long())  # (B, 3072)
@@ -468,7 +482,7 @@ def fast_pose(
         x01p = torch.empty(batch * count, w01p.shape[0], dtype=bf, device=device)
         x01p[:, :c0] = f0
         x01p[:, c0:c1] = f1
-        x01p[:, c1 : c1 + 3] = centred.reshape(batch * count, 3)
+        x01p[:, c1 : c1 + 3] = point_rows
         x01p[:, c1 + 3 :] = 0
         x23 = x23.to(bf)
         # The level-2 term carries the folded biases and the one-hot column (large values):
@@ -477,7 +491,7 @@ def fast_pose(
         w4 = fw.low[2]
     else:
         # (int8 quantises [f0 f1] itself and takes the point term apart, below)
-        x01p = centred if int8 else torch.cat([f0, f1, centred.reshape(batch * count, 3)], dim=1)
+        x01p = point_rows if int8 else torch.cat([f0, f1, point_rows], dim=1)
         w01p, w23, w4 = fw.w01p, fw.w23, fw.w4
         w2s = tuple(h.w2 for h in fw.heads)
     # First layers: W F = [f0 f1 p] W01p + gather1(A1) + gather2(A2), then ReLU. In bf16 the
@@ -497,7 +511,7 @@ def fast_pose(
         # in fp32, and the max over points, in one pass (gcn3d_kernels.i8_heads).
         xq, sx = gcn3d_kernels.i8_quantize_rows(torch.cat([f0, f1], dim=1))
         pooled_heads = list(gcn3d_kernels.i8_heads(
-            xq, sx, fw.i8_w01, centred.reshape(batch * count, 3), fw.w01p[256:], a1, up1, a2,
+            xq, sx, fw.i8_w01, point_rows, fw.w01p[256:], a1, up1, a2,
             up2, fw.i8_w2, count,
         ).unbind(0))
     elif low and fw.amx_heads is not None:
