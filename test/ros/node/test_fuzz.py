@@ -117,9 +117,10 @@ def test_random_bad_messages_never_stop_the_node(checkpoint, tmp_path):
             bad_stamps.append(stamp)
             # (A frame whose only fault is its camera info may be served with the last good
             # camera info, which camera_info_latched-style sparse info relies on.)
+            sizes_differ = (depth_msg.height, depth_msg.width) != (labels_msg.height,
+                                                                   labels_msg.width)
             if (_clearly_invalid(depth_msg, DEPTH_ENCODINGS)
-                    or _clearly_invalid(labels_msg, LABEL_ENCODINGS)
-                    or (depth_msg.height, depth_msg.width) != (labels_msg.height, labels_msg.width)):
+                    or _clearly_invalid(labels_msg, LABEL_ENCODINGS) or sizes_differ):
                 must_not_answer.append(stamp)
                 what[stamp] = [(m.encoding, m.height, m.width, m.step, len(m.data))
                                for m in (depth_msg, labels_msg)]
