@@ -163,8 +163,8 @@ class _PoseServing:
         self._sync_lock = threading.Lock()
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
-        self._publishers: list[Any] = []
-        self._subscriptions: list[Any] = []
+        self._serving_publishers: list[Any] = []
+        self._serving_subscriptions: list[Any] = []
         self._serving = False
         self._detection_type, self._tf_type, self._to_detections, missing = _optional_outputs()
         if not self.params.publish_tf:
@@ -201,7 +201,7 @@ class _PoseServing:
         self._pub_tf = None if self._tf_type is None else pub(self._tf_type, "/tf", _TF_QOS)
         self._diagnostics_timer = self.create_timer(
             self.params.diagnostics_period_s, self._publish_diagnostics)
-        self._publishers = [p for p in (
+        self._serving_publishers = [p for p in (
             self._pub_poses, self._pub_pose, self._pub_markers, self._pub_overlay,
             self._pub_diagnostics, self._pub_detections, self._pub_tf) if p is not None]
 
@@ -218,7 +218,7 @@ class _PoseServing:
         self._sub_depth = sub(Image, "depth/image", self._on_depth, qos)
         self._sub_info = sub(CameraInfo, "depth/camera_info", self._on_camera_info, info_qos)
         self._sub_labels = sub(Image, "instances", self._on_labels, qos)
-        self._subscriptions = [self._sub_depth, self._sub_info, self._sub_labels]
+        self._serving_subscriptions = [self._sub_depth, self._sub_info, self._sub_labels]
         self._serving = True
         self.get_logger().info(
             f"ready: model {self._model_description()}, {self.estimator.num_points} points per "
@@ -232,13 +232,13 @@ class _PoseServing:
         if not self._serving:
             return
         self._serving = False
-        for subscription in self._subscriptions:
+        for subscription in self._serving_subscriptions:
             self.destroy_subscription(subscription)
         self.stop_worker()
         self.destroy_timer(self._diagnostics_timer)
-        for publisher in self._publishers:
+        for publisher in self._serving_publishers:
             self.destroy_publisher(publisher)
-        self._publishers, self._subscriptions = [], []
+        self._serving_publishers, self._serving_subscriptions = [], []
 
     def _cleanup(self) -> None:
         """Free the model (a later configure loads it again)."""

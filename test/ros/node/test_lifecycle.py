@@ -82,6 +82,16 @@ def _serving(client) -> bool:
     return client.pub_depth.get_subscription_count() >= 1
 
 
+def _request(client, depth, labels, tries: int = 3):
+    """One frame's outputs; as in test_node's priming, the first frame after the node's
+    subscriptions appear may miss its camera info (topics are matched independently)."""
+    for _ in range(tries):
+        out = client.request(depth, labels, K, timeout_s=10.0)
+        if out is not None:
+            return out
+    return None
+
+
 def test_transitions_load_serve_stop_and_free(checkpoint, tmp_path):
     proc, client, lc = _start(checkpoint, tmp_path)
     try:
@@ -97,7 +107,7 @@ def test_transitions_load_serve_stop_and_free(checkpoint, tmp_path):
         assert lc.change("activate") and lc.state() == "active"
         client.wait_for_node(TIMEOUT_S, proc)
         depth, labels, _ = rh.make_flat_scene(OBJECTS, K)
-        out = client.request(depth, labels, K, timeout_s=TIMEOUT_S)
+        out = _request(client, depth, labels)
         assert out is not None and len(out.poses.poses) == 2, proc.log_text()[-3000:]
 
         assert lc.change("deactivate") and lc.state() == "inactive"
@@ -111,7 +121,7 @@ def test_transitions_load_serve_stop_and_free(checkpoint, tmp_path):
 
         assert lc.change("activate") and lc.state() == "active"  # and back
         client.wait_for_node(TIMEOUT_S, proc)
-        assert client.request(depth, labels, K, timeout_s=TIMEOUT_S) is not None
+        assert _request(client, depth, labels) is not None, proc.log_text()[-3000:]
 
         assert lc.change("deactivate") and lc.change("cleanup") and lc.state() == "unconfigured"
         assert "model freed" in proc.log_text()
@@ -157,3 +167,43 @@ def test_configure_fails_cleanly_on_a_bad_checkpoint(tmp_path):
     finally:
         client.close()
         proc.stop()
+
+
+def test_activate_again_after_deactivate_keeps_rclpy_bookkeeping():
+    """In-process: the serving state never shadows rclpy's own entity lists (a name clash once
+    left a re-activated node deaf): each activate adds exactly its three input subscriptions
+    to what the executor waits on, each deactivate removes them."""
+    import rclpy
+    from rclpy.context import Context
+
+    from gpv_pose_core import PoseEstimator
+    from gpv_pose_core.model.network import GPVNet
+    from gpv_pose_ros.node.pose_node import GpvPoseLifecycleNode
+
+    context = Context()
+    rclpy.init(context=context, args=[])
+    try:
+        estimator = PoseEstimator(GPVNet().eval(), precision="fp32", num_points=128)
+        node = GpvPoseLifecycleNode(estimator=estimator, context=context,
+                                    node_name="gpv_pose_bookkeeping")
+        base_subs = len(list(node.subscriptions))
+        base_pubs = len(list(node.publishers))
+        node.trigger_configure()
+        for _ in range(2):
+            node.trigger_activate()
+            created = [node._sub_depth, node._sub_info, node._sub_labels]
+            assert len(list(node.subscriptions)) == base_subs + 3
+            assert len(list(node.publishers)) > base_pubs
+            assert node.count_subscribers("/depth/camera_info") == 1
+            node.trigger_deactivate()
+            assert len(list(node.subscriptions)) == base_subs
+            assert len(list(node.publishers)) == base_pubs
+            # every input subscription really destroyed (its handle is gone), none left in DDS
+            for subscription in created:
+                with pytest.raises(Exception, match="(?i)invalid|destroy"):
+                    subscription.topic_name  # noqa: B018
+            assert node.count_subscribers("/depth/camera_info") == 0
+        node.trigger_shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
