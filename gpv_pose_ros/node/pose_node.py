@@ -87,6 +87,8 @@ __all__ = ["GpvPoseLifecycleNode", "GpvPoseNode", "main", "NODE_NAME"]
 
 NODE_NAME = "gpv_pose"
 _OUTPUT_QOS_DEPTH = 10
+#: Seconds between the lifecycle shutdown transition's answer and the process exit.
+_EXIT_AFTER_FINALIZE_S = 0.5
 #: /tf as tf2_ros' TransformBroadcaster publishes it.
 _TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
@@ -467,8 +469,9 @@ class GpvPoseNode(_PoseServing, Node):
 class GpvPoseLifecycleNode(_PoseServing, LifecycleNode):
     """The same node, managed: ``configure`` loads the model and warms up, ``activate`` creates
     the publishers and subscriptions, ``deactivate`` removes them, ``cleanup`` frees the model,
-    ``shutdown`` (from any state) does what is left. Drive it through the standard lifecycle
-    services (``~/change_state``, ``~/get_state``, ...). Arguments as :class:`GpvPoseNode`.
+    ``shutdown`` (from any state) does what is left and ends the process (``gpv-pose-node
+    --lifecycle`` exits 0). Drive it through the standard lifecycle services
+    (``~/change_state``, ``~/get_state``, ...). Arguments as :class:`GpvPoseNode`.
     """
 
     def __init__(
@@ -502,7 +505,12 @@ class GpvPoseLifecycleNode(_PoseServing, LifecycleNode):
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._cleanup()
-        self.get_logger().info("finalized")
+        self.get_logger().info("finalized: exiting")
+        # A finalized node has nothing left to do: end the process once the transition's
+        # answer is out (shutting the context down inside this callback would drop it).
+        timer = threading.Timer(_EXIT_AFTER_FINALIZE_S, self.context.try_shutdown)
+        timer.daemon = True
+        timer.start()
         return TransitionCallbackReturn.SUCCESS
 
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -126,10 +126,9 @@ def test_transitions_load_serve_stop_and_free(checkpoint, tmp_path):
         assert lc.change("deactivate") and lc.change("cleanup") and lc.state() == "unconfigured"
         assert "model freed" in proc.log_text()
         assert lc.change("configure") and lc.state() == "inactive"  # loads again
-        assert lc.change("shutdown") and lc.state() == "finalized"
-        assert proc.alive
-        assert proc.stop() == 0
-        assert "Traceback" not in proc.log_text()
+        assert lc.change("shutdown")
+        assert proc.wait_exit(20.0) == 0, proc.log_text()[-2000:]  # finalized: it exits
+        assert "finalized: exiting" in proc.log_text() and "Traceback" not in proc.log_text()
     finally:
         client.close()
         proc.stop()
@@ -142,10 +141,11 @@ def test_shutdown_from_every_state(checkpoint, tmp_path, reach):
     try:
         for transition in reach:
             assert lc.change(transition), proc.log_text()[-2000:]
-        assert lc.change("shutdown") and lc.state() == "finalized"
+        assert lc.change("shutdown")
+        assert proc.wait_exit(20.0) == 0, proc.log_text()[-2000:]
+        assert "finalized: exiting" in proc.log_text() and "Traceback" not in proc.log_text()
         time.sleep(0.5)
         assert not _serving(client)
-        assert proc.stop() == 0 and "Traceback" not in proc.log_text()
     finally:
         client.close()
         proc.stop()
