@@ -89,3 +89,23 @@ def test_installed_copy_runs(installed: tuple[Path, str], tmp_path: Path) -> Non
         assert f"native: ready built at install {level}" in proc.stdout, proc.stdout
         assert "not built at install" not in proc.stderr
         assert not list((tmp_path / "cache").rglob("*.so"))
+
+
+def test_setup_built_the_kernels_of_this_checkout(tmp_path: Path) -> None:
+    """``make setup`` (an editable install) compiled one library per level beside the C
+    source, so the first frame of a fresh process compiles nothing."""
+    if not (shutil.which("cc") or shutil.which("gcc")):
+        pytest.skip("no C compiler: the kernels cannot have been built")
+    from gpv_pose_core.model.ops import gcn3d_kernels, isa
+
+    missing = [level.name for level in isa.levels_for()
+               if gcn3d_kernels.packaged_library(level) is None]
+    assert not missing, f"not built by the install: {missing} (run make setup / pip install -e .)"
+    code = ("from gpv_pose_core.model.ops import gcn3d_kernels as k; k.native_kernels(); "
+            "print(k.native_kernels_info()['how'])")
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=120, check=True)
+    assert proc.stdout.strip() == "built at install", proc.stdout + proc.stderr
+    assert "not built at install" not in proc.stderr
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob("*.so"))
