@@ -107,3 +107,24 @@ def test_every_level_against_the_torch_reference(level, tmp_path):
         env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
     assert " passed" in proc.stdout
+
+
+def test_missing_install_build_compiles_at_first_use_with_a_log_line(tmp_path, monkeypatch,
+                                                                     caplog):
+    import logging
+    import shutil
+
+    from gpv_pose_core.model.ops import gcn3d_kernels as k
+
+    if not (shutil.which("cc") or shutil.which("gcc")):
+        pytest.skip("no C compiler")
+    monkeypatch.setattr(k, "packaged_library", lambda level: None)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    for name in ("_native_lib", "_native_state", "_native_info", "_knn_exact", "_amx_state"):
+        monkeypatch.setattr(k, name, getattr(k, name))  # restored after the test
+    k._native_state, k._native_lib = "untried", None
+    with caplog.at_level(logging.WARNING, logger="gpv_pose"):
+        lib = k.native_kernels()
+    assert lib is not None and k.native_kernels_info()["how"] == "compiled at first use"
+    assert "not built at install" in caplog.text and str(tmp_path) in caplog.text
+    assert list(tmp_path.rglob("*.so"))  # cached for the next process
