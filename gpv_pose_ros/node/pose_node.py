@@ -88,7 +88,7 @@ __all__ = ["GpvPoseLifecycleNode", "GpvPoseNode", "main", "NODE_NAME"]
 NODE_NAME = "gpv_pose"
 _OUTPUT_QOS_DEPTH = 10
 #: Seconds between the lifecycle shutdown transition's answer and the process exit.
-_EXIT_AFTER_FINALIZE_S = 0.5
+_EXIT_AFTER_FINALIZE_S = 2.0
 #: /tf as tf2_ros' TransformBroadcaster publishes it.
 _TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)

@@ -75,6 +75,8 @@ def _start(checkpoint, tmp_path):
     client = rh.RosTestClient()
     lifecycle = Lifecycle(client)
     lifecycle.wait(90.0, proc)
+    # one answered round trip before any transition: both directions of the services matched
+    assert lifecycle.state() == "unconfigured", proc.log_text()[-2000:]
     return proc, client, lifecycle
 
 
