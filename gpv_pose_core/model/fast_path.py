@@ -136,7 +136,7 @@ class _FastWeights(NamedTuple):
     amx_heads: tuple[Tensor, Tensor] | None
     # int8: the heads' first layer on [f0 f1] and each head's second layer, per-column int8
     i8_w01: gcn3d_kernels.I8Weights | None = None
-    i8_w2: tuple[gcn3d_kernels.I8Weights, ...] | None = None
+    i8_w2: gcn3d_kernels.I8Heads | None = None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -244,7 +244,8 @@ def _build_fast_weights(
         amx_conv=amx_conv,
         amx_heads=amx_heads,
         i8_w01=gcn3d_kernels.i8_quantize_weights(w01p[:256]) if int8 else None,
-        i8_w2=tuple(gcn3d_kernels.i8_quantize_weights(hd.w2) for hd in heads) if int8 else None,
+        i8_w2=gcn3d_kernels.i8_stack_heads(
+            tuple(gcn3d_kernels.i8_quantize_weights(hd.w2) for hd in heads)) if int8 else None,
     )
 
 

@@ -42,12 +42,14 @@ __all__ = [
     "amx_available",
     "amx_mm",
     "amx_pack",
+    "I8Heads",
     "I8Weights",
     "gather_add_relu",
     "gather_add_relu_f32",
     "i8_heads",
     "i8_quantize_rows",
     "i8_quantize_weights",
+    "i8_stack_heads",
     "graph_rows",
     "knn",
     "max_candidate_pairs",
@@ -423,6 +425,21 @@ class I8Weights(NamedTuple):
     scale: Tensor  # (N,) fp32
 
 
+class I8Heads(NamedTuple):
+    """The heads' second layers for ``i8_heads``: each head's ``I8Weights``, plus their packed
+    bytes one after another and their scales stacked ``(heads, C)`` (built once, not per call)."""
+
+    heads: tuple[I8Weights, ...]
+    packed: Tensor
+    scale: Tensor
+
+
+def i8_stack_heads(heads: tuple[I8Weights, ...]) -> I8Heads:
+    """Bundle the heads' quantised second layers for ``i8_heads``."""
+    packed = torch.cat([h.packed.reshape(-1) for h in heads]).contiguous()
+    return I8Heads(tuple(heads), packed, torch.stack([h.scale for h in heads]).contiguous())
+
+
 def i8_quantize_weights(weights: Tensor) -> I8Weights:
     """``weights (K, N)`` fp32 (K a multiple of 4, N of 16) as per-column symmetric int8."""
     k, n = weights.shape
@@ -449,7 +466,7 @@ def i8_quantize_rows(x: Tensor) -> tuple[Tensor, Tensor]:
 
 def _i8_heads_reference(
     xq: Tensor, sx: Tensor, w1: I8Weights, p: Tensor, pw: Tensor, a1: Tensor, index1: Tensor,
-    a2: Tensor, index2: Tensor, w2: tuple[I8Weights, ...], count: int,
+    a2: Tensor, index2: Tensor, w2: I8Heads, count: int,
 ) -> Tensor:
     """Torch reference of ``i8_heads`` (same arithmetic: the integer products are exact in
     fp32, every sum below 2^24)."""
@@ -459,9 +476,9 @@ def _i8_heads_reference(
     z = z + a1.index_select(0, index1) + a2.index_select(0, index2)
     hidden = z.clamp_(min=0)
     batch = xq.shape[0] // count
-    width = hidden.shape[1] // len(w2)
+    width = hidden.shape[1] // len(w2.heads)
     out = []
-    for j, head in enumerate(w2):
+    for j, head in enumerate(w2.heads):
         h = hidden[:, j * width : (j + 1) * width]
         hq, sh = i8_quantize_rows(h.contiguous())
         second = (hq.float() @ head.q.float()) * sh[:, None] * head.scale
@@ -471,7 +488,7 @@ def _i8_heads_reference(
 
 def i8_heads(
     xq: Tensor, sx: Tensor, w1: I8Weights, p: Tensor, pw: Tensor, a1: Tensor, index1: Tensor,
-    a2: Tensor, index2: Tensor, w2: tuple[I8Weights, ...], count: int,
+    a2: Tensor, index2: Tensor, w2: I8Heads, count: int,
 ) -> Tensor:
     """The heads' two per-point layers in int8 and their max over each cloud's points.
 
@@ -485,7 +502,7 @@ def i8_heads(
         xq, sx: ``i8_quantize_rows`` of the per-point inputs ``(M, K1)``.
         w1: ``i8_quantize_weights`` of ``W1 (K1, N1)``; pw: ``(3, N1)`` fp32, p: ``(M, 3)``.
         a1: ``(R1, N1)``, a2: ``(R2, N1)`` fp32; index1, index2: ``(M,)`` long rows.
-        w2: each head's ``i8_quantize_weights`` of ``(N1 / heads, C)``.
+        w2: ``i8_stack_heads`` of each head's ``i8_quantize_weights`` of ``(N1 / heads, C)``.
         count: rows per cloud (``M`` a multiple of it).
 
     Returns ``(heads, M / count, C)`` fp32, on the native kernel where it is built (else the
@@ -493,11 +510,11 @@ def i8_heads(
     """
     m, k1 = xq.shape
     n1 = w1.q.shape[1]
-    heads = len(w2)
-    c = w2[0].q.shape[1] if heads else 0
+    heads = len(w2.heads)
+    c = w2.heads[0].q.shape[1] if heads else 0
     if (
         xq.dtype != torch.uint8 or sx.shape != (m,) or w1.q.shape[0] != k1 or k1 % 4
-        or heads == 0 or n1 % heads or any(h.q.shape != (n1 // heads, c) for h in w2)
+        or heads == 0 or n1 % heads or any(h.q.shape != (n1 // heads, c) for h in w2.heads)
         or c % 16 or (n1 // heads) % 4 or p.shape != (m, 3) or pw.shape != (3, n1)
         or a1.dim() != 2 or a1.shape[1] != n1 or a2.dim() != 2 or a2.shape[1] != n1
         or index1.shape != (m,) or index2.shape != (m,) or count <= 0 or m % count
@@ -523,14 +540,12 @@ def i8_heads(
     i1 = index1.to(torch.int64).contiguous()
     i2 = index2.to(torch.int64).contiguous()
     a1c, a2c, pwc = a1.float().contiguous(), a2.float().contiguous(), pw.float().contiguous()
-    w2_packed = torch.cat([h.packed.reshape(-1) for h in w2])
-    sw2 = torch.stack([h.scale for h in w2]).contiguous()
     threads = torch.get_num_threads()
     pooled = torch.full((threads, heads, m // count, c), float("-inf"))
     ok = lib.gpv_i8_heads(
         xq.data_ptr(), sx.data_ptr(), rows, k1, w1.packed.data_ptr(), w1.scale.data_ptr(), n1,
         p.data_ptr(), pwc.data_ptr(), a1c.data_ptr(), i1.data_ptr(), a2c.data_ptr(),
-        i2.data_ptr(), w2_packed.data_ptr(), sw2.data_ptr(), heads, c, pooled.data_ptr(),
+        i2.data_ptr(), w2.packed.data_ptr(), w2.scale.data_ptr(), heads, c, pooled.data_ptr(),
         count, m, threads,
     )
     if not ok:

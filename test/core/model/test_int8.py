@@ -44,8 +44,8 @@ def _operands(seed: int, batch: int = 3, count: int = 130, k1: int = 64, width: 
     x = torch.rand(m, k1, generator=gen) * torch.rand(m, 1, generator=gen) * 3
     xq, sx = k.i8_quantize_rows(x)
     w1 = k.i8_quantize_weights(torch.randn(k1, n1, generator=gen) * 0.1)
-    w2 = tuple(k.i8_quantize_weights(torch.randn(width, c, generator=gen) * 0.1)
-               for _ in range(3))
+    w2 = k.i8_stack_heads(tuple(
+        k.i8_quantize_weights(torch.randn(width, c, generator=gen) * 0.1) for _ in range(3)))
     p = torch.randn(m, 3, generator=gen) * 0.05
     pw = torch.randn(3, n1, generator=gen)
     a1 = torch.randn(40, n1, generator=gen) * 0.3
@@ -73,7 +73,7 @@ def test_reference_heads_against_float_arithmetic():
     h = z.clamp(min=0)
     got = k._i8_heads_reference(xq, sx, w1, p, pw, a1, i1, a2, i2, w2, count)
     width = h.shape[1] // 3
-    for j, head in enumerate(w2):
+    for j, head in enumerate(w2.heads):
         hj = h[:, j * width : (j + 1) * width]
         scale = hj.max(dim=1).values / 127
         scale[scale == 0] = 1
