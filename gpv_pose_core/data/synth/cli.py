@@ -7,7 +7,9 @@ splits draw their shape parameters from disjoint ranges (see
 Harder data (see :mod:`gpv_pose_core.data.synth.presets`): ``--hard`` switches on every effect
 (the ``hard`` test split: ``gpv-pose synth DATA_HARD --train 0 --test 300 --seed 91000 --hard``),
 ``--effect NAME ...`` only the named ones; ``--cameras``, ``--tilt`` and ``--occluders`` set
-those effects by hand (applied after ``--hard`` / ``--effect``).
+those effects by hand (applied after ``--hard`` / ``--effect``). ``--effects-fraction P`` renders
+only a share P of the scenes (chosen by seed) with those effects: a mixed training split, e.g.
+``gpv-pose synth DATA_MIX --train 4000 --test 0 --seed 1000 --hard --effects-fraction 0.5``.
 """
 
 from __future__ import annotations
@@ -104,6 +106,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="P",
         help="chance per object of an occluder between it and the camera",
     )
+    parser.add_argument(
+        "--effects-fraction",
+        type=float,
+        default=1.0,
+        metavar="P",
+        help="render only this share of the scenes (chosen by seed) with the effects of "
+        "--hard / --effect / --cameras / --tilt / --occluders and the rest without: a mixed "
+        "training split (default 1.0: every scene)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -129,6 +140,11 @@ def run(args: argparse.Namespace) -> int:
     if args.train < 0 or args.test < 0 or args.seed < 0:
         print("gpv-pose synth: --train, --test and --seed must be >= 0", file=sys.stderr)
         return 2
+    fraction = float(getattr(args, "effects_fraction", 1.0))
+    if not 0.0 <= fraction <= 1.0:
+        print(f"gpv-pose synth: --effects-fraction must lie in [0, 1], got {fraction}",
+              file=sys.stderr)
+        return 2
     config = SceneConfig(
         objects_min=args.objects_min,
         objects_max=args.objects_max,
@@ -140,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         noise=SensorNoiseConfig(enabled=not args.no_noise),
     )
     try:
-        config = _with_effects(config, args)
+        effects_config = _with_effects(config, args)
     except SynthError as err:
         print(f"gpv-pose synth: {err}", file=sys.stderr)
         return 2
@@ -153,9 +169,11 @@ def run(args: argparse.Namespace) -> int:
                 args.out,
                 split,
                 seeds,
-                config,
+                config if fraction < 1.0 else effects_config,
                 workers=args.workers,
                 progress=not args.no_progress,
+                effects_config=effects_config if fraction < 1.0 else None,
+                effects_fraction=fraction,
             )
             print(
                 f"{split}: {len(summary.prefixes)} images, {summary.objects} objects, "

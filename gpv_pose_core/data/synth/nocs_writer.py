@@ -37,7 +37,14 @@ from tqdm import tqdm
 from gpv_pose_core.data.synth.scene import SceneConfig, SyntheticScene, generate_scene
 from gpv_pose_core.data.synth.shapes import SPLITS, SynthError
 
-__all__ = ["MASK_BACKGROUND", "WriteSummary", "image_prefix", "scene_label", "write_nocs_dataset"]
+__all__ = [
+    "MASK_BACKGROUND",
+    "WriteSummary",
+    "image_prefix",
+    "scene_has_effects",
+    "scene_label",
+    "write_nocs_dataset",
+]
 
 MASK_BACKGROUND = 255
 
@@ -100,16 +107,30 @@ def _write_image(path: Path, image: np.ndarray) -> None:
         raise SynthError(f"cannot write {path}: check that the folder is writable")
 
 
-def _write_one(job: tuple[str, str, int, SceneConfig]) -> tuple[str, int, dict[str, np.ndarray]]:
-    """Render one scene and write its three files; returns (prefix, objects, models)."""
-    root, prefix, seed, config = job
+def scene_has_effects(seed: int, fraction: float) -> bool:
+    """Whether the scene of ``seed`` gets the data effects in a split mixed at ``fraction``.
+
+    A function of the seed alone (its own random stream, independent of the scene's), so a
+    scene keeps its choice whatever the other seeds or the number of workers.
+    """
+    if fraction >= 1.0:
+        return True
+    return bool(np.random.default_rng([int(seed), 0x6D1C]).random() < fraction)
+
+
+_Job = tuple[str, str, int, SceneConfig, bool]
+
+
+def _write_one(job: _Job) -> tuple[str, int, dict[str, np.ndarray]]:
+    """Render one scene and write its files; returns (prefix, objects, models)."""
+    root, prefix, seed, config, per_image_camera = job
     scene = generate_scene(seed, config)
     base = Path(root) / prefix
     base.parent.mkdir(parents=True, exist_ok=True)
     mask, label = scene_label(scene)
     _write_image(Path(f"{base}_depth.png"), scene.depth_mm)
     _write_image(Path(f"{base}_mask.png"), mask)
-    if config.camera_presets:
+    if per_image_camera:
         fx, fy, cx, cy = (float(v) for v in scene.K[[0, 1, 0, 1], [0, 1, 2, 2]])
         height, width = scene.depth_mm.shape
         camera = {"name": scene.camera_name, "fx": fx, "fy": fy, "cx": cx, "cy": cy,
@@ -155,7 +176,7 @@ def _write_camera(root: Path, config: SceneConfig) -> None:
 
 
 def _results(
-    jobs: list[tuple[str, str, int, SceneConfig]], workers: int
+    jobs: list[_Job], workers: int
 ) -> Iterator[tuple[str, int, dict[str, np.ndarray]]]:
     if workers <= 1:
         yield from map(_write_one, jobs)
@@ -175,6 +196,8 @@ def write_nocs_dataset(
     config: SceneConfig | None = None,
     workers: int = 1,
     progress: bool = True,
+    effects_config: SceneConfig | None = None,
+    effects_fraction: float = 1.0,
 ) -> WriteSummary:
     """Generate one scene per seed and write the split in the NOCS layout.
 
@@ -186,6 +209,12 @@ def write_nocs_dataset(
         config: scene parameters (defaults if None).
         workers: number of processes (1 = in this process).
         progress: show a tqdm progress bar.
+        effects_config: with data effects on (see :mod:`~gpv_pose_core.data.synth.presets`):
+            a mixed split, where each scene is rendered with this config with probability
+            ``effects_fraction`` (decided by its seed, see :func:`scene_has_effects`) and with
+            ``config`` otherwise. Every image then gets its own camera file when either config
+            draws cameras per image.
+        effects_fraction: share of the scenes rendered with ``effects_config``, in [0, 1].
 
     Returns:
         A :class:`WriteSummary`. ``{split}_list.txt`` and ``obj_models/{split}.pkl`` are
@@ -203,8 +232,22 @@ def write_nocs_dataset(
         raise SynthError("seeds must be non-negative integers")
     if workers < 1:
         raise SynthError(f"workers must be >= 1, got {workers}")
+    if not 0.0 <= effects_fraction <= 1.0:
+        raise SynthError(f"effects_fraction must lie in [0, 1], got {effects_fraction}")
     config = dataclasses.replace(config or SceneConfig(), split=split)
     config.validate()
+    configs = [config] * len(seed_list)
+    per_image_camera = bool(config.camera_presets)
+    if effects_config is not None:
+        effects_config = dataclasses.replace(effects_config, split=split)
+        effects_config.validate()
+        plain = config
+        configs = [effects_config if scene_has_effects(s, effects_fraction) else plain
+                   for s in seed_list]
+        if effects_config.camera_presets or plain.camera_presets:
+            # one camera file per image in the whole split (and the root says so)
+            per_image_camera = True
+            config = effects_config if effects_config.camera_presets else plain
     start = time.perf_counter()
     root = Path(root)
     try:
@@ -212,7 +255,8 @@ def write_nocs_dataset(
     except OSError as err:
         raise SynthError(f"cannot create the dataset root {root}: {err}") from None
     _write_camera(root, config)
-    jobs = [(str(root), image_prefix(split, i), s, config) for i, s in enumerate(seed_list)]
+    jobs = [(str(root), image_prefix(split, i), s, c, per_image_camera)
+            for i, (s, c) in enumerate(zip(seed_list, configs, strict=True))]
     prefixes: list[str] = []
     models: dict[str, np.ndarray] = {}
     n_objects = 0
@@ -227,6 +271,13 @@ def write_nocs_dataset(
     (root / f"{split}_list.txt").write_text("".join(p + "\n" for p in prefixes))
     with open(root / "obj_models" / f"{split}.pkl", "wb") as f:
         pickle.dump(models, f, protocol=pickle.HIGHEST_PROTOCOL)
-    meta = {"split": split, "seeds": seed_list, "config": dataclasses.asdict(config)}
+    meta: dict[str, object] = {"split": split, "seeds": seed_list,
+                               "config": dataclasses.asdict(configs[0] if configs else config)}
+    if effects_config is not None:
+        meta["config"] = dataclasses.asdict(plain)
+        meta["effects_config"] = dataclasses.asdict(effects_config)
+        meta["effects_fraction"] = effects_fraction
+        meta["effects_seeds"] = [s for s, c in zip(seed_list, configs, strict=True)
+                                 if c is effects_config]
     (root / f"synth_{split}.json").write_text(json.dumps(meta, indent=1) + "\n")
     return WriteSummary(prefixes, n_objects, len(models), time.perf_counter() - start)

@@ -14,9 +14,13 @@ import trimesh
 
 from gpv_pose_core.data.synth import SceneConfig, SensorNoiseConfig, SynthError, generate_scene
 from gpv_pose_core.data.synth.cameras import CAMERA_PRESETS, camera_preset
-from gpv_pose_core.data.synth.cli import _with_effects, add_arguments
+from gpv_pose_core.data.synth.cli import _with_effects, add_arguments, run
 from gpv_pose_core.data.synth.mask_errors import MaskErrorConfig
-from gpv_pose_core.data.synth.nocs_writer import scene_label, write_nocs_dataset
+from gpv_pose_core.data.synth.nocs_writer import (
+    scene_has_effects,
+    scene_label,
+    write_nocs_dataset,
+)
 from gpv_pose_core.data.synth.presets import EFFECTS, apply_effects, hard_scene_config
 from gpv_pose_core.data.synth.scene import SceneLayout, _look_at, render_layout
 from gpv_pose_core.data.synth.sensor_noise import (
@@ -427,3 +431,37 @@ def test_cli_flags_build_the_configs():
     assert _with_effects(base, parser.parse_args(["out"])) == base
     with pytest.raises(SynthError, match="unknown camera preset"):
         _with_effects(base, parser.parse_args(["out", "--cameras", "pinhole9000"]))
+
+
+def test_mixed_split_renders_the_chosen_share_with_effects(tmp_path):
+    from gpv_pose_core.data.nocs import load_frame
+
+    plain = SceneConfig(objects_min=2, objects_max=2, distractors_max=0)
+    effects = hard_scene_config(plain)
+    seeds = list(range(30, 40))
+    chosen = [s for s in seeds if scene_has_effects(s, 0.5)]
+    assert 0 < len(chosen) < len(seeds)  # both kinds present for these seeds
+    assert [scene_has_effects(s, 0.5) for s in seeds] == [scene_has_effects(s, 0.5) for s in seeds]
+    assert all(scene_has_effects(s, 1.0) for s in seeds)
+    assert not any(scene_has_effects(s, 0.0) for s in seeds)
+    summary = write_nocs_dataset(tmp_path, "train", seeds, plain, progress=False,
+                                 effects_config=effects, effects_fraction=0.5)
+    meta = json.loads((tmp_path / "synth_train.json").read_text())
+    assert meta["effects_seeds"] == chosen and meta["effects_fraction"] == 0.5
+    assert json.loads((tmp_path / "camera.json").read_text())["per_image_camera"] is True
+    for prefix, seed in zip(summary.prefixes, seeds, strict=True):
+        expected = generate_scene(seed, dataclasses.replace(
+            effects if seed in chosen else plain, split="train"))
+        depth = cv2.imread(str(tmp_path / f"{prefix}_depth.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(depth, expected.depth_mm)
+        frame = load_frame(tmp_path, prefix)  # every image has its own camera file
+        np.testing.assert_allclose(frame.K, expected.K)
+
+
+def test_mixed_split_fraction_is_checked(tmp_path):
+    with pytest.raises(SynthError, match="effects_fraction"):
+        write_nocs_dataset(tmp_path, "train", [1], SceneConfig(), progress=False,
+                           effects_config=hard_scene_config(), effects_fraction=1.5)
+    args = argparse.Namespace(out=str(tmp_path), train=1, test=0, seed=0, workers=1,
+                              effects_fraction=-0.1)
+    assert run(args) == 2
