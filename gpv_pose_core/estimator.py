@@ -46,10 +46,9 @@ from torch import Tensor
 from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
 from gpv_pose_core.geometry import recover_pose, symmetric_y_only
 from gpv_pose_core.model.checkpoints import (
-    CheckpointError,
-    default_checkpoint_path,
     load_network,
     read_metadata,
+    resolve_checkpoint,
 )
 from gpv_pose_core.model.hardware import (
     cpu_supports_amx_bf16,
@@ -320,8 +319,9 @@ class PoseEstimator:
         """Load a checkpoint (:func:`gpv_pose_core.model.checkpoints.load_network`) and wrap it.
 
         Args:
-            path: ours (safetensors) or the authors' ``.pth``; None = the packaged default
-                model (``default_checkpoint_path()``).
+            path: ours (safetensors) or the authors' ``.pth``, or the name of a packaged model:
+                None / ``"default"`` (1028 points) or ``"fast"`` (256 points); see
+                :func:`gpv_pose_core.model.checkpoints.resolve_checkpoint`.
             device, precision, kwargs: as :class:`PoseEstimator`. ``num_points`` left out (or
                 None) means the point count the checkpoint was trained with (its metadata's
                 ``num_points_train``; 1028 for the authors' checkpoints, which carry none): the
@@ -329,16 +329,9 @@ class PoseEstimator:
                 must run at its training point count.
 
         Raises:
-            CheckpointError: no packaged model (when ``path`` is None) or a bad file.
+            CheckpointError: a packaged model this install lacks, or a bad file.
         """
-        if path is None:
-            path = default_checkpoint_path()
-            if not path.is_file():
-                raise CheckpointError(
-                    f"no default model is packaged with this install (looked for {path}); "
-                    "pass a checkpoint path: one written by `gpv-pose train` or the authors' "
-                    "GPV-Pose .pth"
-                )
+        path = resolve_checkpoint(path)
         metadata = read_metadata(path)
         if kwargs.get("num_points") is None:
             kwargs["num_points"] = checkpoint_num_points(metadata)

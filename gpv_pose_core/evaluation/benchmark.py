@@ -173,25 +173,28 @@ def make_scene(objects: int, seed: int = 0, max_tries: int = 40) -> tuple[Any, i
     return best
 
 
-def _load_weights(checkpoint: Path | None, device: str) -> tuple[GPVNet, str, int]:
+def _load_weights(checkpoint: str | Path | None, device: str) -> tuple[GPVNet, str, int]:
     """The network, a description of its weights and the point count it was trained with."""
     from gpv_pose_core.estimator import checkpoint_num_points
     from gpv_pose_core.model import checkpoints
 
-    if checkpoint is None:
-        default = checkpoints.default_checkpoint_path()
-        if default.is_file():
-            checkpoint = default
-    if checkpoint is None:
+    name = "default" if checkpoint is None else str(checkpoint)
+    try:
+        path = checkpoints.resolve_checkpoint(checkpoint)
+    except checkpoints.CheckpointError:
+        if checkpoint is not None:
+            raise BenchError(f"no packaged model {name!r} in this install; pass a file") from None
         torch.manual_seed(0)
         return (GPVNet().to(device).eval(), "random weights (no packaged model found)",
                 checkpoint_num_points({}))
     try:
-        net = checkpoints.load_network(checkpoint, device=device)
-        trained_points = checkpoint_num_points(checkpoints.read_metadata(checkpoint))
+        net = checkpoints.load_network(path, device=device)
+        trained_points = checkpoint_num_points(checkpoints.read_metadata(path))
     except (checkpoints.CheckpointError, OSError) as err:
-        raise BenchError(f"cannot load checkpoint {checkpoint}: {err}") from None
-    return net.eval(), f"checkpoint {checkpoint}", trained_points
+        raise BenchError(f"cannot load checkpoint {path}: {err}") from None
+    packaged = checkpoint is None or str(checkpoint) in checkpoints.PACKAGED_MODELS
+    what = f"packaged model {name!r} ({path.name})" if packaged else f"checkpoint {path}"
+    return net.eval(), what, trained_points
 
 
 def _load_average() -> float | None:
@@ -274,7 +277,7 @@ def run_bench(
     reference_iterations: int = 5,
     precision: str = "all",
     device: str = "cpu",
-    checkpoint: Path | None = None,
+    checkpoint: str | Path | None = None,
     include_reference: bool = True,
     scene_seed: int = 0,
     log: Any = None,
@@ -290,7 +293,8 @@ def run_bench(
             ``"int8"`` or
             ``"auto"`` (bf16 where supported, else fp32) for the fast path.
         device: torch device string.
-        checkpoint: model file; None = the packaged model if present, else random weights.
+        checkpoint: packaged model name or model file; None = the packaged ``default`` model
+            if present, else random weights.
         include_reference: also time the full forward (needed for the accuracy figures).
         scene_seed: first seed tried for the generated scenes.
         log: a text stream for progress lines (None: quiet).
@@ -483,10 +487,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument(
         "--checkpoint",
-        type=Path,
         default=None,
-        help="model file (default: the packaged model if present, else "
-        "random weights; the output says which)",
+        help="packaged model name (default, fast) or a model file (default: the packaged "
+        "default model if present, else random weights; the output says which)",
     )
     parser.add_argument(
         "--threads",

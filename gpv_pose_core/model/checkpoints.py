@@ -51,11 +51,21 @@ __all__ = [
     "load_network",
     "read_metadata",
     "default_checkpoint_path",
+    "PACKAGED_MODELS",
+    "packaged_model_path",
+    "resolve_checkpoint",
 ]
 
 FORMAT_NAME = "gpv-pose-checkpoint"
 FORMAT_VERSION = 1
 DEFAULT_CHECKPOINT_NAME = "gpv_pose_default.safetensors"
+#: The packaged models by name: ``default`` (1028 points, the design) and ``fast`` (256 points,
+#: for CPUs that cannot hold the frame rate at 1028). Files in ``gpv_pose_core/model/weights/``.
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+PACKAGED_MODELS: dict[str, str] = {
+    "default": DEFAULT_CHECKPOINT_NAME,
+    "fast": "gpv_pose_fast.safetensors",
+}
 _RESERVED_KEYS = ("format", "format_version", "categories", "mean_sizes_m", "dtype")
 _WRAPPER_KEYS = ("state_dict", "model_state_dict", "model")
 _MAX_LISTED = 5
@@ -70,9 +80,51 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be read or does not hold GPV-Pose weights."""
 
 
+def packaged_model_path(name: str = "default") -> Path:
+    """Where the packaged model ``name`` (a key of :data:`PACKAGED_MODELS`) lives; may not exist.
+
+    Raises:
+        CheckpointError: an unknown name.
+    """
+    if name not in PACKAGED_MODELS:
+        raise CheckpointError(
+            f"no packaged model is called {name!r}; the names are "
+            f"{', '.join(PACKAGED_MODELS)} (or pass a checkpoint file path)"
+        )
+    return WEIGHTS_DIR / PACKAGED_MODELS[name]
+
+
 def default_checkpoint_path() -> Path:
-    """Where the packaged default model lives (``gpv_pose_core/model/weights/``); may not exist."""
-    return Path(__file__).resolve().parent / "weights" / DEFAULT_CHECKPOINT_NAME
+    """Where the packaged ``default`` model lives (``model/weights/``); may not exist."""
+    return packaged_model_path("default")
+
+
+def resolve_checkpoint(spec: str | os.PathLike[str] | None) -> Path:
+    """The checkpoint file that ``spec`` names.
+
+    Args:
+        spec: None or "" (the packaged ``default`` model), a name of :data:`PACKAGED_MODELS`
+            given as a string (``"fast"``), or a file path (a name that is also a file in the
+            working folder is still the packaged model: write ``./fast`` for the file).
+
+    Returns:
+        The path; a packaged model's file exists, a given path is returned as given (loading
+        says whether it can be read).
+
+    Raises:
+        CheckpointError: a packaged model that this install does not hold.
+    """
+    if spec is None or (isinstance(spec, str) and (spec == "" or spec in PACKAGED_MODELS)):
+        name = spec or "default"
+        path = packaged_model_path(name)
+        if not path.is_file():
+            raise CheckpointError(
+                f"the packaged model {name!r} is not in this install (looked for {path}); "
+                "pass a checkpoint path: one written by `gpv-pose train` or the authors' "
+                "GPV-Pose .pth"
+            )
+        return path
+    return Path(spec)
 
 
 def _listed(items: list[str]) -> str:
@@ -212,10 +264,16 @@ def _kind(path: Path) -> str:
     head = _check_file(path)
     if head.startswith(b"PK\x03\x04"):
         return "torch"
+    # safetensors first: its first byte is the low byte of the header length, which is 0x80
+    # (a pickle's first byte) whenever that length is 128 modulo 256.
+    try:
+        if _safetensors_header(path) is not None:
+            return "safetensors"
+    except CheckpointError:
+        if head[:1] != b"\x80":
+            raise
     if head[:1] == b"\x80":
         return "torch"
-    if _safetensors_header(path) is not None:
-        return "safetensors"
     raise CheckpointError(
         f"checkpoint {path} is neither a safetensors file nor a PyTorch .pth file (unknown first "
         f"bytes {head[:8]!r}); {_HINT}"

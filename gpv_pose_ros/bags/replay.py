@@ -277,8 +277,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--live: do not subscribe to (and so not record) ~/overlay")
     parser.add_argument("--timeout", type=float, default=60.0,
                         help="--live: seconds to wait for the node to appear")
-    parser.add_argument("--checkpoint", type=Path,
-                        help="offline: model file (default: the packaged model)")
+    parser.add_argument("--checkpoint",
+                        help="offline: packaged model name (default, fast) or a model file "
+                        "(default: the packaged default model)")
     parser.add_argument("--device", default="cpu", help="offline: torch device")
     parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "int8"),
                         help="offline: estimator precision (default auto)")
@@ -288,13 +289,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _make_estimator(args: argparse.Namespace) -> Any:
     from gpv_pose_core.estimator import PoseEstimator
-    from gpv_pose_core.model.checkpoints import CheckpointError, default_checkpoint_path
+    from gpv_pose_core.model.checkpoints import resolve_checkpoint
 
-    path = args.checkpoint
-    if path is None and not default_checkpoint_path().exists():
-        raise CheckpointError(
-            f"no packaged model at {default_checkpoint_path()}; pass --checkpoint FILE"
-        )
+    path = resolve_checkpoint(args.checkpoint)  # CheckpointError names a missing packaged model
     return PoseEstimator.from_checkpoint(path, device=args.device, precision=args.precision)
 
 

@@ -110,7 +110,8 @@ class NodeParams:
 
 
 PARAMETER_DESCRIPTIONS: dict[str, str] = {
-    "checkpoint": "model file (.safetensors of ours or the authors' .pth); '' = packaged model",
+    "checkpoint": "packaged model name (default: 1028 points, fast: 256 points) or a model file "
+    "(.safetensors of ours or the authors' .pth); '' = default",
     "device": "torch device for inference, e.g. 'cpu' or 'cuda:0'",
     "precision": "inference precision: auto | fp32 | bf16 | int8 (auto: bf16 where the CPU has "
                  "AMX or on capable GPUs, else fp32; int8: the heads in int8, CPU)",

@@ -64,7 +64,11 @@ from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import MarkerArray
 
 from gpv_pose_core.estimator import EstimatorInputError, PoseEstimator
-from gpv_pose_core.model.checkpoints import CheckpointError
+from gpv_pose_core.model.checkpoints import (
+    PACKAGED_MODELS,
+    CheckpointError,
+    packaged_model_path,
+)
 from gpv_pose_ros.node.diagnostics import NodeStats, WarningThrottle, snapshot_to_diagnostics
 from gpv_pose_ros.node.input_monitor import InputMonitor
 from gpv_pose_ros.node.params import NodeParams, ParameterError, declare_node_parameters
@@ -265,7 +269,10 @@ class _PoseServing:
     def _model_description(self) -> str:
         if self._given_estimator is not None:
             return "(estimator given by the caller)"
-        return self.params.checkpoint or "packaged default"
+        spec = self.params.checkpoint
+        if not spec or spec in PACKAGED_MODELS:
+            return f"{spec or 'default'} (packaged, {packaged_model_path(spec or 'default').name})"
+        return spec
 
     def _input_qos(self) -> QoSProfile:
         reliability = (

@@ -43,21 +43,22 @@ class DemoError(RuntimeError):
     """The demo cannot run or produced nothing; the message says why and what to do."""
 
 
-def resolve_checkpoint(checkpoint: Path | None) -> Path:
-    """``checkpoint`` if given, else the packaged model; DemoError (saying so) if neither."""
-    from gpv_pose_core.model.checkpoints import default_checkpoint_path
+def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
+    """The model file: ``checkpoint`` (a packaged model name or a file), else the packaged
+    ``default`` model; DemoError (saying so) if it does not exist."""
+    from gpv_pose_core.model.checkpoints import CheckpointError
+    from gpv_pose_core.model.checkpoints import resolve_checkpoint as resolve
 
-    if checkpoint is not None:
-        if not Path(checkpoint).is_file():
-            raise DemoError(f"checkpoint {checkpoint} does not exist")
-        return Path(checkpoint)
-    packaged = default_checkpoint_path()
-    if packaged.is_file():
-        return packaged
-    raise DemoError(
-        f"no packaged model at {packaged} (this install has no trained model yet): pass one "
-        "with --checkpoint FILE (written by `gpv-pose train`, or the authors' GPV-Pose .pth)"
-    )
+    try:
+        path = resolve(checkpoint)
+    except CheckpointError as err:
+        raise DemoError(
+            f"{err} (this install has no such trained model): pass one with --checkpoint FILE "
+            "(written by `gpv-pose train`, or the authors' GPV-Pose .pth)"
+        ) from None
+    if not path.is_file():
+        raise DemoError(f"checkpoint {checkpoint} does not exist")
+    return path
 
 
 def format_frame(frame: FrameRecord, truth: Sequence[ObjectRecord] | None) -> str:
@@ -231,7 +232,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the first scene")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
                         help="output directory (default ./demo_output)")
-    parser.add_argument("--checkpoint", type=Path, help="model (default: the packaged one)")
+    parser.add_argument("--checkpoint",
+                        help="packaged model name (default, fast) or a model file (default: "
+                        "the packaged default model)")
     parser.add_argument("--rate-factor", type=float, default=1.0,
                         help="replay speed relative to --rate (default 1)")
     parser.add_argument("--overlays", type=int, default=3,

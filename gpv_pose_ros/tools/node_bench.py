@@ -236,18 +236,28 @@ class NodeProcess:
 
 
 def ensure_checkpoint(path: str | os.PathLike[str] | None, workdir: Path) -> tuple[Path, str]:
-    """The checkpoint to run: ``path``, else the packaged model, else random weights.
+    """The checkpoint to run: ``path`` (a file or a packaged model name), else the packaged
+    ``default`` model, else random weights.
 
     Returns:
         (file, description) where description says which one it is (for the printout).
     """
-    from gpv_pose_core.model.checkpoints import default_checkpoint_path
+    from gpv_pose_core.model.checkpoints import (
+        PACKAGED_MODELS,
+        CheckpointError,
+        default_checkpoint_path,
+        resolve_checkpoint,
+    )
 
-    if path is not None:
+    if path is not None and str(path) not in PACKAGED_MODELS:
         return Path(path), f"checkpoint {path}"
-    packaged = default_checkpoint_path()
-    if packaged.is_file():
-        return packaged, f"packaged model {packaged}"
+    try:
+        packaged = resolve_checkpoint(path)
+        return packaged, f"packaged model {path or 'default'!r} ({packaged})"
+    except CheckpointError:
+        if path is not None:
+            raise
+        packaged = default_checkpoint_path()
     import torch
 
     from gpv_pose_core.model.checkpoints import save_checkpoint
@@ -556,8 +566,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="measured seconds (default 60; the issue's memory check: 600)")
     group.add_argument("--node-rate", type=float, default=30.0, help="input rate Hz (default 30)")
     group.add_argument("--node-objects", type=int, default=5, help="objects per frame (default 5)")
-    group.add_argument("--node-checkpoint", type=Path,
-                       help="model (default: the packaged one, else random weights)")
+    group.add_argument("--node-checkpoint",
+                       help="packaged model name (default, fast) or a model file (default: the "
+                       "packaged default model, else random weights)")
     group.add_argument("--node-warmup", type=float, default=10.0,
                        help="seconds of input before measuring (default 10)")
     group.add_argument("--node-json", type=Path, help="write the figures as JSON here")

@@ -13,7 +13,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analytic_scene import AnalyticObject, render_scene, rotation_about  # noqa: E402
 
-from gpv_pose_core import estimator as estimator_module  # noqa: E402
 from gpv_pose_core.categories import category_by_id  # noqa: E402
 from gpv_pose_core.estimator import (  # noqa: E402
     EstimatorInputError,
@@ -329,10 +328,24 @@ def test_from_checkpoint(tmp_path: Path, fixed_net: GPVNet, scene, monkeypatch) 
     assert est.checkpoint_metadata["trained_on"] == "nothing"
     (pose, *_) = est.estimate(scene.depth_m, scene.labels, K)
     np.testing.assert_allclose(pose.rotation, R_FIXED, atol=1e-5)
-    missing = tmp_path / "models" / "gpv_pose_default.safetensors"
-    monkeypatch.setattr(estimator_module, "default_checkpoint_path", lambda: missing)
-    with pytest.raises(CheckpointError, match="no default model is packaged.*pass a checkpoint"):
+    from gpv_pose_core.model import checkpoints
+
+    monkeypatch.setattr(checkpoints, "WEIGHTS_DIR", tmp_path / "models")
+    with pytest.raises(CheckpointError, match="'default' is not in this install.*pass a"):
         PoseEstimator.from_checkpoint()
+    with pytest.raises(CheckpointError, match="'fast' is not in this install"):
+        PoseEstimator.from_checkpoint("fast")
+    # by name: the packaged file of that name, with its own point count
+    (tmp_path / "models").mkdir()
+    save_checkpoint(tmp_path / "models" / checkpoints.PACKAGED_MODELS["fast"], fixed_net,
+                    {"num_points_train": 200, "trained_on": "fast"})
+    save_checkpoint(tmp_path / "models" / checkpoints.PACKAGED_MODELS["default"], fixed_net,
+                    {"num_points_train": 1028, "trained_on": "default"})
+    fast = PoseEstimator.from_checkpoint("fast", precision="fp32")
+    assert (fast.num_points, fast.checkpoint_metadata["trained_on"]) == (200, "fast")
+    default = PoseEstimator.from_checkpoint(precision="fp32")
+    assert (default.num_points, default.checkpoint_metadata["trained_on"]) == (1028, "default")
+    assert PoseEstimator.from_checkpoint("default").num_points == 1028
 
 
 def test_background_through_a_loose_mask_is_ignored(fixed_net: GPVNet) -> None:

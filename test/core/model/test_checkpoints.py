@@ -13,11 +13,14 @@ import torch
 from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
 from gpv_pose_core.model.checkpoints import (
     FORMAT_VERSION,
+    PACKAGED_MODELS,
     CheckpointError,
     default_checkpoint_path,
     load_network,
     load_state_dict,
+    packaged_model_path,
     read_metadata,
+    resolve_checkpoint,
     save_checkpoint,
 )
 from gpv_pose_core.model.network import GPVNet
@@ -233,6 +236,28 @@ def test_default_checkpoint_path_is_packaged_location() -> None:
     assert path.parents[2].name == "gpv_pose_core"
 
 
+def test_packaged_models_resolve_by_name_and_paths_pass_through(tmp_path: Path,
+                                                                monkeypatch) -> None:
+    from gpv_pose_core.model import checkpoints
+
+    assert set(PACKAGED_MODELS) == {"default", "fast"}
+    assert packaged_model_path("fast").name == "gpv_pose_fast.safetensors"
+    assert packaged_model_path() == default_checkpoint_path()
+    with pytest.raises(CheckpointError, match="no packaged model is called 'tiny'"):
+        packaged_model_path("tiny")
+    monkeypatch.setattr(checkpoints, "WEIGHTS_DIR", tmp_path)
+    for name in PACKAGED_MODELS:
+        with pytest.raises(CheckpointError, match=f"{name!r} is not in this install"):
+            resolve_checkpoint(name)
+        (tmp_path / PACKAGED_MODELS[name]).write_bytes(b"x")
+        assert resolve_checkpoint(name) == tmp_path / PACKAGED_MODELS[name]
+    assert resolve_checkpoint(None) == resolve_checkpoint("") == tmp_path / PACKAGED_MODELS[
+        "default"]
+    assert resolve_checkpoint("runs/m.safetensors") == Path("runs/m.safetensors")
+    assert resolve_checkpoint(Path("fast")) == Path("fast")  # a Path is always a file
+    assert resolve_checkpoint("./fast") == Path("fast")
+
+
 def test_half_keeps_tensors_beyond_the_fp16_range_in_fp32(tmp_path: Path) -> None:
     torch.manual_seed(3)
     net = GPVNet().eval()
@@ -247,3 +272,18 @@ def test_half_keeps_tensors_beyond_the_fp16_range_in_fp32(tmp_path: Path) -> Non
     # Everything else is still fp16-rounded (the file stays about half the size).
     w = net.posenet.rot_green.conv1.weight
     torch.testing.assert_close(loaded.posenet.rot_green.conv1.weight, w.half().float())
+
+
+def test_safetensors_whose_header_length_looks_like_a_pickle(tmp_path: Path, net) -> None:
+    # The first byte of a safetensors file is its header length's low byte: 0x80 (a pickle's
+    # first byte) when that length is 128 modulo 256. Such a file was once read as a .pth.
+    for pad in range(256):
+        path = save_checkpoint(tmp_path / "m.safetensors", net, {"pad": "x" * pad})
+        if path.read_bytes()[:1] == b"\x80":
+            break
+    else:
+        pytest.fail("no padding gave a header length of 128 modulo 256")
+    assert read_metadata(path)["pad"] == "x" * pad
+    loaded = load_network(path).state_dict()
+    torch.testing.assert_close(loaded["posenet.ts.conv1.weight"],
+                               net.state_dict()["posenet.ts.conv1.weight"])
