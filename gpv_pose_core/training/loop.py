@@ -153,6 +153,9 @@ def run(args: argparse.Namespace) -> int:
     resume: str | bool = False
     if args.resume is not None:
         resume = args.resume or True
+    from gpv_pose_core.training.memory import keep_freed_memory
+
+    keep_freed_memory()  # large activations: reuse freed heap instead of fresh mmap pages
     try:
         result = train(config, resume=resume, progress=not args.no_progress)
     except (TrainError, ValueError, OSError) as err:
