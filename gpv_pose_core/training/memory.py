@@ -3,9 +3,11 @@
 A training step at 1028 points allocates activations of ~67 MB each (16 x 1028 x 1024 fp32).
 glibc serves blocks above its mmap threshold (at most 32 MB) with fresh ``mmap`` pages and
 unmaps them on free, so every step page-faults and zero-fills several GB anew. Switching
-``mmap`` off and never trimming the heap makes freed blocks reusable: measured on a 2-core Xeon
-(AVX-512, AMX), batch 16 at 1028 points, a whole training step went from 3.74 to 3.10 s with
-identical losses. The process then keeps its peak heap until it exits.
+``mmap`` off and never trimming the heap makes freed blocks reusable (torch's aligned blocks
+only in part: a probe still saw two thirds of the faults, but fewer). Measured on a 2-core Xeon
+(AVX-512, AMX), batch 16 at 1028 points, one process each, alternating: a whole training step
+3.85 / 3.95 s -> 2.98 / 3.12 s (set at start-up, ``GLIBC_TUNABLES``) and 4.76 -> 3.29 s (this
+function), identical losses. The process then keeps its peak heap until it exits.
 """
 
 from __future__ import annotations

@@ -11,17 +11,14 @@ from gpv_pose_core.training.memory import keep_freed_memory
 
 _PROBE = """
 import resource, sys
-import torch
 from gpv_pose_core.training.memory import keep_freed_memory
 applied = keep_freed_memory() if sys.argv[1] == "keep" else None
 def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-x = torch.ones(64 * 2**20 // 4)  # 64 MB, above glibc's largest mmap threshold
-del x
 before = faults()
 for _ in range(6):
-    y = torch.ones(64 * 2**20 // 4)
-    del y
+    block = bytearray(64 * 2**20)  # 64 MB (zero-filled: every page touched), above
+    del block                      # glibc's largest mmap threshold
 print(applied, faults() - before)
 """
 
