@@ -75,7 +75,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``gpv-pose train``."""
     parser.add_argument("--data", help="dataset root in the NOCS layout (overrides the config)")
     parser.add_argument("--out", help="run folder for checkpoints, logs and resume state")
-    parser.add_argument("--config", help="YAML config (default: config/train_default.yaml)")
+    parser.add_argument("--config", help="YAML config (default: config/train_default.yaml; "
+                        "with --resume: the run's OUT/config.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE",
                         help="override a config option, e.g. --set loss.use_pc=false "
@@ -127,7 +128,12 @@ _FLAG_TO_OPTION = {
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """Resolve the config file, ``--set`` overrides and explicit flags (in that order)."""
+    """Resolve the config file, ``--set`` overrides and explicit flags (in that order).
+
+    With ``--resume`` and no ``--config``, the config file is the run's own ``OUT/config.yaml``
+    (when there is one): ``gpv-pose train --out RUN --resume`` continues with the settings the
+    run was started with; flags given beside it must agree with them.
+    """
     overrides = list(args.overrides or [])
     for flag, option in _FLAG_TO_OPTION.items():
         value = getattr(args, flag, None)
@@ -136,7 +142,13 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                              .replace("\n...", ""))
     if getattr(args, "no_cache", False):
         overrides.append("use_cache=false")
-    return load_train_config(args.config, overrides)
+    config_file = args.config
+    out = getattr(args, "out", None)
+    if config_file is None and getattr(args, "resume", None) is not None and out:
+        saved = Path(out) / "config.yaml"
+        if saved.is_file():
+            config_file = saved
+    return load_train_config(config_file, overrides)
 
 
 def run(args: argparse.Namespace) -> int:

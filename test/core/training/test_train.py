@@ -384,3 +384,29 @@ def test_ddp_under_torchrun_on_cpu(tmp_path):
     from gpv_pose_core.model.checkpoints import load_network
 
     load_network(run / "latest.safetensors")  # a complete, loadable model
+
+
+def test_resume_at_1028_points_from_the_command_line_is_exact(tmp_path):
+    """A 1028-point run stopped after one step and continued with only ``--out RUN --resume``
+    (the run's own config.yaml) ends with the same weights as an uninterrupted run."""
+    from gpv_pose_core.model.checkpoints import load_network
+    from gpv_pose_core.training.loop import add_arguments, run, train
+
+    _dataset(tmp_path / "data")
+    at_1028 = {"num_points": 1028, "cache_points": 1028}
+    full = _tiny_config(tmp_path / "data", tmp_path / "full", 2, **at_1028)
+    assert full.num_points == 1028
+    assert train(full, progress=False).step == 2
+    split = _tiny_config(tmp_path / "data", tmp_path / "split", 2, **at_1028)
+    assert train(split, progress=False, stop_after=1).step == 1
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert run(parser.parse_args(["--out", str(tmp_path / "split"), "--resume",
+                                  "--no-progress"])) == 0
+    a = load_network(tmp_path / "full" / "latest.safetensors").state_dict()
+    b = load_network(tmp_path / "split" / "latest.safetensors").state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    # a flag that contradicts the saved settings is refused, naming it
+    assert run(parser.parse_args(["--out", str(tmp_path / "split"), "--resume",
+                                  "--num-points", "256", "--no-progress"])) == 1
