@@ -149,12 +149,14 @@ check_file() {  # PATH LABEL
 }
 if [ -x "$NODE" ]; then pass "installed: lib/gpv_pose/gpv_pose_node (executable)"
 else fail "missing from the install space: lib/gpv_pose/gpv_pose_node (executable)"; fi
-MODEL_REL="gpv_pose_core/model/weights/gpv_pose_default.safetensors"
-if [ -s "$SITE/$MODEL_REL" ] && cmp -s "$SITE/$MODEL_REL" "$SRC/$MODEL_REL"; then
-  pass "installed: packaged model ${SITE#"$PREFIX/"}/$MODEL_REL (same bytes as the source)"
-else
-  fail "packaged model missing or different: ${SITE#"$PREFIX/"}/$MODEL_REL"
-fi
+for MODEL in default fast; do  # the packaged models (gpv_pose_core.model.checkpoints)
+  MODEL_REL="gpv_pose_core/model/weights/gpv_pose_$MODEL.safetensors"
+  if [ -s "$SITE/$MODEL_REL" ] && cmp -s "$SITE/$MODEL_REL" "$SRC/$MODEL_REL"; then
+    pass "installed: packaged model $MODEL ${SITE#"$PREFIX/"}/$MODEL_REL (same bytes as the source)"
+  else
+    fail "packaged model $MODEL missing or different: ${SITE#"$PREFIX/"}/$MODEL_REL"
+  fi
+done
 check_file "$SITE/gpv_pose_core/model/ops/native/gcn3d_kernels.c" \
   "C source ${SITE#"$PREFIX/"}/gpv_pose_core/model/ops/native/gcn3d_kernels.c"
 if ls "$SITE"/gpv_pose_core/model/ops/native/gcn3d_kernels_generic*.so >/dev/null 2>&1; then

@@ -53,10 +53,13 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 
 def test_install_has_model_and_native_sources(installed: tuple[Path, str]) -> None:
     target, _ = installed
-    weights = target / "gpv_pose_core" / "model" / "weights" / "gpv_pose_default.safetensors"
-    source = REPO / "gpv_pose_core" / "model" / "weights" / "gpv_pose_default.safetensors"
-    if source.exists():
-        assert weights.exists() and weights.stat().st_size == source.stat().st_size
+    from gpv_pose_core.model.checkpoints import PACKAGED_MODELS
+
+    for file in PACKAGED_MODELS.values():  # every packaged model travels with the install
+        weights = target / "gpv_pose_core" / "model" / "weights" / file
+        source = REPO / "gpv_pose_core" / "model" / "weights" / file
+        if source.exists():
+            assert weights.exists() and weights.read_bytes() == source.read_bytes(), file
     native = target / "gpv_pose_core" / "model" / "ops" / "native"
     assert (native / "gcn3d_kernels.c").exists()
     if shutil.which("cc") or shutil.which("gcc"):  # built at install, one library per level

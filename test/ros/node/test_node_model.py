@@ -1,8 +1,9 @@
-"""The packaged default model in the live node, against synthetic ground truth.
+"""The packaged models in the live node, against synthetic ground truth.
 
-Skipped while gpv_pose_core/model/weights/gpv_pose_default.safetensors is absent (it is trained and
-packaged separately). With it, the node (``checkpoint:=""``) must give the same poses as the
-estimator run directly with the same seed, and be close to the scene's ground truth.
+Each packaged model (``default``: 1028 points, ``fast``: 256 points) is loaded by name
+(``checkpoint:=""`` and ``checkpoint:=fast``); skipped where this checkout lacks its file. The node
+must say at start-up which model it runs, at how many points and in which precision, give the
+same poses as the estimator run directly with the same seed, and be close to the ground truth.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import ros_helpers as rh  # noqa: E402
 
 from gpv_pose_core.categories import is_rotationally_symmetric  # noqa: E402
-from gpv_pose_core.model.checkpoints import default_checkpoint_path  # noqa: E402
+from gpv_pose_core.model.checkpoints import packaged_model_path, read_metadata  # noqa: E402
 from msg_adapters import marker_array_to_objects  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -38,23 +39,30 @@ def _rotation_error_deg(R_pred, R_gt, symmetric):
     return float(np.degrees(np.arccos(cos)))
 
 
-@pytest.mark.skipif(not default_checkpoint_path().is_file(),
-                    reason=f"no packaged model at {default_checkpoint_path()} "
-                           "(written by the training workflow)")
-def test_packaged_model_in_live_node_against_ground_truth(tmp_path):
+@pytest.mark.parametrize("name, param", [("default", ""), ("fast", "fast")])
+def test_packaged_model_in_live_node_against_ground_truth(tmp_path, name, param):
     from gpv_pose_core.data.synth import SceneConfig, generate_scene
     from gpv_pose_core.estimator import PoseEstimator
+
+    path = packaged_model_path(name)
+    if not path.is_file():
+        pytest.skip(f"no packaged model {name!r} at {path} (written by the training workflow)")
+    points = int(read_metadata(path)["num_points_train"])
 
     seeds = (101, 202, 303, 404, 505)
     scenes = [generate_scene(seed, SceneConfig(split="test")) for seed in seeds]
     node = rh.NodeProcess(
-        params={"checkpoint": "", "precision": "fp32", "seed": 5, **rh.RELIABLE_PARAMS},
+        params={"checkpoint": param, "precision": "fp32", "seed": 5, **rh.RELIABLE_PARAMS},
         log_path=tmp_path / "node.log").start()
     client = rh.RosTestClient()
-    estimator = PoseEstimator.from_checkpoint(None, precision="fp32", seed=5)
+    estimator = PoseEstimator.from_checkpoint(param or None, precision="fp32", seed=5)
+    assert estimator.num_points == points
     t_err, r_err, s_err = [], [], []
     try:
         client.wait_for_node(120.0, node)
+        assert (f"model {name} (packaged, {path.name}), {points} points per object"
+                in node.log_text()), node.log_text()[-2000:]
+        assert "precision fp32" in node.log_text()
         client.request(scenes[0].depth_mm, scenes[0].instances.astype(np.uint16),
                        scenes[0].K, timeout_s=60.0)  # the first may miss its camera info
         for scene in scenes:
