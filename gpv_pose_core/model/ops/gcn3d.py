@@ -77,11 +77,16 @@ def gather_rows(tensor: Tensor, index: Tensor) -> Tensor:
     Returns:
         ``(B, *S, C)``.
     """
-    batch = tensor.shape[0]
-    flat = index.reshape(batch, -1)
-    rows = torch.gather(
-        tensor, 1, flat.unsqueeze(-1).expand(batch, flat.shape[1], tensor.shape[2])
-    )
+    batch, vertices, channels = tensor.shape
+    if channels < 16:  # narrow rows (points): the element-wise gather is faster
+        flat = index.reshape(batch, -1)
+        rows = torch.gather(tensor, 1, flat.unsqueeze(-1).expand(batch, flat.shape[1], channels))
+        return rows.reshape(*index.shape, channels)
+    # Wide rows: index_select on (B * V, C) (backward: index_add_ of whole rows), the same
+    # values 2-4x faster forward + backward than the element-wise gather at (16, 1028, 1024).
+    offsets = torch.arange(batch, device=index.device).view(batch, 1) * vertices
+    flat = (index.reshape(batch, -1) + offsets).reshape(-1)
+    rows = tensor.reshape(batch * vertices, channels).index_select(0, flat)
     return rows.reshape(*index.shape, tensor.shape[2])
 
 

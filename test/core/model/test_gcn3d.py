@@ -585,3 +585,25 @@ def test_centre_affine_relu_against_explicit_ops(native: bool, affine: bool, mon
         assert bool((got == 0).any()) and bool((got >= 0).all())  # the ReLU acted
     with pytest.raises(ValueError, match="both"):
         gcn3d_kernels.centre_affine_relu(act.clone(), centre, bias, scale, None)
+
+
+@pytest.mark.parametrize("channels", [3, 64])  # the element-wise and the whole-row branch
+def test_gather_rows_values_and_gradients_against_a_loop(channels):
+    from gpv_pose_core.model.ops.gcn3d import gather_rows
+
+    torch.manual_seed(0)
+    table = torch.randn(3, 7, channels, dtype=torch.float64, requires_grad=True)
+    index = torch.randint(0, 7, (3, 5, 2))
+    out = gather_rows(table, index)
+    expected = torch.stack([torch.stack([torch.stack([table[b, index[b, i, j]]
+                                                      for j in range(2)]) for i in range(5)])
+                            for b in range(3)])
+    assert torch.equal(out, expected)
+    grad = torch.randn_like(out)
+    (got,) = torch.autograd.grad(out, table, grad)
+    want = torch.zeros_like(table)
+    for b in range(3):
+        for i in range(5):
+            for j in range(2):
+                want[b, index[b, i, j]] += grad[b, i, j]
+    torch.testing.assert_close(got, want)
