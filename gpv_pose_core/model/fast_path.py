@@ -137,6 +137,9 @@ class _FastWeights(NamedTuple):
     # int8: the heads' first layer on [f0 f1] and each head's second layer, per-column int8
     i8_w01: gcn3d_kernels.I8Weights | None = None
     i8_w2: gcn3d_kernels.I8Heads | None = None
+    # int8: the heads' level-1 term on [f2 f3] (post-ReLU, so 7-bit unsigned rows); the
+    # level-2 term's f4 has no ReLU (signed) and stays fp32
+    i8_w23: gcn3d_kernels.I8Weights | None = None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -246,6 +249,7 @@ def _build_fast_weights(
         i8_w01=gcn3d_kernels.i8_quantize_weights(w01p[:256]) if int8 else None,
         i8_w2=gcn3d_kernels.i8_stack_heads(
             tuple(gcn3d_kernels.i8_quantize_weights(hd.w2) for hd in heads)) if int8 else None,
+        i8_w23=gcn3d_kernels.i8_quantize_weights(w23) if int8 else None,
     )
 
 
@@ -498,7 +502,10 @@ def fast_pose(
     # First layers: W F = [f0 f1 p] W01p + gather1(A1) + gather2(A2), then ReLU. In bf16 the
     # first two terms are bf16 products and A2 is fp32, summed in fp32 and rounded once.
     cdtype = w01p.dtype
-    a1 = x23 @ w23  # (B * N1, 3072)
+    if int8 and fw.i8_w23 is not None:
+        a1 = gcn3d_kernels.i8_matmul(*gcn3d_kernels.i8_quantize_rows(x23), fw.i8_w23)
+    else:
+        a1 = x23 @ w23  # (B * N1, 3072)
     if w4.dtype == torch.bfloat16:
         a2 = (f4.to(torch.bfloat16) @ w4).float()
     else:

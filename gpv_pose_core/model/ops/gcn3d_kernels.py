@@ -47,6 +47,7 @@ __all__ = [
     "gather_add_relu",
     "gather_add_relu_f32",
     "i8_heads",
+    "i8_matmul",
     "i8_quantize_rows",
     "i8_quantize_weights",
     "i8_stack_heads",
@@ -217,6 +218,8 @@ def _build_native() -> ctypes.CDLL:
         i64, i64, c_int,
     ]
     lib.gpv_i8_heads.restype = c_int
+    lib.gpv_i8_gemm.argtypes = [ptr, ptr, i64, i64, ptr, ptr, i64, ptr, c_int]
+    lib.gpv_i8_gemm.restype = None
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
@@ -551,6 +554,30 @@ def i8_heads(
     if not ok:
         raise MemoryError("i8_heads: could not allocate the per-thread hidden-row buffers")
     return pooled.amax(dim=0)
+
+
+def i8_matmul(xq: Tensor, sx: Tensor, w: I8Weights) -> Tensor:
+    """``(xq @ w.q) * sx[:, None] * w.scale``, ``(M, N)`` fp32: the product of
+    ``i8_quantize_rows`` rows ``(M, K)`` and ``i8_quantize_weights`` weights, with exact integer
+    sums; on the native kernel where it is built (else torch, the same arithmetic: the integer
+    products are exact in fp32 below 2^24)."""
+    m, k = xq.shape
+    n = w.q.shape[1]
+    if xq.dtype != torch.uint8 or sx.shape != (m,) or w.q.shape[0] != k or k % 4 or n % 16:
+        raise ValueError(f"i8_matmul: mismatched operands xq {tuple(xq.shape)} {xq.dtype}, "
+                         f"sx {tuple(sx.shape)}, w {tuple(w.q.shape)}")
+    lib = native_kernels() if xq.device.type == "cpu" else None
+    if lib is None:
+        return (xq.float() @ w.q.float()) * sx[:, None] * w.scale
+    rows = -(-m // 4) * 4
+    if rows != m:
+        xq = torch.cat([xq, xq.new_zeros(rows - m, k)])
+        sx = torch.cat([sx, sx.new_ones(rows - m)])
+    xq, sx = xq.contiguous(), sx.float().contiguous()
+    out = torch.empty(rows, n)
+    lib.gpv_i8_gemm(xq.data_ptr(), sx.data_ptr(), rows, k, w.packed.data_ptr(),
+                    w.scale.data_ptr(), n, out.data_ptr(), torch.get_num_threads())
+    return out[:m]
 
 
 def _native_ok(*tensors: Tensor) -> bool:

@@ -95,6 +95,23 @@ def test_heads_refuse_mismatched_operands():
         k.i8_heads(*bad)
 
 
+@pytest.mark.parametrize("m", [320, 81, 3])  # rows padded to fours inside the kernel
+def test_matmul_native_equals_integer_arithmetic(m):
+    gen = torch.Generator().manual_seed(m)
+    x = torch.rand(m, 512, generator=gen) * torch.rand(m, 1, generator=gen)
+    xq, sx = k.i8_quantize_rows(x)
+    w = k.i8_quantize_weights(torch.randn(512, 96, generator=gen) * 0.05)
+    got = k.i8_matmul(xq, sx, w)
+    exact = xq.numpy().astype(np.int64) @ w.q.numpy().astype(np.int64)  # independent sums
+    want = (torch.from_numpy(exact).float() * sx[:, None]) * w.scale
+    assert got.shape == (m, 96)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # and close to the fp32 product it stands for
+    torch.testing.assert_close(got, x @ (w.q.float() * w.scale), rtol=0.02, atol=0.02)
+    with pytest.raises(ValueError, match="mismatched"):
+        k.i8_matmul(xq, sx, k.i8_quantize_weights(torch.randn(256, 96)))
+
+
 def test_int8_fast_path_close_to_fp32():
     torch.manual_seed(0)
     net = GPVNet().eval()

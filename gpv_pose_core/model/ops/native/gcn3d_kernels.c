@@ -1068,6 +1068,26 @@ static inline void i8_second_max(const int32_t *acc, float s, const float *sw, f
 #endif
 }
 
+/* A plain int8 product for the pose heads' level-1 / level-2 terms: out (M x N fp32) =
+   (x @ W) * sx[r] * sw[n] for u8 rows x (M x K, 7-bit, M a multiple of 4) and s8 weights W in
+   gpv_i8_pack's layout (N a multiple of 16), exact int32 sums. Threads take column blocks of
+   16 (so each block's packed weights stay in L1 while every row block passes over them). */
+void gpv_i8_gemm(const uint8_t *x, const float *sx, int64_t m, int64_t k, const int8_t *w,
+                 const float *sw, int64_t n, float *out, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t nb = 0; nb < n / 16; ++nb) {
+        int32_t acc[64];
+        for (int64_t r0 = 0; r0 < m; r0 += 4) {
+            i8_tile_4x16(x + r0 * k, k, w, k, nb, acc);
+            for (int i = 0; i < 4; ++i) {
+                const float s = sx[r0 + i];
+                float *o = out + (r0 + i) * n + nb * 16;
+                for (int l = 0; l < 16; ++l) o[l] = (float)acc[i * 16 + l] * s * sw[nb * 16 + l];
+            }
+        }
+    }
+}
+
 int gpv_i8_heads(const uint8_t *x, const float *sx, int64_t m, int64_t k1, const int8_t *w1,
                  const float *sw1, int64_t n1, const float *p, const float *pw,
                  const float *a1, const int64_t *i1, const float *a2, const int64_t *i2,
