@@ -289,9 +289,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _make_estimator(args: argparse.Namespace) -> Any:
     from gpv_pose_core.estimator import PoseEstimator
-    from gpv_pose_core.model.checkpoints import resolve_checkpoint
+    from gpv_pose_core.model.checkpoints import CheckpointError, resolve_checkpoint
 
-    path = resolve_checkpoint(args.checkpoint)  # CheckpointError names a missing packaged model
+    try:
+        path = resolve_checkpoint(args.checkpoint)
+    except CheckpointError as err:  # a packaged model this install lacks
+        raise CheckpointError(f"{err} with --checkpoint FILE") from None
     return PoseEstimator.from_checkpoint(path, device=args.device, precision=args.precision)
 
 

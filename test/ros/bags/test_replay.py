@@ -138,7 +138,7 @@ def test_offline_without_packaged_model_says_so(small_bag, capsys, monkeypatch, 
     _, bag, _ = small_bag
     from gpv_pose_core.model import checkpoints
 
-    monkeypatch.setattr(checkpoints, "default_checkpoint_path", lambda: tmp_path / "none.st")
+    monkeypatch.setattr(checkpoints, "WEIGHTS_DIR", tmp_path / "no_weights")
     assert replay.run(_parse([bag])) == 2
     assert "--checkpoint" in capsys.readouterr().err
 

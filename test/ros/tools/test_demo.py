@@ -71,7 +71,7 @@ def test_save_overlays_writes_evenly_spaced_pngs(tmp_path):
 def test_missing_model_is_explained(tmp_path, monkeypatch, capsys):
     from gpv_pose_core.model import checkpoints
 
-    monkeypatch.setattr(checkpoints, "default_checkpoint_path", lambda: tmp_path / "none.st")
+    monkeypatch.setattr(checkpoints, "WEIGHTS_DIR", tmp_path / "no_weights")
     with pytest.raises(demo.DemoError, match="--checkpoint"):
         demo.resolve_checkpoint(None)
     with pytest.raises(demo.DemoError, match="does not exist"):
@@ -79,7 +79,7 @@ def test_missing_model_is_explained(tmp_path, monkeypatch, capsys):
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)
     assert demo.run(parser.parse_args(["--out", str(tmp_path / "o")])) == 1
-    assert "no packaged model" in capsys.readouterr().err
+    assert "'default' is not in this install" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # nothing started or written
 
 
