@@ -297,50 +297,35 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
    and column w, best = max_j v_j with v_j = ReLU(d_j . u_w) * support[index_j, w] (or
    ReLU(d_j . u_w) when index is NULL), the first j reaching it (arg), and the winner's ReLU value
    and feature (theta_won, feat_won; feat_won unused when index is NULL). */
-/* Column block of the argmax kernels: one 512-bit vector, so that the four running values
-   of a block stay in registers over the neighbour loop (64 columns spilled them to memory and
-   ran ~7x slower). */
+/* Column blocks of the argmax kernels, chosen so that a block's running values stay in
+   registers over the neighbour loop: with features four per column (16 columns, one 512-bit
+   vector each; 64 columns spilled them and ran ~4x slower), without (the surface convolution)
+   two (64 columns). The winner's k is kept as a float lane (exact below 2^24). */
 #define GPV_AB 16
 
-static inline void argmax_block(const float *d, const int64_t *ix, int64_t k,
-                                const float *support, int64_t ld_support, const float *u0,
-                                const float *u1, const float *u2, float *best, uint8_t *arg,
-                                float *theta_won, float *feat_won) {
-    /* Branch-free blends on float lanes (the winner's k kept as a float: exact below 2^24). */
+static inline void argmax_block_features(const float *d, const int64_t *ix, int64_t k,
+                                         const float *support, int64_t ld_support,
+                                         const float *u0, const float *u1, const float *u2,
+                                         float *best, uint8_t *arg, float *theta_won,
+                                         float *feat_won) {
     float a[GPV_AB], tw[GPV_AB], fw[GPV_AB], af[GPV_AB];
     for (int w = 0; w < GPV_AB; ++w) { a[w] = -INFINITY; tw[w] = 0.0f; fw[w] = 0.0f; af[w] = 0.0f; }
-    if (ix) {
-        for (int64_t j = 0; j < k; ++j) {
-            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-            const float *row = support + ix[j] * ld_support;
-            const float jf = (float)j;
-            #pragma omp simd
-            for (int w = 0; w < GPV_AB; ++w) {
-                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
-                t = t > 0.0f ? t : 0.0f;
-                const float f = row[w];
-                const float p = t * f;
-                const int win = p > a[w];
-                a[w] = win ? p : a[w];
-                tw[w] = win ? t : tw[w];
-                fw[w] = win ? f : fw[w];
-                af[w] = win ? jf : af[w];
-            }
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        const float *row = support + ix[j] * ld_support;
+        const float jf = (float)j;
+        #pragma omp simd
+        for (int w = 0; w < GPV_AB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            t = t > 0.0f ? t : 0.0f;
+            const float f = row[w];
+            const float p = t * f;
+            const int win = p > a[w];
+            a[w] = win ? p : a[w];
+            tw[w] = win ? t : tw[w];
+            fw[w] = win ? f : fw[w];
+            af[w] = win ? jf : af[w];
         }
-    } else {
-        for (int64_t j = 0; j < k; ++j) {
-            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-            const float jf = (float)j;
-            #pragma omp simd
-            for (int w = 0; w < GPV_AB; ++w) {
-                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
-                t = t > 0.0f ? t : 0.0f;
-                const int win = t > a[w];
-                a[w] = win ? t : a[w];
-                af[w] = win ? jf : af[w];
-            }
-        }
-        for (int w = 0; w < GPV_AB; ++w) tw[w] = a[w];
     }
     for (int w = 0; w < GPV_AB; ++w) {
         best[w] = a[w];
@@ -352,54 +337,29 @@ static inline void argmax_block(const float *d, const int64_t *ix, int64_t k,
         for (int w = 0; w < GPV_AB; ++w) feat_won[w] = fw[w];
 }
 
-static inline void argmax_block_theta(const float *d, const int64_t *ix, int64_t k,
-                                const float *support, int64_t ld_support, const float *u0,
-                                const float *u1, const float *u2, float *best, uint8_t *arg,
-                                float *theta_won, float *feat_won) {
-    /* Branch-free blends on float lanes (the winner's k kept as a float: exact below 2^24). */
-    float a[GPV_WB], tw[GPV_WB], fw[GPV_WB], af[GPV_WB];
-    for (int w = 0; w < GPV_WB; ++w) { a[w] = -INFINITY; tw[w] = 0.0f; fw[w] = 0.0f; af[w] = 0.0f; }
-    if (ix) {
-        for (int64_t j = 0; j < k; ++j) {
-            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-            const float *row = support + ix[j] * ld_support;
-            const float jf = (float)j;
-            #pragma omp simd
-            for (int w = 0; w < GPV_WB; ++w) {
-                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
-                t = t > 0.0f ? t : 0.0f;
-                const float f = row[w];
-                const float p = t * f;
-                const int win = p > a[w];
-                a[w] = win ? p : a[w];
-                tw[w] = win ? t : tw[w];
-                fw[w] = win ? f : fw[w];
-                af[w] = win ? jf : af[w];
-            }
+static inline void argmax_block_surface(const float *d, int64_t k, const float *u0,
+                                        const float *u1, const float *u2, float *best,
+                                        uint8_t *arg, float *theta_won) {
+    float a[GPV_WB], af[GPV_WB];
+    for (int w = 0; w < GPV_WB; ++w) { a[w] = -INFINITY; af[w] = 0.0f; }
+    for (int64_t j = 0; j < k; ++j) {
+        const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
+        const float jf = (float)j;
+        #pragma omp simd
+        for (int w = 0; w < GPV_WB; ++w) {
+            float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
+            t = t > 0.0f ? t : 0.0f;
+            const int win = t > a[w];
+            a[w] = win ? t : a[w];
+            af[w] = win ? jf : af[w];
         }
-    } else {
-        for (int64_t j = 0; j < k; ++j) {
-            const float d0 = d[3 * j], d1 = d[3 * j + 1], d2 = d[3 * j + 2];
-            const float jf = (float)j;
-            #pragma omp simd
-            for (int w = 0; w < GPV_WB; ++w) {
-                float t = d0 * u0[w] + d1 * u1[w] + d2 * u2[w];
-                t = t > 0.0f ? t : 0.0f;
-                const int win = t > a[w];
-                a[w] = win ? t : a[w];
-                af[w] = win ? jf : af[w];
-            }
-        }
-        for (int w = 0; w < GPV_WB; ++w) tw[w] = a[w];
     }
     for (int w = 0; w < GPV_WB; ++w) {
         best[w] = a[w];
         arg[w] = (uint8_t)af[w];
     }
     if (theta_won)
-        for (int w = 0; w < GPV_WB; ++w) theta_won[w] = tw[w];
-    if (feat_won)
-        for (int w = 0; w < GPV_WB; ++w) feat_won[w] = fw[w];
+        for (int w = 0; w < GPV_WB; ++w) theta_won[w] = a[w];
 }
 
 void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *support,
@@ -408,16 +368,23 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
                          int64_t width, int threads) {
     /* k <= 255 (arg is uint8); theta_won / feat_won may be NULL (not written). */
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
-    const int64_t blocked = width - width % GPV_AB;
+    const int64_t wb = index ? GPV_AB : GPV_WB;
+    const int64_t blocked = width - width % wb;
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
         const float *d = dirs + r * k * 3;
         const int64_t *ix = index ? index + r * k : NULL;
         const int64_t o = r * width;
-        for (int64_t w0 = 0; w0 < blocked; w0 += GPV_AB)
-            argmax_block(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0, u2 + w0,
-                         best + o + w0, arg + o + w0, theta_won ? theta_won + o + w0 : NULL,
-                         feat_won ? feat_won + o + w0 : NULL);
+        if (ix)
+            for (int64_t w0 = 0; w0 < blocked; w0 += GPV_AB)
+                argmax_block_features(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0,
+                                      u2 + w0, best + o + w0, arg + o + w0,
+                                      theta_won ? theta_won + o + w0 : NULL,
+                                      feat_won ? feat_won + o + w0 : NULL);
+        else
+            for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
+                argmax_block_surface(d, k, u0 + w0, u1 + w0, u2 + w0, best + o + w0,
+                                     arg + o + w0, theta_won ? theta_won + o + w0 : NULL);
         for (int64_t w = blocked; w < width; ++w) {
             float a = -INFINITY, tw = 0.0f, fw = 0.0f;
             int64_t ai = 0;
