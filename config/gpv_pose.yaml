@@ -4,8 +4,10 @@
 # "/**" applies the block to the node whatever its name or namespace.
 /**:
   ros__parameters:
-    # Model file: .safetensors written by `gpv-pose train`, or the authors' GPV-Pose .pth.
-    # "" = the packaged default model (gpv_pose_core/model/weights/gpv_pose_default.safetensors).
+    # A packaged model by name: "default" (1028 points) or "fast" (256 points, for CPUs that
+    # cannot hold the frame rate at 1028), or a model file: .safetensors written by
+    # `gpv-pose train`, or the authors' GPV-Pose .pth. "" = "default"
+    # (gpv_pose_core/model/weights/gpv_pose_default.safetensors).
     checkpoint: ""
     device: "cpu"              # torch device, e.g. "cpu" or "cuda:0"
     precision: "auto"          # auto | fp32 | bf16 | int8 (auto: bf16 on CPUs with AMX / capable GPUs)
