@@ -52,10 +52,7 @@ def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
     try:
         path = resolve(checkpoint)
     except CheckpointError as err:
-        raise DemoError(
-            f"{err} (this install has no such trained model): pass one with --checkpoint FILE "
-            "(written by `gpv-pose train`, or the authors' GPV-Pose .pth)"
-        ) from None
+        raise DemoError(f"{err} with --checkpoint FILE") from None
     if not path.is_file():
         raise DemoError(f"checkpoint {checkpoint} does not exist")
     return path
