@@ -178,7 +178,7 @@ def _load_weights(checkpoint: str | Path | None, device: str) -> tuple[GPVNet, s
     from gpv_pose_core.estimator import checkpoint_num_points
     from gpv_pose_core.model import checkpoints
 
-    name = "default" if checkpoint is None else str(checkpoint)
+    name = checkpoints.packaged_name(checkpoint)
     try:
         path = checkpoints.resolve_checkpoint(checkpoint)
     except checkpoints.CheckpointError:
@@ -192,8 +192,7 @@ def _load_weights(checkpoint: str | Path | None, device: str) -> tuple[GPVNet, s
         trained_points = checkpoint_num_points(checkpoints.read_metadata(path))
     except (checkpoints.CheckpointError, OSError) as err:
         raise BenchError(f"cannot load checkpoint {path}: {err}") from None
-    packaged = checkpoint is None or str(checkpoint) in checkpoints.PACKAGED_MODELS
-    what = f"packaged model {name!r} ({path.name})" if packaged else f"checkpoint {path}"
+    what = f"packaged model {name!r} ({path.name})" if name else f"checkpoint {path}"
     return net.eval(), what, trained_points
 
 

@@ -53,6 +53,7 @@ __all__ = [
     "default_checkpoint_path",
     "PACKAGED_MODELS",
     "packaged_model_path",
+    "packaged_name",
     "resolve_checkpoint",
 ]
 
@@ -99,6 +100,17 @@ def default_checkpoint_path() -> Path:
     return packaged_model_path("default")
 
 
+def packaged_name(spec: str | os.PathLike[str] | None) -> str | None:
+    """The packaged model that ``spec`` names (``"default"`` for None or ""), or None when
+    ``spec`` is a file path (a ``Path`` is always a file; a string only when it is not a name
+    of :data:`PACKAGED_MODELS`)."""
+    if spec is None or spec == "":
+        return "default"
+    if isinstance(spec, str) and spec in PACKAGED_MODELS:
+        return spec
+    return None
+
+
 def resolve_checkpoint(spec: str | os.PathLike[str] | None) -> Path:
     """The checkpoint file that ``spec`` names.
 
@@ -114,8 +126,9 @@ def resolve_checkpoint(spec: str | os.PathLike[str] | None) -> Path:
     Raises:
         CheckpointError: a packaged model that this install does not hold.
     """
-    if spec is None or (isinstance(spec, str) and (spec == "" or spec in PACKAGED_MODELS)):
-        name = spec or "default"
+    name = packaged_name(spec)
+    if spec is None or name is not None:
+        name = name or "default"
         path = packaged_model_path(name)
         if not path.is_file():
             raise CheckpointError(

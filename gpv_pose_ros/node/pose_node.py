@@ -65,9 +65,9 @@ from visualization_msgs.msg import MarkerArray
 
 from gpv_pose_core.estimator import EstimatorInputError, PoseEstimator
 from gpv_pose_core.model.checkpoints import (
-    PACKAGED_MODELS,
     CheckpointError,
     packaged_model_path,
+    packaged_name,
 )
 from gpv_pose_ros.node.diagnostics import NodeStats, WarningThrottle, snapshot_to_diagnostics
 from gpv_pose_ros.node.input_monitor import InputMonitor
@@ -269,10 +269,10 @@ class _PoseServing:
     def _model_description(self) -> str:
         if self._given_estimator is not None:
             return "(estimator given by the caller)"
-        spec = self.params.checkpoint
-        if not spec or spec in PACKAGED_MODELS:
-            return f"{spec or 'default'} (packaged, {packaged_model_path(spec or 'default').name})"
-        return spec
+        name = packaged_name(self.params.checkpoint)
+        if name is not None:
+            return f"{name} (packaged, {packaged_model_path(name).name})"
+        return self.params.checkpoint
 
     def _input_qos(self) -> QoSProfile:
         reliability = (

@@ -243,17 +243,18 @@ def ensure_checkpoint(path: str | os.PathLike[str] | None, workdir: Path) -> tup
         (file, description) where description says which one it is (for the printout).
     """
     from gpv_pose_core.model.checkpoints import (
-        PACKAGED_MODELS,
         CheckpointError,
         default_checkpoint_path,
+        packaged_name,
         resolve_checkpoint,
     )
 
-    if path is not None and str(path) not in PACKAGED_MODELS:
-        return Path(path), f"checkpoint {path}"
+    name = packaged_name(path)
+    if name is None:
+        return Path(str(path)), f"checkpoint {path}"
     try:
-        packaged = resolve_checkpoint(path)
-        return packaged, f"packaged model {path or 'default'!r} ({packaged})"
+        packaged = resolve_checkpoint(name)
+        return packaged, f"packaged model {name!r} ({packaged})"
     except CheckpointError:
         if path is not None:
             raise

@@ -237,24 +237,23 @@ def write_nocs_dataset(
     config = dataclasses.replace(config or SceneConfig(), split=split)
     config.validate()
     configs = [config] * len(seed_list)
-    per_image_camera = bool(config.camera_presets)
+    camera_config = config  # the root camera.json's intrinsics and per-image flag
     if effects_config is not None:
         effects_config = dataclasses.replace(effects_config, split=split)
         effects_config.validate()
-        plain = config
-        configs = [effects_config if scene_has_effects(s, effects_fraction) else plain
+        configs = [effects_config if scene_has_effects(s, effects_fraction) else config
                    for s in seed_list]
-        if effects_config.camera_presets or plain.camera_presets:
-            # one camera file per image in the whole split (and the root says so)
-            per_image_camera = True
-            config = effects_config if effects_config.camera_presets else plain
+        if effects_config.camera_presets:
+            camera_config = effects_config
+    # one camera file per image in the whole split when any scene draws its camera
+    per_image_camera = bool(camera_config.camera_presets)
     start = time.perf_counter()
     root = Path(root)
     try:
         (root / "obj_models").mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise SynthError(f"cannot create the dataset root {root}: {err}") from None
-    _write_camera(root, config)
+    _write_camera(root, camera_config)
     jobs = [(str(root), image_prefix(split, i), s, c, per_image_camera)
             for i, (s, c) in enumerate(zip(seed_list, configs, strict=True))]
     prefixes: list[str] = []
@@ -272,9 +271,8 @@ def write_nocs_dataset(
     with open(root / "obj_models" / f"{split}.pkl", "wb") as f:
         pickle.dump(models, f, protocol=pickle.HIGHEST_PROTOCOL)
     meta: dict[str, object] = {"split": split, "seeds": seed_list,
-                               "config": dataclasses.asdict(configs[0] if configs else config)}
+                               "config": dataclasses.asdict(config)}
     if effects_config is not None:
-        meta["config"] = dataclasses.asdict(plain)
         meta["effects_config"] = dataclasses.asdict(effects_config)
         meta["effects_fraction"] = effects_fraction
         meta["effects_seeds"] = [s for s, c in zip(seed_list, configs, strict=True)

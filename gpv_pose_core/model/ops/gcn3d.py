@@ -87,7 +87,7 @@ def gather_rows(tensor: Tensor, index: Tensor) -> Tensor:
     offsets = torch.arange(batch, device=index.device).view(batch, 1) * vertices
     flat = (index.reshape(batch, -1) + offsets).reshape(-1)
     rows = tensor.reshape(batch * vertices, channels).index_select(0, flat)
-    return rows.reshape(*index.shape, tensor.shape[2])
+    return rows.reshape(*index.shape, channels)
 
 
 def neighbor_directions(points: Tensor, index: Tensor) -> Tensor:

@@ -19,6 +19,7 @@ from gpv_pose_core.model.checkpoints import (
     load_network,
     load_state_dict,
     packaged_model_path,
+    packaged_name,
     read_metadata,
     resolve_checkpoint,
     save_checkpoint,
@@ -256,6 +257,8 @@ def test_packaged_models_resolve_by_name_and_paths_pass_through(tmp_path: Path,
     assert resolve_checkpoint("runs/m.safetensors") == Path("runs/m.safetensors")
     assert resolve_checkpoint(Path("fast")) == Path("fast")  # a Path is always a file
     assert resolve_checkpoint("./fast") == Path("fast")
+    assert [packaged_name(s) for s in (None, "", "default", "fast", Path("fast"), "m.st")] == [
+        "default", "default", "default", "fast", None, None]
 
 
 def test_half_keeps_tensors_beyond_the_fp16_range_in_fp32(tmp_path: Path) -> None:
