@@ -375,7 +375,8 @@ def test_surface_rows_native_equal_torch_rows(cloud: torch.Tensor, width: int) -
 
 
 @pytest.mark.parametrize("native", [False, True])
-@pytest.mark.parametrize("width", [7 * 64, 7 * 5])
+# 64-column blocks (AVX-512), 32-column blocks only (AVX2's vector path), scalar columns.
+@pytest.mark.parametrize("width", [7 * 64, 7 * 32, 7 * 5])
 def test_graph_rows_support_bias_equals_adding_it_first(
     cloud: torch.Tensor, native: bool, width: int, monkeypatch
 ) -> None:

@@ -255,6 +255,57 @@ static inline void graph_rows_avx512(const float *dirs, const int64_t *index,
 }
 #endif
 
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__)
+/* graph_block's arithmetic for widths in whole 32-column blocks on AVX2 + FMA: the four
+   running maxima (8 columns each) and the broadcast directions stay in the 16 ymm registers
+   (the compiler's 64-column loop kept its maxima in memory). Directions as the AVX-512
+   version: d0 * u0, then two FMAs. */
+#define GPV_WB2 32
+static inline void graph_rows_avx2(const float *dirs, const int64_t *index,
+                                   const float *support, int64_t ld_support, const float *bias,
+                                   const float *units, float *out, int64_t rows, int64_t k,
+                                   int64_t width, int64_t s_num, int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        const int64_t *ix = index + r * k;
+        for (int64_t w0 = 0; w0 < width; w0 += GPV_WB2) {
+            __m256 a0 = _mm256_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
+            const __m256 zero = _mm256_setzero_ps();
+            for (int64_t j = 0; j < k; ++j) {
+                const __m256 d0 = _mm256_broadcast_ss(d + 3 * j);
+                const __m256 d1 = _mm256_broadcast_ss(d + 3 * j + 1);
+                const __m256 d2 = _mm256_broadcast_ss(d + 3 * j + 2);
+                const float *row = support + ix[j] * ld_support + w0;
+#define GPV_GRAPH_STEP2(ACC, OFF)                                                            \
+                {                                                                            \
+                    __m256 t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0 + w0 + OFF));            \
+                    t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1 + w0 + OFF), t);              \
+                    t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2 + w0 + OFF), t);              \
+                    t = _mm256_max_ps(t, zero);                                              \
+                    const __m256 f = _mm256_add_ps(_mm256_loadu_ps(row + OFF),               \
+                                                   _mm256_loadu_ps(bias + w0 + OFF));        \
+                    ACC = _mm256_max_ps(_mm256_mul_ps(t, f), ACC);                           \
+                }
+                GPV_GRAPH_STEP2(a0, 0)
+                GPV_GRAPH_STEP2(a1, 8)
+                GPV_GRAPH_STEP2(a2, 16)
+                GPV_GRAPH_STEP2(a3, 24)
+#undef GPV_GRAPH_STEP2
+            }
+            _mm256_storeu_ps(acc + w0, a0);
+            _mm256_storeu_ps(acc + w0 + 8, a1);
+            _mm256_storeu_ps(acc + w0 + 16, a2);
+            _mm256_storeu_ps(acc + w0 + 24, a3);
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 0);
+    }
+}
+#endif
+
 /* support[row] + bias is the support feature (bias: the product's bias, added here so that
    the product X @ W need not be written with it first). */
 void gpv_graph_rows(const float *dirs, const int64_t *index, const float *support,
@@ -267,6 +318,12 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
     if (blocked == width) {
         graph_rows_avx512(dirs, index, support, NULL, ld_support, bias, units, out, rows, k,
                           width, s_num, threads);
+        return;
+    }
+#elif defined(__AVX2__) && defined(__FMA__)
+    if (width % GPV_WB2 == 0) {
+        graph_rows_avx2(dirs, index, support, ld_support, bias, units, out, rows, k, width,
+                        s_num, threads);
         return;
     }
 #endif
