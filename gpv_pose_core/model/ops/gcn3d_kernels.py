@@ -734,28 +734,35 @@ def _torch_sq_dist(target: Tensor, source: Tensor, same: bool) -> Tensor:
     return self_sq_dist(source) if same else cross_sq_dist(target, source)
 
 
-_knn_exact: bool | None = None  # does the native distance arithmetic equal torch's here?
+# Per (batch, target count, source count, self mode, threads): do the native distance rows
+# equal torch's tables bit for bit there? torch's batched product picks its kernel (and with
+# it the rounding order of the three products) by the matrices' shape, MKL's kernels differ
+# per instruction set (AVX2's rounds the tail columns of some widths differently), and with
+# AVX2 a single matrix on two threads is split differently from a batch (one matrix per
+# thread). The arithmetic does not depend on the values, so one check per key is enough.
+_knn_exact: dict[tuple[int, int, int, bool, int], bool] = {}
 
 
-def _native_knn_exact(lib: ctypes.CDLL) -> bool:
-    """Check once, bit for bit, that the native distance rows equal the torch tables (both
-    modes, odd sizes, mixed magnitudes); otherwise ``knn`` keeps the torch tables."""
-    global _knn_exact
-    if _knn_exact is None:
-        gen = torch.Generator().manual_seed(1234)
-        cloud = torch.randn(2, 203, 3, generator=gen) * torch.tensor([0.05, 0.3, 2.0])
-        other = cloud[:, torch.randperm(203, generator=gen)[:37], :] + 1e-3
-        ok = True
-        for target, source, same in ((cloud, cloud, True), (cloud, other, False)):
-            t, t_sq, sel, soa, s_sq = _knn_operands(target, source, None)
-            got = torch.empty(sel.shape[0], source.shape[1])
-            lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0],
-                              target.shape[1], soa.data_ptr(), s_sq.data_ptr(),
-                              source.shape[1], int(same), got.data_ptr())
-            want = _torch_sq_dist(target, source, same).reshape(-1, source.shape[1])
-            ok = ok and torch.equal(got, want)
-        _knn_exact = ok
-    return _knn_exact
+def _native_knn_exact(
+    lib: ctypes.CDLL, batch: int, n_target: int, n_source: int, same: bool
+) -> bool:
+    """Check once per shape and thread count, bit for bit, that the native distance rows
+    equal the torch tables (random clouds of mixed magnitudes); otherwise ``knn`` keeps the
+    torch tables."""
+    key = (int(batch), int(n_target), int(n_source), bool(same), torch.get_num_threads())
+    if key not in _knn_exact:
+        gen = torch.Generator().manual_seed(1234 + n_target + 7 * n_source)
+        scale = torch.tensor([0.05, 0.3, 2.0])
+        source = torch.randn(batch, n_source, 3, generator=gen) * scale
+        target = source if same else torch.randn(batch, n_target, 3, generator=gen) * scale
+        t, t_sq, sel, soa, s_sq = _knn_operands(target, source, None)
+        got = torch.empty(sel.shape[0], n_source)
+        lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0],
+                          n_target, soa.data_ptr(), s_sq.data_ptr(), n_source, int(same),
+                          got.data_ptr())
+        want = _torch_sq_dist(target, source, same).reshape(-1, n_source)
+        _knn_exact[key] = torch.equal(got, want)
+    return _knn_exact[key]
 
 
 def knn(
@@ -773,14 +780,15 @@ def knn(
         same: distances as ``self_sq_dist`` (True) or ``cross_sq_dist`` (False).
 
     On fp32 CPU tensors a native kernel computes each distance row in the reference's
-    arithmetic (checked once, bit for bit, against the torch tables) and selects from it,
+    arithmetic (checked once per shape and thread count, bit for bit, against the torch
+    tables) and selects from it,
     without a ``(B, V1, V2)`` table; rows with ties fall back as in ``smallest_k``. Anything
     else builds the torch table.
     """
     batch, _, _ = target.shape
     width = source.shape[1]
     lib = native_kernels() if _native_ok(target, source) and k <= width else None
-    if lib is None or not _native_knn_exact(lib):
+    if lib is None or not _native_knn_exact(lib, batch, target.shape[1], width, same):
         return smallest_k(_torch_sq_dist(target, source, same), k, rows)
     t, t_sq, sel, soa, s_sq = _knn_operands(target, source, rows)
     out = torch.empty(sel.shape[0], k, dtype=torch.int64)

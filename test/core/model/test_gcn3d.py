@@ -327,22 +327,52 @@ def test_knn_matches_topk_on_the_reference_tables(native: bool, quantised: bool,
         assert torch.equal(got[..., 0], want[..., 0])
 
 
-def test_knn_native_distances_equal_the_torch_tables() -> None:
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("n_target,n_source", [(1028, 1028), (1028, 257), (257, 64), (203, 37)])
+def test_knn_native_check_per_shape_speaks_for_other_clouds(
+    batch: int, n_target: int, n_source: int, threads: int
+) -> None:
+    """The per-shape check that guards the native kNN (the network's shapes at 1028 points and
+    an odd one). Where it passes, the native distance rows of other clouds of that shape are
+    bit-identical to the torch tables and the neighbours are torch's; where torch rounds
+    differently (MKL's AVX2 kernels for some widths, a single matrix split over threads), it
+    fails and knn builds the torch tables."""
     _need_native()
     lib = gcn3d_kernels.native_kernels()
-    assert lib is not None
-    # The once-per-process check that guards the native kNN. Where torch's products round
-    # differently (MKL's kernel for another instruction set, e.g. GPV_POSE_ISA=avx2 or
-    # generic), it fails and knn builds torch tables: the same neighbours, slower. Where it
-    # passes, the native distance rows are bit-identical to the torch tables.
-    if not gcn3d_kernels._native_knn_exact(lib):
-        pytest.skip("native distance rows differ from torch's in the last bit at this level: "
-                    "knn uses the torch tables here")
-    t, t_sq, sel, soa, s_sq = gcn3d_kernels._knn_operands(*(2 * [torch.randn(1, 50, 3)]), None)
-    got = torch.empty(sel.shape[0], 50)
-    lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0], 50,
-                      soa.data_ptr(), s_sq.data_ptr(), 50, 1, got.data_ptr())
-    assert torch.isfinite(got).all()
+    same = n_target == n_source
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        exact = gcn3d_kernels._native_knn_exact(lib, batch, n_target, n_source, same)
+        gen = torch.Generator().manual_seed(batch * 31 + n_source)
+        source = torch.randn(batch, n_source, 3, generator=gen) * torch.tensor([0.1, 0.2, 1.0])
+        target = source if same else torch.randn(batch, n_target, 3, generator=gen)
+        want_table = gcn3d_kernels._torch_sq_dist(target, source, same)
+        t, t_sq, sel, soa, s_sq = gcn3d_kernels._knn_operands(target, source, None)
+        got_table = torch.empty(sel.shape[0], n_source)
+        lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0],
+                          n_target, soa.data_ptr(), s_sq.data_ptr(), n_source, int(same),
+                          got_table.data_ptr())
+        if exact:
+            assert torch.equal(got_table.view_as(want_table), want_table)
+        got = gcn3d_kernels.knn(target, source, 10, same=same)
+        want = torch.topk(want_table, 10, dim=-1, largest=False)[1]
+        assert torch.equal(got.sort(dim=-1)[0], want.sort(dim=-1)[0])
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_knn_falls_back_to_torch_tables_where_the_check_failed(monkeypatch) -> None:
+    _need_native()
+    cloud = torch.randn(2, 40, 3)
+    monkeypatch.setitem(gcn3d_kernels._knn_exact, (2, 40, 40, True, torch.get_num_threads()),
+                        False)
+    monkeypatch.setattr(gcn3d_kernels, "_knn_operands",
+                        lambda *a: pytest.fail("the native kNN ran although its check failed"))
+    got = gcn3d_kernels.knn(cloud, cloud, 5, same=True)
+    want = gcn3d_kernels.smallest_k(gcn3d_kernels._torch_sq_dist(cloud, cloud, True), 5)
+    assert torch.equal(got, want)
 
 
 def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> None:
