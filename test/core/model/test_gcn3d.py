@@ -390,9 +390,10 @@ def test_graph_rows_bf16_features_match_widened_fp32(cloud: torch.Tensor) -> Non
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("width", [7 * 64, 7 * 5])
+@pytest.mark.parametrize("width", [7 * 64, 7 * 32, 7 * 5])
 def test_surface_rows_native_equal_torch_rows(cloud: torch.Tensor, width: int) -> None:
-    """Whole 64-column blocks (the network's widths: the vector path) and a narrow width."""
+    """Whole 64-column blocks (the network's widths: the AVX-512 and AVX2 vector paths), whole
+    32-column blocks (AVX2's only) and a narrow width."""
     _need_native()
     gen = torch.Generator().manual_seed(4)
     points = cloud.float()

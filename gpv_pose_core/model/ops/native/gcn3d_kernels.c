@@ -154,11 +154,58 @@ static inline void surface_block(const float *d, int64_t k, const float *u0, con
     for (int w = 0; w < GPV_WB; ++w) acc[w] = a[w];
 }
 
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__)
+/* surface_block for widths in whole 32-column blocks on AVX2 + FMA, the four running maxima
+   in registers (as graph_rows_avx2; d0 * u0, then two FMAs). */
+static inline void surface_rows_avx2(const float *dirs, const float *units, float *out,
+                                     int64_t rows, int64_t k, int64_t width, int64_t s_num,
+                                     int threads) {
+    const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
+    const int64_t c_num = width / s_num;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        float acc[width];
+        const float *d = dirs + r * k * 3;
+        for (int64_t w0 = 0; w0 < width; w0 += 32) {
+            __m256 a0 = _mm256_set1_ps(-INFINITY), a1 = a0, a2 = a0, a3 = a0;
+            for (int64_t j = 0; j < k; ++j) {
+                const __m256 d0 = _mm256_broadcast_ss(d + 3 * j);
+                const __m256 d1 = _mm256_broadcast_ss(d + 3 * j + 1);
+                const __m256 d2 = _mm256_broadcast_ss(d + 3 * j + 2);
+#define GPV_SURFACE_STEP2(ACC, OFF)                                                          \
+                {                                                                            \
+                    __m256 t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0 + w0 + OFF));            \
+                    t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1 + w0 + OFF), t);              \
+                    t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2 + w0 + OFF), t);              \
+                    ACC = _mm256_max_ps(t, ACC);                                             \
+                }
+                GPV_SURFACE_STEP2(a0, 0)
+                GPV_SURFACE_STEP2(a1, 8)
+                GPV_SURFACE_STEP2(a2, 16)
+                GPV_SURFACE_STEP2(a3, 24)
+#undef GPV_SURFACE_STEP2
+            }
+            _mm256_storeu_ps(acc + w0, a0);
+            _mm256_storeu_ps(acc + w0 + 8, a1);
+            _mm256_storeu_ps(acc + w0 + 16, a2);
+            _mm256_storeu_ps(acc + w0 + 24, a3);
+        }
+        finish_row(acc, out + r * c_num, c_num, s_num, 1);
+    }
+}
+#endif
+
 void gpv_surface_rows(const float *dirs, const float *units, float *out, int64_t rows,
                       int64_t k, int64_t width, int64_t s_num, int threads) {
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t c_num = width / s_num;
     const int64_t blocked = width - width % GPV_WB;
+#if defined(__AVX2__) && defined(__FMA__) && !defined(__AVX512F__)
+    if (width % 32 == 0) {
+        surface_rows_avx2(dirs, units, out, rows, k, width, s_num, threads);
+        return;
+    }
+#endif
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
         float acc[width];
