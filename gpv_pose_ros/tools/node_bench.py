@@ -273,6 +273,20 @@ def ensure_checkpoint(path: str | os.PathLike[str] | None, workdir: Path) -> tup
     )
 
 
+def node_checkpoint_parameter(
+    spec: str | os.PathLike[str] | None, file: Path, description: str
+) -> str:
+    """The node's ``checkpoint`` parameter for what ``ensure_checkpoint`` chose: a packaged
+    model by its name, as a user passes it (the node's start-up line then names the model),
+    anything else (a file, random weights) by its path."""
+    from gpv_pose_core.model.checkpoints import packaged_name
+
+    name = packaged_name(spec)
+    if description.startswith("packaged model"):
+        return name if name is not None else "default"
+    return str(file)
+
+
 # --- synthetic frames with rewritable stamps ---------------------------------------------------
 
 
@@ -430,7 +444,8 @@ def _run_node_bench(
         raise ValueError("--node-duration and --node-rate must be > 0, --node-objects >= 1")
     ckpt, model = ensure_checkpoint(checkpoint, workdir)
     frames = make_frames(scenes, objects)
-    params = {"checkpoint": str(ckpt), **(node_params or {})}
+    params = {"checkpoint": node_checkpoint_parameter(checkpoint, ckpt, model),
+              **(node_params or {})}
     node_proc = NodeProcess(params, log_path=log_path or workdir / "node.log")
 
     use_large_message_dds_profile()

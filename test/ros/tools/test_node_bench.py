@@ -89,6 +89,19 @@ def test_cli_merges_node_options():
     assert args.node_objects == 2 and args.node_json is None
 
 
+def test_packaged_models_go_to_the_node_by_name(tmp_path):
+    from gpv_pose_core.model.checkpoints import PACKAGED_MODELS, packaged_model_path
+
+    for spec in (None, "default", *PACKAGED_MODELS):
+        file, description = node_bench.ensure_checkpoint(spec, tmp_path)
+        expected = spec or "default"
+        assert file == packaged_model_path(expected)
+        assert node_bench.node_checkpoint_parameter(spec, file, description) == expected
+    mine = tmp_path / "mine.safetensors"
+    file, description = node_bench.ensure_checkpoint(mine, tmp_path)
+    assert node_bench.node_checkpoint_parameter(mine, file, description) == str(mine)
+
+
 def test_short_benchmark_against_the_node(tmp_path):
     from gpv_pose_core.model.checkpoints import save_checkpoint
     from gpv_pose_core.model.network import GPVNet
