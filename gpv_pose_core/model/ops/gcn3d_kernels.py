@@ -781,9 +781,8 @@ def knn(
 
     On fp32 CPU tensors a native kernel computes each distance row in the reference's
     arithmetic (checked once per shape and thread count, bit for bit, against the torch
-    tables) and selects from it,
-    without a ``(B, V1, V2)`` table; rows with ties fall back as in ``smallest_k``. Anything
-    else builds the torch table.
+    tables) and selects from it, without a ``(B, V1, V2)`` table; rows with ties fall back as
+    in ``smallest_k``. Anything else builds the torch table.
     """
     batch, _, _ = target.shape
     width = source.shape[1]
