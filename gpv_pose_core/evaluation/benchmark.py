@@ -211,8 +211,21 @@ def _native_status(dev: torch.device) -> str:
     info = gcn3d_kernels.native_kernels_info()
     status = gcn3d_kernels.native_kernels_status()
     if status == "ready" and info:
-        return f"ready, level {info['level']} ({info['how']})"
+        return (f"ready, level {info['level']} ({info['how']}), int8 sums: "
+                f"{info.get('int8_dot', 'multiply-add')}")
     return status
+
+
+def _row_isa(dev: torch.device, precision: str) -> str:
+    """A row's instruction set: the native level (``+vnni`` on int8 rows whose products take
+    the dot-product instruction), ``torch`` without native kernels, or the device type."""
+    if dev.type != "cpu":
+        return dev.type
+    info = gcn3d_kernels.native_kernels_info()
+    level = info.get("level", "torch")
+    if precision == "int8" and info.get("int8_dot", "").startswith("vnni"):
+        return f"{level}+vnni"
+    return level
 
 
 def isa_text() -> str:
@@ -379,8 +392,7 @@ def run_bench(
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
             median = statistics.median(wall)
             result = VariantResult(
-                isa=gcn3d_kernels.native_kernels_info().get("level", "torch")
-                if estimator.device.type == "cpu" else estimator.device.type,
+                isa=_row_isa(estimator.device, prec),
                 variant=name,
                 precision=prec,
                 iterations=iters,
@@ -421,7 +433,7 @@ def _format_row(scene: SceneResult, v: VariantResult) -> str:
             verdict = "within" if v.within_tolerance else "OUTSIDE"
             acc += f" ({verdict} {v.tolerance_deg_mm[0]:g} deg / {v.tolerance_deg_mm[1]:g} mm)"
     return (
-        f"{scene.objects:>3} obj  {v.variant:<13} {'[' + v.isa + '/' + v.precision + ']':<14}"
+        f"{scene.objects:>3} obj  {v.variant:<13} {'[' + v.isa + '/' + v.precision + ']':<18}"
         f"{v.ms_median:9.1f} ms median "
         f"{v.ms_p95:9.1f} ms p95  {v.objects_per_s:7.1f} obj/s "
         f"(sampling {v.sampling_ms_median:.1f} ms, network {v.network_ms_median:.1f} ms){acc}"

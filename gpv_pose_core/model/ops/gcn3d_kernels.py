@@ -23,6 +23,7 @@ import subprocess
 import tempfile
 import threading
 from pathlib import Path
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import torch
@@ -51,6 +52,7 @@ __all__ = [
     "i8_quantize_rows",
     "i8_quantize_weights",
     "i8_stack_heads",
+    "int8_vnni_wanted",
     "graph_rows",
     "knn",
     "max_candidate_pairs",
@@ -59,6 +61,7 @@ __all__ = [
     "neighbor_argmax_backward",
     "native_kernels_status",
     "pair_dots",
+    "set_int8_vnni",
     "smallest_k",
     "surface_rows",
 ]
@@ -224,12 +227,73 @@ def _build_native() -> ctypes.CDLL:
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
         fn.restype = None
+    lib.gpv_set_int8_vnni.argtypes = [c_int]
+    lib.gpv_set_int8_vnni.restype = c_int
+    lib.gpv_int8_vnni_flag.argtypes = []
+    lib.gpv_int8_vnni_flag.restype = ctypes.c_char_p
+    flag = lib.gpv_int8_vnni_flag().decode()
+    try:
+        wanted = int8_vnni_wanted(flag, cpu_flags(), os.environ)
+    except ValueError as err:
+        _log.warning("gpv_pose: %s; int8 uses the AVX2 multiply-add instructions", err)
+        wanted = False
+    on = bool(lib.gpv_set_int8_vnni(int(wanted)))
+    _native_info["int8_dot"] = f"vnni ({flag})" if on else "multiply-add"
     return lib
+
+
+#: ``GPV_POSE_VNNI=0|1``: the int8 products' dot-product instruction off / on (default: on where
+#: the CPU has it and no lower ``GPV_POSE_ISA`` level is forced).
+VNNI_ENV = "GPV_POSE_VNNI"
+
+
+def int8_vnni_wanted(flag: str, cpu: frozenset[str], env: Mapping[str, str]) -> bool:
+    """Whether the int8 tiles take the dot-product instruction (``vpdpbusd``).
+
+    Args:
+        flag: the CPU flag the loaded library's variant needs (``"avx_vnni"`` for the AVX2
+            build, ``"avx512_vnni"`` for the AVX-512 ones; ``""``: the build has none).
+        cpu: the CPU's flags (``isa.cpu_flags()``).
+        env: the environment: ``GPV_POSE_VNNI=1`` asks for it, ``0`` refuses it; unset, it is
+            taken where the CPU has it, unless ``GPV_POSE_ISA`` forces a level (a forced
+            ``avx2`` then measures plain AVX2, as on a CPU without VNNI, e.g. AMD Zen 3).
+
+    Raises:
+        ValueError: ``GPV_POSE_VNNI=1`` where the build or the CPU lacks the instruction, or
+            another value than 0 / 1.
+    """
+    asked = env.get(VNNI_ENV, "").strip()
+    if asked not in ("", "0", "1"):
+        raise ValueError(f"{VNNI_ENV}={asked!r}: use 0 or 1")
+    if asked == "0":
+        return False
+    available = bool(flag) and flag in cpu
+    if asked == "1":
+        if not available:
+            raise ValueError(f"{VNNI_ENV}=1 but " + (
+                f"this CPU lacks {flag}" if flag else "this level's library has no VNNI variant"))
+        return True
+    return available and not env.get(isa.ISA_ENV, "").strip()
+
+
+def set_int8_vnni(on: bool) -> bool:
+    """Turn the int8 tiles' dot-product instruction on or off in this process (for tests and
+    measurements); returns whether it is on. Turning it on where the CPU or the build lacks it
+    leaves it off."""
+    lib = native_kernels()
+    if lib is None:
+        return False
+    flag = lib.gpv_int8_vnni_flag().decode()
+    state = bool(lib.gpv_set_int8_vnni(int(bool(on) and bool(flag) and flag in cpu_flags())))
+    _native_info["int8_dot"] = f"vnni ({flag})" if state else "multiply-add"
+    return state
 
 
 def native_kernels_info() -> dict[str, str]:
     """Which library runs: ``level`` (loaded), ``selected`` (asked for), ``how`` ("built at
-    install" | "compiled at first use"), ``path``; empty before the first use or without one."""
+    install" | "compiled at first use"), ``path``, ``int8_dot`` (``"vnni (avx_vnni)"`` or
+    ``"multiply-add"``: how the int8 products sum); empty before the first use or without
+    one."""
     return dict(_native_info)
 
 

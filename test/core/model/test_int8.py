@@ -38,6 +38,21 @@ def test_row_quantisation_is_seven_bit_and_round_half_even():
     np.testing.assert_array_equal(q[2].numpy(), [127, 0, 2, 0])  # 0.5 -> 0, 1.5 -> 2
 
 
+@pytest.fixture(params=["multiply-add", "vnni"])
+def int8_dot(request):
+    """Run a test with each way the native int8 tile sums (``vpmaddubsw`` / ``vpmaddwd``, or
+    the dot-product instruction where this level's build and the CPU have one)."""
+    if k.native_kernels() is None:
+        pytest.skip(f"native kernels: {k.native_kernels_status()}")
+    before = k.native_kernels_info().get("int8_dot", "multiply-add").startswith("vnni")
+    on = k.set_int8_vnni(request.param == "vnni")
+    if on != (request.param == "vnni"):
+        k.set_int8_vnni(before)
+        pytest.skip("no dot-product (VNNI) variant for this level and CPU")
+    yield request.param
+    k.set_int8_vnni(before)
+
+
 def _operands(seed: int, batch: int = 3, count: int = 130, k1: int = 64, width: int = 32):
     gen = torch.Generator().manual_seed(seed)
     m, n1, c = batch * count, 3 * width, 16
@@ -56,7 +71,7 @@ def _operands(seed: int, batch: int = 3, count: int = 130, k1: int = 64, width: 
 
 
 @pytest.mark.parametrize("count", [130, 128, 7])
-def test_native_heads_equal_the_torch_reference(count):
+def test_native_heads_equal_the_torch_reference(count, int8_dot):
     args, _ = _operands(1, count=count)
     got = k.i8_heads(*args)
     want = k._i8_heads_reference(*args)
@@ -96,7 +111,7 @@ def test_heads_refuse_mismatched_operands():
 
 
 @pytest.mark.parametrize("m", [320, 81, 3])  # rows padded to fours inside the kernel
-def test_matmul_native_equals_integer_arithmetic(m):
+def test_matmul_native_equals_integer_arithmetic(m, int8_dot):
     gen = torch.Generator().manual_seed(m)
     x = torch.rand(m, 512, generator=gen) * torch.rand(m, 1, generator=gen)
     xq, sx = k.i8_quantize_rows(x)
@@ -110,6 +125,60 @@ def test_matmul_native_equals_integer_arithmetic(m):
     torch.testing.assert_close(got, x @ (w.q.float() * w.scale), rtol=0.02, atol=0.02)
     with pytest.raises(ValueError, match="mismatched"):
         k.i8_matmul(xq, sx, k.i8_quantize_weights(torch.randn(256, 96)))
+
+
+def test_dot_product_tile_equals_multiply_add_at_the_extremes():
+    """vpdpbusd sums four products per lane without saturating; vpmaddubsw pairs saturate only
+    above 32767, which 7-bit activations never reach: the two tiles give the same int32 sums,
+    here with every activation at 127 and weights at +-127 (the largest pair sums)."""
+    if k.native_kernels() is None:
+        pytest.skip(f"native kernels: {k.native_kernels_status()}")
+    before = k.native_kernels_info().get("int8_dot", "multiply-add").startswith("vnni")
+    try:
+        if not k.set_int8_vnni(True):
+            pytest.skip("no dot-product (VNNI) variant for this level and CPU")
+        gen = torch.Generator().manual_seed(5)
+        xq = torch.full((8, 256), 127, dtype=torch.uint8)
+        xq[4:] = torch.randint(0, 128, (4, 256), generator=gen, dtype=torch.uint8)
+        sx = torch.ones(8)
+        signs = torch.where(torch.rand(256, 32, generator=gen) < 0.5, -1.0, 1.0)
+        signs[:, :16] = 1.0  # all-positive columns: the largest sums
+        w = k.i8_quantize_weights(signs)
+        assert int(w.q.abs().min()) == 127
+        vnni = k.i8_matmul(xq, sx, w)
+        k.set_int8_vnni(False)
+        madd = k.i8_matmul(xq, sx, w)
+        exact = xq.numpy().astype(np.int64) @ w.q.numpy().astype(np.int64)
+        want = torch.from_numpy(exact).float() * w.scale
+        assert torch.equal(vnni, madd) and torch.equal(madd, want)
+    finally:
+        k.set_int8_vnni(before)
+
+
+@pytest.mark.parametrize(
+    "flag,cpu,env,expected",
+    [
+        ("avx_vnni", {"avx2", "avx_vnni"}, {}, True),            # e.g. Intel Alder Lake
+        ("avx_vnni", {"avx2"}, {}, False),                       # e.g. AMD Zen 3
+        ("avx512_vnni", {"avx512f", "avx512_vnni"}, {}, True),   # e.g. Ice Lake, Zen 4
+        ("avx_vnni", {"avx2", "avx_vnni"}, {"GPV_POSE_ISA": "avx2"}, False),  # plain AVX2
+        ("avx_vnni", {"avx2", "avx_vnni"}, {"GPV_POSE_ISA": "avx2", "GPV_POSE_VNNI": "1"},
+         True),
+        ("avx_vnni", {"avx2", "avx_vnni"}, {"GPV_POSE_VNNI": "0"}, False),
+        ("", {"avx2", "avx_vnni"}, {}, False),                   # the generic build
+    ],
+)
+def test_int8_vnni_choice(flag, cpu, env, expected):
+    assert k.int8_vnni_wanted(flag, frozenset(cpu), env) is expected
+
+
+def test_int8_vnni_refuses_what_it_cannot_run():
+    with pytest.raises(ValueError, match="lacks avx_vnni"):
+        k.int8_vnni_wanted("avx_vnni", frozenset({"avx2"}), {"GPV_POSE_VNNI": "1"})
+    with pytest.raises(ValueError, match="no VNNI variant"):
+        k.int8_vnni_wanted("", frozenset({"avx2"}), {"GPV_POSE_VNNI": "1"})
+    with pytest.raises(ValueError, match="use 0 or 1"):
+        k.int8_vnni_wanted("avx_vnni", frozenset({"avx_vnni"}), {"GPV_POSE_VNNI": "yes"})
 
 
 def test_int8_fast_path_close_to_fp32():

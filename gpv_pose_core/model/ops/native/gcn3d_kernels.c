@@ -1061,6 +1061,90 @@ static inline void i8_tile_4x16(const uint8_t *a, int64_t lda, const int8_t *pac
 #endif
 }
 
+/* The same tile with the dot-product instruction vpdpbusd (4 u8 x s8 products summed into
+   each int32 lane, no intermediate saturation: exactly the sums above) where the CPU has it:
+   AVX-VNNI (VEX; Intel Alder Lake and later, Sapphire Rapids) in the AVX2 build, AVX512-VNNI
+   (EVEX, on ymm registers) in the AVX-512 builds. One instruction instead of three per 32
+   products. Compiled for that instruction only (a target attribute, not the whole build), so
+   the library still loads on CPUs without it; gpv_set_int8_vnni turns it on after the caller
+   checked the CPU. */
+#if defined(__AVX512F__) && defined(__AVX512VL__)
+#define GPV_VNNI_TARGET __attribute__((target("avx512vnni")))
+#define GPV_DPBUSD(acc, a, b) _mm256_dpbusd_epi32(acc, a, b)
+#define GPV_HAVE_VNNI 1
+#elif defined(__AVX2__) && defined(__GNUC__) && (defined(__clang__) || __GNUC__ >= 11)
+#define GPV_VNNI_TARGET __attribute__((target("avxvnni")))
+#define GPV_DPBUSD(acc, a, b) _mm256_dpbusd_avx_epi32(acc, a, b)
+#define GPV_HAVE_VNNI 1
+#endif
+
+static int gpv_int8_vnni = 0;
+
+#ifdef GPV_HAVE_VNNI
+GPV_VNNI_TARGET __attribute__((noinline))
+static void i8_tile_4x16_vnni(const uint8_t *a, int64_t lda, const int8_t *packed, int64_t k,
+                              int64_t nb16, int32_t *acc) {
+    const int64_t kq = k / 4;
+    const int8_t *b0 = packed + (2 * nb16) * kq * 32, *b1 = packed + (2 * nb16 + 1) * kq * 32;
+    __m256i c00 = _mm256_setzero_si256(), c01 = c00, c10 = c00, c11 = c00;
+    __m256i c20 = c00, c21 = c00, c30 = c00, c31 = c00;
+    for (int64_t q = 0; q < kq; ++q) {
+        const __m256i v0 = _mm256_loadu_si256((const __m256i *)(b0 + q * 32));
+        const __m256i v1 = _mm256_loadu_si256((const __m256i *)(b1 + q * 32));
+        int32_t w;
+#define GPV_I8_ROW_VNNI(i, lo, hi)                                                             \
+        memcpy(&w, a + (i) * lda + q * 4, 4);                                                  \
+        {                                                                                      \
+            const __m256i av = _mm256_set1_epi32(w);                                           \
+            lo = GPV_DPBUSD(lo, av, v0);                                                       \
+            hi = GPV_DPBUSD(hi, av, v1);                                                       \
+        }
+        GPV_I8_ROW_VNNI(0, c00, c01) GPV_I8_ROW_VNNI(1, c10, c11) GPV_I8_ROW_VNNI(2, c20, c21)
+        GPV_I8_ROW_VNNI(3, c30, c31)
+#undef GPV_I8_ROW_VNNI
+    }
+    _mm256_storeu_si256((__m256i *)(acc + 0), c00); _mm256_storeu_si256((__m256i *)(acc + 8), c01);
+    _mm256_storeu_si256((__m256i *)(acc + 16), c10); _mm256_storeu_si256((__m256i *)(acc + 24), c11);
+    _mm256_storeu_si256((__m256i *)(acc + 32), c20); _mm256_storeu_si256((__m256i *)(acc + 40), c21);
+    _mm256_storeu_si256((__m256i *)(acc + 48), c30); _mm256_storeu_si256((__m256i *)(acc + 56), c31);
+}
+#endif
+
+/* Turn the dot-product tile on (1) or off (0); returns whether it is on (0 where this build
+   has none). The caller must have checked that the CPU has the instruction. */
+int gpv_set_int8_vnni(int on) {
+#ifdef GPV_HAVE_VNNI
+    gpv_int8_vnni = on ? 1 : 0;
+#else
+    (void)on;
+    gpv_int8_vnni = 0;
+#endif
+    return gpv_int8_vnni;
+}
+
+/* Which instruction the dot-product variant of this build needs ("avx_vnni", "avx512_vnni",
+   as /proc/cpuinfo spells them), or "" where it has none. */
+const char *gpv_int8_vnni_flag(void) {
+#if defined(GPV_HAVE_VNNI) && defined(__AVX512F__)
+    return "avx512_vnni";
+#elif defined(GPV_HAVE_VNNI)
+    return "avx_vnni";
+#else
+    return "";
+#endif
+}
+
+static inline void i8_tile(const uint8_t *a, int64_t lda, const int8_t *packed, int64_t k,
+                           int64_t nb16, int32_t *acc) {
+#ifdef GPV_HAVE_VNNI
+    if (gpv_int8_vnni) {
+        i8_tile_4x16_vnni(a, lda, packed, k, nb16, acc);
+        return;
+    }
+#endif
+    i8_tile_4x16(a, lda, packed, k, nb16, acc);
+}
+
 /* o[0..16) = ReLU(acc * s * sw + p . pw[:, col] + y + z), left to right (pw rows ld apart) */
 static inline void i8_first_epilogue(const int32_t *acc, float s, const float *sw,
                                      const float *p, const float *pw, int64_t ld,
@@ -1149,7 +1233,7 @@ void gpv_i8_gemm(const uint8_t *x, const float *sx, int64_t m, int64_t k, const 
     for (int64_t nb = 0; nb < n / 16; ++nb) {
         int32_t acc[64];
         for (int64_t r0 = 0; r0 < m; r0 += 4) {
-            i8_tile_4x16(x + r0 * k, k, w, k, nb, acc);
+            i8_tile(x + r0 * k, k, w, k, nb, acc);
             for (int i = 0; i < 4; ++i) {
                 const float s = sx[r0 + i];
                 float *o = out + (r0 + i) * n + nb * 16;
@@ -1187,7 +1271,7 @@ int gpv_i8_heads(const uint8_t *x, const float *sx, int64_t m, int64_t k1, const
             /* first layer, its epilogue and ReLU: fp32 hidden rows in hid */
             for (int64_t nb = 0; nb < n1 / 16; ++nb)
                 for (int64_t rr = 0; rr < rows; rr += 4) {
-                    i8_tile_4x16(x + (r0 + rr) * k1, k1, w1, k1, nb, acc);
+                    i8_tile(x + (r0 + rr) * k1, k1, w1, k1, nb, acc);
                     for (int i = 0; i < 4; ++i) {
                         const int64_t row = r0 + rr + i, col = nb * 16;
                         i8_first_epilogue(acc + i * 16, sx[row], sw1 + col, p + row * 3,
@@ -1204,7 +1288,7 @@ int gpv_i8_heads(const uint8_t *x, const float *sx, int64_t m, int64_t k1, const
             for (int64_t j = 0; j < heads; ++j)
                 for (int64_t nb = 0; nb < c / 16; ++nb)
                     for (int64_t rr = 0; rr < rows; rr += 4) {
-                        i8_tile_4x16(hq + rr * n1 + j * h, n1, w2 + j * h * c, h, nb, acc);
+                        i8_tile(hq + rr * n1 + j * h, n1, w2 + j * h * c, h, nb, acc);
                         for (int i = 0; i < 4 && r0 + rr + i < valid; ++i) {
                             const int64_t row = r0 + rr + i, obj = row / count;
                             i8_second_max(acc + i * 16, sh[(rr + i) * heads + j],
