@@ -122,23 +122,46 @@ class LiveResult:
         return cdr_to_message(diags[-1].raw, DIAGNOSTICS_TYPE) if diags else None
 
     def diagnostics_while_streaming(self) -> Any:
-        """The last ``DiagnosticArray`` received while the node was answering (at or before
-        its last ``~/poses``), whose rates describe the replay; after the replay they fall to
-        0 as the node's rate window empties. Falls back to the first one after it, or None."""
+        """The ``DiagnosticArray`` whose rates describe the replay: the last one received
+        while the node was answering (at or before its last ``~/poses``) that counts processed
+        frames; else the first one after the last answer (its rate window still covers the
+        replay; later ones fall to 0 as the window empties); else the last one received while
+        answering, or the first one; None without any. (A node that published its status
+        after the first inputs arrived but before it finished a frame reports 0 processed: on
+        a slow machine that can be every status sent while a short replay ran.)"""
         from gpv_pose_ros.bags.bag_io import cdr_to_message
 
         diags = [r for r in self.received if r.topic == DIAGNOSTICS_TOPIC]
         answers = [r.mono_s for r in self.of_topic("poses")]
         if not diags:
             return None
-        during = [r for r in diags if answers and r.mono_s <= answers[-1]]
-        chosen = during[-1] if during else diags[0]
-        return cdr_to_message(chosen.raw, DIAGNOSTICS_TYPE)
+        messages = [cdr_to_message(r.raw, DIAGNOSTICS_TYPE) for r in diags]
+        last_answer = answers[-1] if answers else float("-inf")
+        during = [m for r, m in zip(diags, messages, strict=True) if r.mono_s <= last_answer]
+        after = [m for r, m in zip(diags, messages, strict=True) if r.mono_s > last_answer]
+        counted = [m for m in during if _frames_processed(m) > 0]
+        if counted:
+            return counted[-1]
+        if after and answers:
+            return after[0]
+        return during[-1] if during else messages[0]
 
     def write_bag(self, writer: Any) -> None:
         """Write the received messages into an open BagWriter at their receipt (wall) times."""
         for r in self.received:
             writer.write_raw(r.topic, r.msgtype, r.raw, r.wall_ns)
+
+
+def _frames_processed(diag: Any) -> int:
+    """``frames_processed`` of the node's status in a ``DiagnosticArray`` (0 if absent)."""
+    for status in diag.status:
+        for kv in status.values:
+            if kv.key == "frames_processed":
+                try:
+                    return int(kv.value)
+                except ValueError:
+                    return 0
+    return 0
 
 
 def _qos_profiles() -> tuple[Any, Any]:

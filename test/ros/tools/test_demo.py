@@ -97,25 +97,36 @@ def test_diagnostics_text():
 
 
 def test_diagnostics_while_streaming_picks_the_last_one_before_the_last_answer():
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import PoseArray
 
     from gpv_pose_ros.bags.replay_live import DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, LiveResult
 
-    def diag(name, mono_s):
-        raw = message_to_cdr(DiagnosticArray(status=[DiagnosticStatus(name=name)]))
+    def diag(name, mono_s, processed=1):
+        status = DiagnosticStatus(
+            name=name, values=[KeyValue(key="frames_processed", value=str(processed))])
+        raw = message_to_cdr(DiagnosticArray(status=[status]))
         return ReceivedMessage(DIAGNOSTICS_TOPIC, DIAGNOSTICS_TYPE, 0, mono_s, raw)
 
     poses = [ReceivedMessage("/gpv_pose/poses", "geometry_msgs/msg/PoseArray", 0, s,
                              message_to_cdr(PoseArray())) for s in (1.0, 2.0, 3.0)]
-    received = [diag("before", 0.5), poses[0], diag("during", 1.5), poses[1], diag("late", 2.9),
-                poses[2], diag("after", 4.0)]
+    received = [diag("before", 0.5, 0), poses[0], diag("during", 1.5), poses[1],
+                diag("late", 2.9), poses[2], diag("after", 4.0)]
     result = LiveResult([], {}, received, 3.0, {})
     assert result.diagnostics_while_streaming().status[0].name == "late"
     assert result.last_diagnostics().status[0].name == "after"
     only_after = LiveResult([], {}, [poses[0], diag("after", 4.0)], 1.0, {})
     assert only_after.diagnostics_while_streaming().status[0].name == "after"
     assert LiveResult([], {}, poses, 1.0, {}).diagnostics_while_streaming() is None
+    # A slow node: every status sent while it answered predates its first finished frame
+    # (0 processed); the first one after the last answer counts them.
+    slow = [diag("inputs only", 0.8, 0), poses[0], diag("after", 1.5, 1)]
+    assert LiveResult([], {}, slow, 1.0, {}).diagnostics_while_streaming().status[0].name \
+        == "after"
+    # Nothing after the answers: the last one while answering, even with 0 processed.
+    early = [diag("inputs only", 0.8, 0), poses[0]]
+    assert LiveResult([], {}, early, 1.0, {}).diagnostics_while_streaming().status[0].name \
+        == "inputs only"
 
 
 def test_quick_demo_run(tmp_path):
