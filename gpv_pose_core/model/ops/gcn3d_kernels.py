@@ -22,8 +22,8 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
