@@ -273,18 +273,14 @@ def ensure_checkpoint(path: str | os.PathLike[str] | None, workdir: Path) -> tup
     )
 
 
-def node_checkpoint_parameter(
-    spec: str | os.PathLike[str] | None, file: Path, description: str
-) -> str:
-    """The node's ``checkpoint`` parameter for what ``ensure_checkpoint`` chose: a packaged
-    model by its name, as a user passes it (the node's start-up line then names the model),
-    anything else (a file, random weights) by its path."""
-    from gpv_pose_core.model.checkpoints import packaged_name
+def node_checkpoint_parameter(spec: str | os.PathLike[str] | None, file: Path) -> str:
+    """The node's ``checkpoint`` parameter for the ``file`` that ``ensure_checkpoint`` chose
+    for ``spec``: a packaged model by its name, as a user passes it (the node's start-up line
+    then names the model), anything else (a file, random weights) by its path."""
+    from gpv_pose_core.model.checkpoints import packaged_model_path, packaged_name
 
-    name = packaged_name(spec)
-    if description.startswith("packaged model"):
-        return name if name is not None else "default"
-    return str(file)
+    name = packaged_name(spec) or "default"
+    return name if Path(file) == packaged_model_path(name) else str(file)
 
 
 # --- synthetic frames with rewritable stamps ---------------------------------------------------
@@ -444,7 +440,7 @@ def _run_node_bench(
         raise ValueError("--node-duration and --node-rate must be > 0, --node-objects >= 1")
     ckpt, model = ensure_checkpoint(checkpoint, workdir)
     frames = make_frames(scenes, objects)
-    params = {"checkpoint": node_checkpoint_parameter(checkpoint, ckpt, model),
+    params = {"checkpoint": node_checkpoint_parameter(checkpoint, ckpt),
               **(node_params or {})}
     node_proc = NodeProcess(params, log_path=log_path or workdir / "node.log")
 

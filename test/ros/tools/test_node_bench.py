@@ -96,10 +96,14 @@ def test_packaged_models_go_to_the_node_by_name(tmp_path):
         file, description = node_bench.ensure_checkpoint(spec, tmp_path)
         expected = spec or "default"
         assert file == packaged_model_path(expected)
-        assert node_bench.node_checkpoint_parameter(spec, file, description) == expected
+        assert description.startswith("packaged model")
+        assert node_bench.node_checkpoint_parameter(spec, file) == expected
     mine = tmp_path / "mine.safetensors"
-    file, description = node_bench.ensure_checkpoint(mine, tmp_path)
-    assert node_bench.node_checkpoint_parameter(mine, file, description) == str(mine)
+    file, _ = node_bench.ensure_checkpoint(mine, tmp_path)
+    assert node_bench.node_checkpoint_parameter(mine, file) == str(mine)
+    # random weights (no packaged model): by path
+    random_file = tmp_path / "random_weights.safetensors"
+    assert node_bench.node_checkpoint_parameter(None, random_file) == str(random_file)
 
 
 def test_short_benchmark_against_the_node(tmp_path):
