@@ -127,26 +127,42 @@ def factored_first_layer(
     centred points for ``ts``), ``(B, N, Cout)``, computed from the feature's parts.
 
     The level-1 (f2, f3) and level-2 (f4) parts are copies of a pooled vertex's features, so
-    their products are taken at the N / 4 and N / 16 vertices and then gathered to the points;
-    the one-hot part is one weight column per object. The same sums as the convolution over
-    the concatenated feature, in another order (float rounding), at about a third of the
-    multiply-adds, forward and backward.
+    their products are taken at the N / 4 and N / 16 vertices; the one-hot part is one weight
+    column per object, added to the level-2 rows (each point takes exactly one of its object's).
+    Each point's two coarse rows are then summed in one pass (``embedding_bag``) and the
+    per-point product is accumulated onto that sum in place (``addmm_``): one full-size
+    ``(B * N, Cout)`` tensor is written instead of five, forward, and two full-size gradient
+    passes are saved backward. The same sums as the convolution over the concatenated
+    feature, in another order (float rounding), at about a third of the multiply-adds.
     """
     weight = conv.weight[:, :, 0]  # (Cout, Cin)
-    w01 = weight[:, :256]
-    w23 = weight[:, 256:768]
-    w4 = weight[:, 768:1280]
-    w_onehot = weight[:, 1280:FEATURE_CHANNELS]
-    out = torch.cat([enc.f0, enc.f1], dim=2) @ w01.t()
-    out = out + gcn3d.gather_rows(torch.cat([enc.f2, enc.f3], dim=2) @ w23.t(), enc.nearest_1)
-    out = out + gcn3d.gather_rows(enc.f4 @ w4.t(), enc.nearest_2)
-    per_object = w_onehot.t().index_select(0, category_index.long())  # (B, Cout)
+    batch, count, _ = enc.f0.shape
+    out_channels = weight.shape[0]
+    per_object = weight[:, 1280:FEATURE_CHANNELS].t().index_select(0, category_index.long())
     if conv.bias is not None:
-        per_object = per_object + conv.bias
-    out = out + per_object.unsqueeze(1)
+        per_object = per_object + conv.bias  # (B, Cout)
+    level_1 = torch.cat([enc.f2, enc.f3], dim=2) @ weight[:, 256:768].t()  # (B, N1, Cout)
+    level_2 = enc.f4 @ weight[:, 768:1280].t() + per_object.unsqueeze(1)  # (B, N2, Cout)
+    table = torch.cat([level_1.reshape(-1, out_channels), level_2.reshape(-1, out_channels)])
+    out = F.embedding_bag(_coarse_rows(enc), table, mode="sum")  # (B * N, Cout)
+    per_point = [enc.f0, enc.f1]
+    w_point = weight[:, :256]
     if centred is not None:
-        out = out + centred @ weight[:, FEATURE_CHANNELS:].t()
-    return out
+        per_point.append(centred)
+        w_point = torch.cat([w_point, weight[:, FEATURE_CHANNELS:]], dim=1)
+    out = out.addmm_(torch.cat(per_point, dim=2).reshape(batch * count, -1), w_point.t())
+    return out.view(batch, count, out_channels)
+
+
+def _coarse_rows(enc: EncoderFeatures) -> Tensor:
+    """``(B * N, 2)`` rows of each point's level-1 and level-2 vertex in the table
+    ``[level_1 (B * N1 rows); level_2 (B * N2 rows)]`` of ``factored_first_layer``."""
+    batch, count = enc.nearest_1.shape
+    v1, v2 = enc.f2.shape[1], enc.f4.shape[1]
+    offsets = torch.arange(batch, device=enc.nearest_1.device).view(batch, 1)
+    row_1 = enc.nearest_1 + offsets * v1
+    row_2 = enc.nearest_2 + offsets * v2 + batch * v1
+    return torch.stack([row_1.reshape(-1), row_2.reshape(-1)], dim=1)
 
 
 def _one_hot(category_index: Tensor, dtype: torch.dtype) -> Tensor:
@@ -290,9 +306,11 @@ class FaceRecon(nn.Module):
         per_object = global_feat @ weight[:, :512].t()
         if face_conv.bias is not None:
             per_object = per_object + face_conv.bias
-        face_first = (h @ weight[:, 512:768].t()).view(batch, count, -1)
-        face_first = face_first + points @ weight[:, 768:].t() + per_object.unsqueeze(1)
-        face = _pointwise_layers(self.face_head, face_first.reshape(batch * count, -1), start=1)
+        # per-object rows, then the per-point product accumulated onto them in place
+        face_first = per_object.repeat_interleave(count, dim=0).addmm_(
+            torch.cat([h, points.reshape(batch * count, 3)], dim=1), weight[:, 512:].t()
+        )
+        face = _pointwise_layers(self.face_head, face_first, start=1)
         return recon.view(batch, count, 3), face.view(batch, count, -1)
 
 
