@@ -231,9 +231,10 @@ class PoseEstimator:
         seed: None: random sampling and the network's random pooling draw from fresh entropy
             (and torch's global generator). An int: every call is deterministic, each object's
             points are drawn from a generator seeded by ``(seed, instance_label)`` (so an object
-            gets the same points whatever else is in the frame) and the network runs under
-            ``torch.manual_seed(seed)`` inside ``torch.random.fork_rng`` (the global state is
-            restored afterwards).
+            gets the same points whatever else is in the frame) and the network's pooling
+            draws come from a generator seeded with ``seed`` for each call (the same draws as
+            after ``torch.manual_seed(seed)``; torch's global state is not touched, so seeded
+            calls from several threads at once give the same results as one after another).
         min_depth_m, max_depth_m, outlier_mad_factor, outlier_min_band_m: sampling settings
             (see :mod:`gpv_pose_core.sampling`); an object's outlier band floor is
             ``category_outlier_band_m(category_id, outlier_min_band_m)`` (1.25 x its category's
@@ -289,6 +290,9 @@ class PoseEstimator:
         except (TypeError, ValueError):
             parameters = {}
         self._native_precision = "precision" in parameters
+        # A network whose forward_pose takes ``generator`` (GPVNet) draws its pooling on a
+        # generator of each call's own; any other under fork_rng + manual_seed.
+        self._takes_generator = "generator" in parameters
         if self.precision == "int8" and not self._native_precision:
             raise EstimatorInputError(
                 "precision='int8' needs a network whose forward_pose takes a precision (GPVNet)")
@@ -344,7 +348,7 @@ class PoseEstimator:
     @contextlib.contextmanager
     def _network_context(self) -> Iterator[None]:
         with contextlib.ExitStack() as stack:
-            if self.seed is not None:
+            if self.seed is not None and not self._takes_generator:
                 devices: list[int] = []
                 if self.device.type == "cuda":
                     index = self.device.index
@@ -357,11 +361,14 @@ class PoseEstimator:
             yield
 
     def _run(self, points: Tensor, category_index: Tensor) -> PoseBatch:
+        options: dict[str, Any] = {}
+        if self._native_precision:
+            options["precision"] = self.precision
+        if self._takes_generator and self.seed is not None:
+            # the same draws as torch.manual_seed(seed), without touching global state
+            options["generator"] = torch.Generator().manual_seed(self.seed)
         with self._network_context():
-            if self._native_precision:
-                output = self._forward_pose(points, category_index, precision=self.precision)
-            else:
-                output = self._forward_pose(points, category_index)
+            output = self._forward_pose(points, category_index, **options)
         with torch.inference_mode():
             pose = _FloatPose(
                 output.rot_y.float(),

@@ -419,9 +419,11 @@ def _head_second_layers(
 
 
 def fast_pose(
-    net: GPVNet, points: Tensor, category_index: Tensor, precision: str = "fp32"
+    net: GPVNet, points: Tensor, category_index: Tensor, precision: str = "fp32",
+    generator: torch.Generator | None = None,
 ) -> PoseOutput:
-    """The restructured inference computation behind ``GPVNet.forward_pose`` (eval mode)."""
+    """The restructured inference computation behind ``GPVNet.forward_pose`` (eval mode);
+    the two pooling draws come from ``generator`` (default: torch's default CPU generator)."""
     low = precision == "bf16"
     int8 = precision == "int8"
     fw = _fast_weights(net, low, int8)
@@ -429,9 +431,9 @@ def fast_pose(
     device = points.device
     mean = points.mean(dim=1, keepdim=True)
     centred = points - mean
-    keep1 = gcn3d.pool_sample_indices(count, device)
+    keep1 = gcn3d.pool_sample_indices(count, device, generator)
     count1 = keep1.shape[0]
-    keep2 = gcn3d.pool_sample_indices(count1, device)
+    keep2 = gcn3d.pool_sample_indices(count1, device, generator)
     count2 = keep2.shape[0]
 
     # Level 0: all points.

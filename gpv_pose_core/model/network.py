@@ -397,7 +397,8 @@ class GPVNet(nn.Module):
         return self.posenet(points, category_index)
 
     def forward_pose(
-        self, points: Tensor, category_index: Tensor, precision: str = "fp32"
+        self, points: Tensor, category_index: Tensor, precision: str = "fp32",
+        generator: torch.Generator | None = None,
     ) -> PoseOutput:
         """Pose outputs only, on the fast inference path (eval mode; no gradients needed).
 
@@ -416,6 +417,9 @@ class GPVNet(nn.Module):
                 ``"int8"`` (the heads' per-point layers in int8: 7-bit activations with a scale
                 per row, int8 weights with a scale per column, exact int32 sums; everything
                 else fp32; ``gcn3d_kernels.i8_heads``).
+            generator: the CPU generator of the two pooling draws (``torch.randperm``);
+                None: torch's default CPU generator, as ``forward``. A generator of its own
+                per caller makes seeded calls from several threads reproducible.
 
         In training mode it returns the pose fields of the straightforward computation
         (BatchNorm then uses, and updates, batch statistics as in ``forward``). Runs without
@@ -438,10 +442,15 @@ class GPVNet(nn.Module):
         points = points.to(param.dtype)
         category_index = category_index.to(points.device)
         with torch.no_grad():
-            if self.training:
+            if not self.training:
+                out = fast_pose(self, points, category_index, precision, generator)
+            elif generator is None:
                 out = reference_pose(self, points, category_index)
-            else:
-                out = fast_pose(self, points, category_index, precision)
+            else:  # the pooling layers draw on the default generator: lend it this state
+                with torch.random.fork_rng(devices=[]):
+                    torch.default_generator.set_state(generator.get_state())
+                    out = reference_pose(self, points, category_index)
+                    generator.set_state(torch.default_generator.get_state())
         if in_dtype != param.dtype:
             out = PoseOutput(*(t.to(in_dtype) for t in out))
         return out

@@ -382,6 +382,36 @@ def test_from_checkpoint_uses_the_training_point_count(tmp_path):
     assert PoseEstimator.from_checkpoint(plain).num_points == 1028
 
 
+def test_seeded_calls_from_threads_at_once_equal_calls_one_after_another(
+    random_net: GPVNet, scene
+) -> None:
+    """The node's workers share one estimator: concurrent seeded calls must not disturb each
+    other's random draws (each call draws on a generator of its own)."""
+    import threading
+
+    est = PoseEstimator(random_net, precision="fp32", seed=5, num_points=128)
+    want = est.estimate_frame(scene.depth_m, scene.labels, K).poses
+    results: list[list] = [[] for _ in range(3)]
+    start = threading.Barrier(3)
+
+    def work(i: int) -> None:
+        start.wait()
+        for _ in range(4):
+            results[i].append(est.estimate_frame(scene.depth_m, scene.labels, K).poses)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for got in (poses for per_thread in results for poses in per_thread):
+        assert [p.instance_label for p in got] == [p.instance_label for p in want]
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a.rotation, b.rotation)
+            np.testing.assert_array_equal(a.translation, b.translation)
+            np.testing.assert_array_equal(a.size, b.size)
+
+
 def test_warm_up_runs_the_network_and_changes_no_result(random_net: GPVNet, scene) -> None:
     from gpv_pose_core.model.ops import gcn3d_kernels
 

@@ -96,13 +96,17 @@ def neighbor_directions(points: Tensor, index: Tensor) -> Tensor:
     return F.normalize(neighbors - points.unsqueeze(2), dim=-1)
 
 
-def pool_sample_indices(vertex_count: int, device: torch.device | str = "cpu") -> Tensor:
-    """The pooled vertex subset ``(int(vertex_count / 4),)``, drawn on the default CPU generator.
+def pool_sample_indices(
+    vertex_count: int, device: torch.device | str = "cpu",
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """The pooled vertex subset ``(int(vertex_count / 4),)``, drawn on ``generator`` (a CPU
+    generator; default: torch's default CPU generator).
 
     This is the one random draw of a pooling layer; the network makes two (pool_1, then pool_2).
     """
     keep = int(vertex_count / GraphPool.pooling_rate)
-    return torch.randperm(vertex_count)[:keep].to(device)
+    return torch.randperm(vertex_count, generator=generator)[:keep].to(device)
 
 
 class SurfaceConv(nn.Module):

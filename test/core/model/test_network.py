@@ -189,6 +189,30 @@ def test_forward_pose_equals_forward(net: GPVNet, batch: int, count: int) -> Non
         )
 
 
+@pytest.mark.parametrize("training", [False, True])
+def test_forward_pose_generator_gives_the_default_generators_draws(training: bool) -> None:
+    """A generator of the caller's own: the same pooling draws (so the same outputs) as the
+    default generator seeded alike, the default generator untouched, the generator advanced
+    as the default one would be."""
+    torch.manual_seed(8)
+    model = GPVNet().train(training)
+    points, cats = _points(2, 300, seed=4), torch.tensor([1, 5])
+    state = model.state_dict()
+    with torch.inference_mode():
+        torch.manual_seed(17)
+        want = model.forward_pose(points, cats)
+        want_next = torch.rand(4)
+        model.load_state_dict(state)  # training mode: BN stats moved; start alike
+        torch.manual_seed(99)
+        global_before = torch.get_rng_state()
+        gen = torch.Generator().manual_seed(17)
+        got = model.forward_pose(points, cats, generator=gen)
+        assert torch.equal(torch.get_rng_state(), global_before)
+        assert torch.equal(torch.rand(4, generator=gen), want_next)
+    for field in POSE_FIELDS:
+        assert torch.equal(getattr(got, field), getattr(want, field)), field
+
+
 def test_forward_pose_equals_forward_with_distance_ties(net: GPVNet) -> None:
     """Points on a 4 mm grid (like back-projected integer depth): many exactly equal neighbour
     distances and duplicate points; the fast path's selections must still be torch.topk's."""
