@@ -29,3 +29,5 @@
     warning_throttle_s: 5.0    # each kind of warning is logged at most once per period
     diagnostics_period_s: 1.0  # /diagnostics period (seconds)
     seed: -1                   # point-sampling seed for reproducible output; -1 = unseeded
+    workers: 1                 # frames estimated at once (more: a little more throughput, more latency)
+    threads_per_worker: 0      # torch threads per worker; 0 = torch's thread count / workers

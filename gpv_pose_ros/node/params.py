@@ -16,6 +16,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+from gpv_pose_ros.node.workers import MAX_WORKERS
+
 __all__ = [
     "NodeParams",
     "ParameterError",
@@ -52,6 +54,8 @@ class NodeParams:
     warning_throttle_s: float = 5.0
     diagnostics_period_s: float = 1.0
     seed: int = -1
+    workers: int = 1
+    threads_per_worker: int = 0
 
     @property
     def category_map(self) -> dict[int, int]:
@@ -96,8 +100,10 @@ class NodeParams:
             raise ParameterError(
                 f"num_points={self.num_points!r} must be 0 (as the checkpoint was trained) "
                 "or >= 128")
+        if not 1 <= self.workers <= MAX_WORKERS:
+            raise ParameterError(f"workers={self.workers!r} must be 1 .. {MAX_WORKERS}")
         for name, low in (("min_valid_points", 1), ("max_objects", 0),
-                          ("sync_queue_size", 1), ("qos_depth", 1)):
+                          ("sync_queue_size", 1), ("qos_depth", 1), ("threads_per_worker", 0)):
             if int(getattr(self, name)) < low:
                 raise ParameterError(f"{name}={getattr(self, name)!r} must be >= {low}")
         for name in ("sync_slop_s", "warning_throttle_s"):
@@ -138,6 +144,10 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "warning_throttle_s": "the same kind of warning is logged at most once per this period (s)",
     "diagnostics_period_s": "period of /diagnostics messages (s)",
     "seed": "seed of the point sampling (reproducible results); -1 = unseeded",
+    "workers": "frames estimated at once, one worker thread each (1 .. 8). On 2 cores 2 "
+               "workers gave ~5 % more frames/s than 1 in the node, at ~50 % more latency",
+    "threads_per_worker": "torch threads of each worker (a process-wide torch setting); 0 = "
+                          "torch's thread count (the usable cores) divided by the workers",
 }
 
 

@@ -21,9 +21,12 @@ Interfaces (relative names; remap them with ``--ros-args -r depth/image:=/camera
   Python packages the node runs without ``~/detections`` / ``/tf`` and says so once at start.
 
 Threading: the subscription callbacks only synchronise (:mod:`gpv_pose_ros.node.sync`) and put the
-newest complete frame into a one-slot mailbox; one worker thread converts, runs the estimator
-and publishes. A frame that arrives while the worker is busy replaces the waiting one (counted
-as dropped), so nothing queues without bound.
+newest complete frame into a one-slot mailbox; a worker thread (``workers`` of them, default 1,
+each with its share of torch's threads; :mod:`gpv_pose_ros.node.workers`) takes frames from it,
+converts, runs the estimator (one, shared) and publishes. A frame that arrives while every
+worker is busy replaces the waiting one (counted as dropped), so nothing queues without bound;
+with several workers a result older than one already published (a later frame finished first)
+is dropped too, so every output moves forward in time.
 
 Large images: with Fast DDS's default transports a 640x480 16-bit image does not fit the
 shared-memory segment and is fragmented over UDP, where fragments get lost (frames lost with best
@@ -52,6 +55,7 @@ import traceback
 from typing import Any
 
 import rclpy
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 from rclpy.exceptions import ParameterException
@@ -74,6 +78,7 @@ from gpv_pose_ros.node.input_monitor import InputMonitor
 from gpv_pose_ros.node.params import NodeParams, ParameterError, declare_node_parameters
 from gpv_pose_ros.node.sync import FrameSynchronizer, LatestMailbox, SyncedFrame, SyncProblem
 from gpv_pose_ros.node.usage import UsageError, parse_node_args, usage_error_text, usage_text
+from gpv_pose_ros.node.workers import OrderedGate, WorkerPlan, plan_workers
 from msg_adapters import (
     AdapterError,
     camera_info_to_K,
@@ -135,8 +140,6 @@ def _reason_kind(reason: str) -> str:
 
 def _check_device(device: str) -> None:
     """Raise ParameterError unless ``device`` names a torch device that is available here."""
-    import torch
-
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
@@ -168,7 +171,10 @@ class _PoseServing:
         self.estimator: PoseEstimator | None = None
         self._sync_lock = threading.Lock()
         self._stop = threading.Event()
-        self._worker: threading.Thread | None = None
+        self._workers: list[threading.Thread] = []
+        self._torch_threads = torch.get_num_threads()  # before this node sets any
+        self.worker_plan = WorkerPlan(1, 1)
+        self._gate = OrderedGate()
         self._serving_publishers: list[Any] = []
         self._serving_subscriptions: list[Any] = []
         self._serving = False
@@ -186,8 +192,13 @@ class _PoseServing:
         """Load the model (unless one was given) and run one warm-up forward."""
         self.estimator = (self._given_estimator if self._given_estimator is not None
                           else self._load_estimator())
+        self.worker_plan = plan_workers(
+            self.params.workers, self.params.threads_per_worker, self._torch_threads)
+        if self.worker_plan.threads != torch.get_num_threads():
+            torch.set_num_threads(self.worker_plan.threads)
         seconds = self.estimator.warm_up()
-        self.get_logger().info(f"model loaded and warmed up ({seconds:.2f} s)")
+        self.get_logger().info(f"model loaded and warmed up ({seconds:.2f} s); "
+                               f"{self.worker_plan.describe()}")
 
     def _activate(self) -> None:
         """Create the publishers, the worker and (last) the subscriptions."""
@@ -211,8 +222,13 @@ class _PoseServing:
             self._pub_poses, self._pub_pose, self._pub_markers, self._pub_overlay,
             self._pub_diagnostics, self._pub_detections, self._pub_tf) if p is not None]
 
-        self._worker = threading.Thread(target=self._work, name="gpv_pose_worker", daemon=True)
-        self._worker.start()
+        self._gate = OrderedGate()
+        self._workers = [
+            threading.Thread(target=self._work, name=f"gpv_pose_worker_{i}", daemon=True)
+            for i in range(self.worker_plan.workers)
+        ]
+        for worker in self._workers:
+            worker.start()
 
         qos = self._input_qos()
         info_qos = qos
@@ -228,9 +244,9 @@ class _PoseServing:
         self._serving = True
         self.get_logger().info(
             f"ready: model {self._model_description()}, {self.estimator.num_points} points per "
-            f"object, device {self.estimator.device}, precision {self.estimator.precision}; "
-            f"listening on {self._sub_depth.topic_name}, {self._sub_info.topic_name}, "
-            f"{self._sub_labels.topic_name}"
+            f"object, device {self.estimator.device}, precision {self.estimator.precision}, "
+            f"{self.worker_plan.describe()}; listening on {self._sub_depth.topic_name}, "
+            f"{self._sub_info.topic_name}, {self._sub_labels.topic_name}"
         )
 
     def _deactivate(self) -> None:
@@ -390,14 +406,31 @@ class _PoseServing:
                 f"skipped: {skipped.reason}",
             )
         poses = sorted(result.poses, key=lambda p: p.instance_label)
+        outgoing = self._output_messages(header, poses, depth, depth_scale, K)
+        with self._gate.lock:  # one worker's outputs at a time, and only forward in time
+            if not self._gate.admit(frame.depth.stamp_ns):
+                self.stats.record_dropped_stale()  # a later frame was published first
+                return
+            for publisher, msg in outgoing:
+                publisher.publish(msg)
+        now_s = time.monotonic()
+        stamp_age_s = (self.get_clock().now().nanoseconds - frame.depth.stamp_ns) * 1e-9
+        self.stats.record_processed(
+            now_s - arrival_s, len(poses), len(result.skipped), stamp_age_s, now_s,
+            estimator_ms=result.timings_ms.get("total"))
+
+    def _output_messages(
+        self, header: Any, poses: list[Any], depth: Any, depth_scale: float, K: Any
+    ) -> list[tuple[Any, Any]]:
+        """``(publisher, message)`` of every output of one frame, in publishing order."""
         pose_msgs = object_poses_to_poses(poses)
-        self._pub_poses.publish(PoseArray(header=header, poses=pose_msgs))
-        self._pub_markers.publish(
-            object_poses_to_marker_array(poses, header, pose_msgs=pose_msgs))
-        for pose_msg in pose_msgs:
-            self._pub_pose.publish(PoseStamped(header=header, pose=pose_msg))
+        out: list[tuple[Any, Any]] = [
+            (self._pub_poses, PoseArray(header=header, poses=pose_msgs)),
+            (self._pub_markers, object_poses_to_marker_array(poses, header, pose_msgs=pose_msgs)),
+        ]
+        out += [(self._pub_pose, PoseStamped(header=header, pose=m)) for m in pose_msgs]
         if self._pub_detections is not None and self._to_detections is not None:
-            self._pub_detections.publish(self._to_detections(poses, header, pose_msgs))
+            out.append((self._pub_detections, self._to_detections(poses, header, pose_msgs)))
         if self._pub_tf is not None and self._tf_type is not None and poses:
             try:
                 transforms = object_poses_to_transforms(
@@ -405,14 +438,11 @@ class _PoseServing:
             except AdapterError as err:
                 self.warn("no_tf", f"no TF frames for this frame: {err}")
             else:
-                self._pub_tf.publish(self._tf_type(transforms=transforms))
+                out.append((self._pub_tf, self._tf_type(transforms=transforms)))
         if self.params.publish_overlay or self._pub_overlay.get_subscription_count() > 0:
-            self._pub_overlay.publish(overlay_image_msg(depth, poses, K, header, depth_scale))
-        now_s = time.monotonic()
-        stamp_age_s = (self.get_clock().now().nanoseconds - frame.depth.stamp_ns) * 1e-9
-        self.stats.record_processed(
-            now_s - arrival_s, len(poses), len(result.skipped), stamp_age_s, now_s,
-            estimator_ms=result.timings_ms.get("total"))
+            out.append((self._pub_overlay,
+                        overlay_image_msg(depth, poses, K, header, depth_scale)))
+        return out
 
     def _publish_diagnostics(self) -> None:
         now_s = time.monotonic()
@@ -421,7 +451,7 @@ class _PoseServing:
         snap = self.stats.snapshot(now_s)
         with self._sync_lock:
             unmatched = self._sync.unmatched
-        extra = {"messages_unmatched": str(unmatched)}
+        extra = {"messages_unmatched": str(unmatched), "workers": self.worker_plan.describe()}
         extra.update({f"{stream}_rate_hz": f"{hz:.2f}"
                       for stream, hz in self.inputs.rates_hz(now_s).items()})
         estimator = self.estimator
@@ -434,14 +464,16 @@ class _PoseServing:
     # -- shutdown --------------------------------------------------------------------------
 
     def stop_worker(self, timeout_s: float = 10.0) -> None:
-        """Stop the worker thread (waits for the frame in progress, up to ``timeout_s``)."""
+        """Stop the worker threads (waits for the frames in progress, up to ``timeout_s``)."""
         self._stop.set()
-        if self._worker is None:
+        if not self._workers:
             return
         self._mailbox.close()
-        if self._worker.is_alive() and threading.current_thread() is not self._worker:
-            self._worker.join(timeout_s)
-        self._worker = None
+        deadline = time.monotonic() + timeout_s
+        for worker in self._workers:
+            if worker.is_alive() and threading.current_thread() is not worker:
+                worker.join(max(0.0, deadline - time.monotonic()))
+        self._workers = []
 
 
 class GpvPoseNode(_PoseServing, Node):

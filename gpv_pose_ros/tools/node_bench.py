@@ -353,13 +353,14 @@ class NodeBenchResult:
     rss_mib: list[float] = field(default_factory=list)
     node_cpu_percent: float = float("nan")
     load_average_1min: float = float("nan")
+    workers: str = "n/a"  # the node's worker plan, from its /diagnostics
 
     def format(self) -> str:
         """Human-readable summary."""
         dropped = "n/a" if self.node_dropped_stale is None else str(self.node_dropped_stale)
         return "\n".join([
             f"node benchmark: {self.objects} objects/frame, 640x480, input {self.input_rate_hz:g} "
-            f"Hz for {self.duration_s:.0f} s; model: {self.model}",
+            f"Hz for {self.duration_s:.0f} s; model: {self.model}; node: {self.workers}",
             f"  frames sent {self.frames_sent}, answered {self.frames_answered}, "
             f"not answered {self.dropped_frames} (node's stale-dropped counter, warm-up "
             f"included: {dropped})",
@@ -566,6 +567,7 @@ def _run_node_bench(
         node_cpu_percent=(100.0 * (cpu_end - cpu_start) / max(len(rss) - 1, 1)
                           if cpu_start is not None and cpu_end is not None else float("nan")),
         load_average_1min=load,
+        workers=(_diagnostic_value(last_diag, "workers") if last_diag else None) or "n/a",
     )
 
 
@@ -583,6 +585,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        "packaged default model, else random weights)")
     group.add_argument("--node-warmup", type=float, default=10.0,
                        help="seconds of input before measuring (default 10)")
+    group.add_argument("--node-workers", type=int,
+                       help="the node's workers parameter (frames at once; default: the "
+                       "node's default, 1)")
     group.add_argument("--node-json", type=Path, help="write the figures as JSON here")
     group.add_argument("--node-log", type=Path, help="file for the node's output")
 
@@ -594,6 +599,8 @@ def run(args: argparse.Namespace) -> int:
             duration_s=args.node_duration, rate_hz=args.node_rate, objects=args.node_objects,
             checkpoint=args.node_checkpoint, warmup_s=args.node_warmup,
             log_path=getattr(args, "node_log", None), progress=sys.stderr.isatty(),
+            node_params=(None if getattr(args, "node_workers", None) is None
+                         else {"workers": args.node_workers}),
         )
     except (NodeProcessError, ValueError, RuntimeError) as err:
         print(f"gpv-pose bench --node: {err}", file=sys.stderr)

@@ -273,6 +273,7 @@ class RosTestClient:
         self.output_prefix = "/" + prefix
         self._lock = threading.Condition()
         self.outputs: dict[int, FrameOutputs] = {}
+        self.poses_stamps: list[int] = []  # stamps of ~/poses in the order they arrived
         self.diagnostics: list[Any] = []
         out_qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE)
@@ -337,6 +338,8 @@ class RosTestClient:
                 if attribute == "pose_stamped":
                     entry.pose_stamped.append(msg)
                 else:
+                    if attribute == "poses":
+                        self.poses_stamps.append(entry.stamp_ns)
                     setattr(entry, attribute, msg)
                 self._lock.notify_all()
 

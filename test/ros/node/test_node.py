@@ -50,7 +50,8 @@ def node(checkpoint, tmp_path_factory):
         params={
             "checkpoint": str(checkpoint), "num_points": NUM_POINTS, "min_valid_points": 20,
             "precision": "fp32", "seed": 0, "warning_throttle_s": 0.0,
-            "diagnostics_period_s": 0.25, **rh.RELIABLE_PARAMS,
+            "diagnostics_period_s": 0.25, "workers": 2, "threads_per_worker": 1,
+            **rh.RELIABLE_PARAMS,
         },
         log_path=tmp_path_factory.mktemp("log") / "node.log",
     ).start()
@@ -394,6 +395,27 @@ def test_stale_frames_are_dropped_not_queued(client, node):
     dropped = int(values["frames_dropped_stale"])
     assert answered < len(stamps) and dropped >= 1
     assert "camera info" not in node.log_text()[-200:]
+
+
+def test_two_workers_publish_only_forward_in_time(client, node):
+    """Two workers (this module's node): a burst of frames is answered in stamp order, each
+    answer complete, and the node says how it runs."""
+    depth, labels, _ = _expected(OBJECTS[:2])
+    first = len(client.poses_stamps)
+    stamps = []
+    for _ in range(10):
+        stamps.append(client.publish_frame(depth, labels, K))
+        time.sleep(0.02)
+    assert client.wait_for_outputs(stamps[-1], TIMEOUT_S) is not None
+    got = client.poses_stamps[first:]
+    assert got and all(a < b for a, b in zip(got, got[1:], strict=False)), got
+    assert set(got) <= set(stamps)
+    for stamp in got:
+        out = client.wait_for_outputs(stamp, 1.0)
+        assert out is not None and len(out.poses.poses) == 2
+    assert "2 workers x 1 torch thread" in node.log_text()
+    msg = client.wait_for_diagnostics(lambda m: True, TIMEOUT_S, fresh=True)
+    assert rh.diagnostic_values(msg)["workers"] == "2 workers x 1 torch thread"
 
 
 def test_camera_info_without_images_is_reported_as_lost_images(client, node):

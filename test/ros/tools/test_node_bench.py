@@ -86,7 +86,9 @@ def test_cli_merges_node_options():
     argv = ["bench", "--node", "--node-duration", "3", "--node-rate", "7", "--node-objects", "2"]
     args = build_parser(argv).parse_args(argv)
     assert args.node and args.node_duration == 3 and args.node_rate == 7
-    assert args.node_objects == 2 and args.node_json is None
+    assert args.node_objects == 2 and args.node_json is None and args.node_workers is None
+    argv += ["--node-workers", "2"]
+    assert build_parser(argv).parse_args(argv).node_workers == 2
 
 
 def test_packaged_models_go_to_the_node_by_name(tmp_path):
@@ -116,6 +118,7 @@ def test_short_benchmark_against_the_node(tmp_path):
     args.node_duration, args.node_rate, args.node_objects = 3.0, 3.0, 2
     args.node_checkpoint, args.node_warmup = checkpoint, 1.0
     args.node_json, args.node_log = tmp_path / "bench.json", tmp_path / "node.log"
+    args.node_workers = 2
     assert node_bench.run(args) == 0, args.node_log.read_text()
     result = json.loads(args.node_json.read_text())
     # ~3 Hz for 3 s; the publisher sleeps to the schedule, so 8..10 frames are sent
@@ -129,3 +132,4 @@ def test_short_benchmark_against_the_node(tmp_path):
     assert result["model"].startswith("checkpoint")
     assert 0 < result["node_cpu_percent"] < 100 * os.cpu_count() + 50
     assert result["load_average_1min"] >= 0
+    assert result["workers"].startswith("2 workers x ")  # --node-workers reached the node
