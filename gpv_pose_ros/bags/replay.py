@@ -106,7 +106,8 @@ def synchronised_frames(
     images before the first camera info), later ones replace it as they come.
 
     Args:
-        problems: if given, receives a text per message the synchroniser rejected.
+        problems: if given, receives a text per message the synchroniser rejected, and one
+            per jump back in time (pairing then starts over; the message is used).
 
     Raises:
         BagError: a topic is missing (the message lists the bag's topics) or the bag is corrupt.

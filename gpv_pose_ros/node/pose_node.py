@@ -37,7 +37,9 @@ and says so in ``/diagnostics`` (:mod:`gpv_pose_ros.node.input_monitor`).
 
 Bad input never stops the node: every problem (wrong encoding, size mismatch, bad camera info,
 missing camera info, duplicate / out-of-order stamps, objects skipped by the estimator) gives a
-warning rate-limited per kind (``warning_throttle_s``) and a ``/diagnostics`` entry.
+warning rate-limited per kind (``warning_throttle_s``) and a ``/diagnostics`` entry. Stamps that
+jump back by more than 2 s (a bag played again, ``--loop``, a simulator reset) are not out of
+order: the node says so once and starts over from them.
 
 The model is loaded and one warm-up forward run (kernels built) before the subscriptions are
 created and the node logs ready, so a client that sees them matched is talking to a ready node
@@ -205,7 +207,7 @@ class _PoseServing:
         if self.estimator is None:
             raise RuntimeError("activate before configure")
         self._sync = FrameSynchronizer(self.params.sync_slop_s, self.params.sync_queue_size)
-        self._mailbox: LatestMailbox[tuple[SyncedFrame, float]] = LatestMailbox()
+        self._mailbox: LatestMailbox[tuple[SyncedFrame, float, int]] = LatestMailbox()
         self._stop.clear()
         pub = self.create_publisher
         self._pub_poses = pub(PoseArray, "~/poses", _OUTPUT_QOS_DEPTH)
@@ -309,7 +311,11 @@ class _PoseServing:
 
     def _report_sync_problems(self, problems: list[SyncProblem]) -> None:
         for problem in problems:
-            self.stats.record_rejected()
+            if problem.kind == "time_jump_back":  # the message was used: outputs start over
+                with self._gate.lock:
+                    self._gate.start_over()
+            else:
+                self.stats.record_rejected()
             self.warn(problem.kind, problem.message)
 
     # -- callbacks (thin: synchronise and hand over) ---------------------------------------
@@ -337,7 +343,7 @@ class _PoseServing:
         if frame is None:
             return
         self.stats.record_input()
-        if self._mailbox.put((frame, time.monotonic())):
+        if self._mailbox.put((frame, time.monotonic(), self._gate.generation)):
             self.stats.record_dropped_stale()
 
     # -- the worker ------------------------------------------------------------------------
@@ -347,9 +353,9 @@ class _PoseServing:
             item = self._mailbox.get(timeout_s=0.2)
             if item is None:
                 continue
-            frame, arrival_s = item
+            frame, arrival_s, generation = item
             try:
-                self._process(frame, arrival_s)
+                self._process(frame, arrival_s, generation)
             except Exception as err:  # never let one frame kill the worker
                 if self._stop.is_set() or not rclpy.ok(context=self.context):
                     return
@@ -383,7 +389,7 @@ class _PoseServing:
             raise AdapterError(f"camera info: {err}") from None
         return depth, depth_scale, labels, K
 
-    def _process(self, frame: SyncedFrame, arrival_s: float) -> None:
+    def _process(self, frame: SyncedFrame, arrival_s: float, generation: int = 0) -> None:
         header = frame.depth.msg.header
         estimator = self.estimator
         if estimator is None:
@@ -408,8 +414,9 @@ class _PoseServing:
         poses = sorted(result.poses, key=lambda p: p.instance_label)
         outgoing = self._output_messages(header, poses, depth, depth_scale, K)
         with self._gate.lock:  # one worker's outputs at a time, and only forward in time
-            if not self._gate.admit(frame.depth.stamp_ns):
-                self.stats.record_dropped_stale()  # a later frame was published first
+            if not self._gate.admit(frame.depth.stamp_ns, generation):
+                # a later frame was published first, or the input's time jumped back since
+                self.stats.record_dropped_stale()
                 return
             for publisher, msg in outgoing:
                 publisher.publish(msg)

@@ -11,7 +11,10 @@ message of either stream older than the pair is dropped (counted as unmatched). 
 messages wait in a queue of ``queue_size`` per stream (the oldest is dropped on overflow).
 Camera info may be latched or sparse: the latest one per ``frame_id`` is kept and a pair uses
 the one whose ``frame_id`` equals the depth image's. Per stream, a stamp equal to the previous
-one is rejected as a duplicate and an older one as out of order.
+one is rejected as a duplicate and an older one as out of order, unless it is older by more
+than ``jump_back_s`` (2 s): then the stream's time jumped back (a replayed bag started over, a
+simulator or clock was reset) and the synchroniser starts over from that message (waiting
+messages dropped as unmatched, camera info kept), reported once as ``time_jump_back``.
 """
 
 from __future__ import annotations
@@ -55,8 +58,9 @@ class SyncedFrame:
 class SyncProblem:
     """Why a message or a pair was not used.
 
-    ``kind`` is one of ``"duplicate_stamp"``, ``"out_of_order"``, ``"missing_camera_info"``,
-    ``"unmatched"``; ``message`` says it in words (names the stream and the stamps).
+    ``kind`` is one of ``"duplicate_stamp"``, ``"out_of_order"``, ``"time_jump_back"`` (the
+    message was used: pairing started over), ``"missing_camera_info"``, ``"unmatched"``;
+    ``message`` says it in words (names the stream and the stamps).
     """
 
     kind: str
@@ -83,15 +87,22 @@ class FrameSynchronizer:
     Args:
         slop_s: largest stamp difference (seconds) between a depth and a label image of a pair.
         queue_size: messages per stream that wait for a partner.
+        jump_back_s: a stamp older than its stream's previous one by more than this (seconds)
+            starts the synchroniser over instead of being rejected (module docstring).
     """
 
     MAX_CAMERA_FRAMES = 16
 
-    def __init__(self, slop_s: float = 0.02, queue_size: int = 5) -> None:
+    def __init__(self, slop_s: float = 0.02, queue_size: int = 5,
+                 jump_back_s: float = 2.0) -> None:
         if not slop_s >= 0:
             raise ValueError(f"slop_s must be >= 0 seconds, got {slop_s!r}")
         if int(queue_size) < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size!r}")
+        if not jump_back_s > 0:
+            raise ValueError(f"jump_back_s must be > 0 seconds, got {jump_back_s!r}")
+        self.jump_back_ns = int(round(jump_back_s * 1e9))
+        self.restarts = 0  # times the stamps jumped back and pairing started over
         self.slop_ns = int(round(slop_s * 1e9))
         self.queue_size = int(queue_size)
         self._queues: dict[str, deque[Stamped]] = {"depth": deque(), "labels": deque()}
@@ -123,6 +134,15 @@ class FrameSynchronizer:
     def _add(self, stream: str, other: str, item: Stamped) -> SyncResult:
         result = SyncResult()
         last = self._last_stamp[stream]
+        if last is not None and last - item.stamp_ns > self.jump_back_ns:
+            result.problems.append(SyncProblem(
+                "time_jump_back",
+                f"{stream} stamps jumped back {(last - item.stamp_ns) / 1e9:.1f} s (from "
+                f"{_fmt(last)} to {_fmt(item.stamp_ns)}): a replayed bag started over or a "
+                "clock was reset; pairing starts over",
+            ))
+            self._start_over()
+            last = None
         if last is not None and item.stamp_ns <= last:
             kind = "duplicate_stamp" if item.stamp_ns == last else "out_of_order"
             what = "the same stamp as" if item.stamp_ns == last else "a stamp older than"
@@ -174,6 +194,14 @@ class FrameSynchronizer:
         self.emitted += 1
         result.frame = SyncedFrame(depth=depth, labels=labels, camera_info=info)
         return result
+
+    def _start_over(self) -> None:
+        """Forget both streams' waiting messages (counted unmatched) and last stamps."""
+        for name, queue in self._queues.items():
+            self.unmatched += len(queue)
+            self._queues[name] = deque()
+            self._last_stamp[name] = None
+        self.restarts += 1
 
 
 class LatestMailbox(Generic[T]):

@@ -63,19 +63,28 @@ class OrderedGate:
     """Lets a result through only if its stamp is newer than every result let through before.
 
     ``admit`` is atomic: hold the returned decision's publication under ``lock`` (the same
-    lock) so that two workers' outputs never interleave on the topics.
+    lock) so that two workers' outputs never interleave on the topics. When the input's time
+    jumps back (a bag replayed again), ``start_over`` begins a new ``generation``: results of
+    frames taken before it are refused, later ones compared among themselves only.
     """
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self._last_ns: int | None = None
+        self.generation = 0
         self.refused = 0
 
-    def admit(self, stamp_ns: int) -> bool:
-        """True (and remembered) if ``stamp_ns`` is newer than the last admitted stamp; the
-        caller must hold ``lock``."""
-        if self._last_ns is not None and stamp_ns <= self._last_ns:
+    def admit(self, stamp_ns: int, generation: int = 0) -> bool:
+        """True (and remembered) if ``stamp_ns`` is newer than the last admitted stamp and the
+        frame belongs to the current generation; the caller must hold ``lock``."""
+        if generation != self.generation or (
+                self._last_ns is not None and stamp_ns <= self._last_ns):
             self.refused += 1
             return False
         self._last_ns = stamp_ns
         return True
+
+    def start_over(self) -> None:
+        """A new generation (the caller must hold ``lock``): forget the last stamp."""
+        self.generation += 1
+        self._last_ns = None

@@ -397,6 +397,20 @@ def test_stale_frames_are_dropped_not_queued(client, node):
     assert "camera info" not in node.log_text()[-200:]
 
 
+def test_a_bag_played_again_is_served_after_its_jump_back_in_time(client, node):
+    depth, labels, _ = _expected(OBJECTS[:1])
+    d, lab, info, stamp = client.frame_messages(depth, labels, K)
+    client.publish_messages(d, lab, info)
+    assert client.wait_for_outputs(stamp, TIMEOUT_S) is not None
+    before = _warning_count(client, "time_jump_back")
+    again, again_lab, again_info, again_stamp = client.frame_messages(
+        depth, labels, K, stamp_ns=stamp - 30 * 10**9)
+    client.publish_messages(again, again_lab, again_info)
+    _wait_warning(client, node, "time_jump_back", before)
+    assert client.wait_for_outputs(again_stamp, TIMEOUT_S) is not None
+    _assert_answers_good_frame(client, node)
+
+
 def test_two_workers_publish_only_forward_in_time(client, node):
     """Two workers (this module's node): a burst of frames is answered in stamp order, each
     answer complete, and the node says how it runs."""

@@ -82,6 +82,28 @@ def test_duplicate_and_out_of_order_stamps_are_rejected():
     assert [p.kind for p in late.problems] == ["out_of_order"]
 
 
+def test_a_jump_back_in_time_starts_pairing_over():
+    """A bag played again: stamps more than jump_back_s older than the last are not out of
+    order; the synchroniser starts over from them (camera info kept), once per jump."""
+    sync = _sync_with_info()
+    sync.add_depth(10_000 * MS, "cam", "d-end")
+    assert sync.add_labels(10_000 * MS, "cam", "l-end").frame is not None
+    sync.add_depth(10_100 * MS, "cam", "d-waiting")  # never gets its labels
+    small = sync.add_depth(9_000 * MS, "cam", "d-1s-older")  # within 2 s: out of order
+    assert [p.kind for p in small.problems] == ["out_of_order"]
+    jump = sync.add_depth(1_000 * MS, "cam", "d-again")
+    assert jump.frame is None and [p.kind for p in jump.problems] == ["time_jump_back"]
+    assert "depth" in jump.problems[0].message and "9.1 s" in jump.problems[0].message
+    assert sync.restarts == 1 and sync.unmatched == 1  # the waiting depth image
+    res = sync.add_labels(1_000 * MS, "cam", "l-again")  # the labels stream follows, no report
+    assert res.problems == [] and res.frame.depth.msg == "d-again"
+    assert res.frame.labels.msg == "l-again" and res.frame.camera_info.msg == "info0"
+    assert sync.add_depth(1_033 * MS, "cam", "d-next").problems == []
+    assert sync.restarts == 1
+    with pytest.raises(ValueError, match="jump_back_s"):
+        FrameSynchronizer(jump_back_s=0)
+
+
 def test_camera_info_latest_per_frame_and_missing():
     sync = FrameSynchronizer(slop_s=0.01)
     sync.add_depth(100 * MS, "cam", "d1")

@@ -73,3 +73,15 @@ def test_gate_under_threads_keeps_a_strictly_increasing_record():
         t.join()
     assert all(a < b for a, b in zip(published, published[1:], strict=False))
     assert len(published) + gate.refused == 4000
+
+
+def test_gate_starts_over_when_time_jumps_back():
+    gate = OrderedGate()
+    with gate.lock:
+        assert gate.admit(10_000, 0)
+        gate.start_over()
+        assert not gate.admit(10_500, 0)  # taken before the jump: dropped
+        assert gate.admit(1_000, 1)      # the replay, older stamps, new generation
+        assert not gate.admit(900, 1)
+        assert gate.admit(1_033, 1)
+    assert gate.generation == 1 and gate.refused == 2
