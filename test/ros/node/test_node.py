@@ -367,11 +367,18 @@ def test_missing_camera_info_is_reported(client, node):
     assert "uncalibrated_cam" in values["last_warning/missing_camera_info"]
 
 
-def test_duplicate_and_out_of_order_stamps(client, node):
+def _one_served_frame(client):
+    """Publish one single-object frame and wait for its answer: (depth, labels, the frame's
+    messages (depth, labels, info) and its stamp)."""
     depth, labels, _ = _expected(OBJECTS[:1])
     d, lab, info, stamp = client.frame_messages(depth, labels, K)
     client.publish_messages(d, lab, info)
     assert client.wait_for_outputs(stamp, TIMEOUT_S) is not None
+    return depth, labels, (d, lab, info), stamp
+
+
+def test_duplicate_and_out_of_order_stamps(client, node):
+    depth, labels, (d, lab, info), stamp = _one_served_frame(client)
     before_dup = _warning_count(client, "duplicate_stamp")
     before_old = _warning_count(client, "out_of_order")
     client.publish_messages(d, lab, info)  # same stamp again
@@ -398,10 +405,7 @@ def test_stale_frames_are_dropped_not_queued(client, node):
 
 
 def test_a_bag_played_again_is_served_after_its_jump_back_in_time(client, node):
-    depth, labels, _ = _expected(OBJECTS[:1])
-    d, lab, info, stamp = client.frame_messages(depth, labels, K)
-    client.publish_messages(d, lab, info)
-    assert client.wait_for_outputs(stamp, TIMEOUT_S) is not None
+    depth, labels, _, stamp = _one_served_frame(client)
     before = _warning_count(client, "time_jump_back")
     again, again_lab, again_info, again_stamp = client.frame_messages(
         depth, labels, K, stamp_ns=stamp - 30 * 10**9)
