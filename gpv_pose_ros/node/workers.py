@@ -33,9 +33,9 @@ class WorkerPlan(NamedTuple):
     threads: int
 
     def describe(self) -> str:
-        unit = "thread" if self.threads == 1 else "threads"
-        return f"{self.workers} worker{'s' if self.workers != 1 else ''} x {self.threads} " \
-               f"torch {unit}"
+        workers = "worker" if self.workers == 1 else "workers"
+        threads = "thread" if self.threads == 1 else "threads"
+        return f"{self.workers} {workers} x {self.threads} torch {threads}"
 
 
 def plan_workers(workers: int, threads_per_worker: int, available_threads: int) -> WorkerPlan:
