@@ -13,7 +13,8 @@ Layout written under ROOT (contract 7):
   int, ``class_ids`` list of int 1..6, ``bboxes`` (n, 4) int32 ``[y1, x1, y2, x2]`` of the mask
   with y2, x2 exclusive, ``scales`` (n,) float32 box diagonal in metres, ``rotations`` (n, 3, 3)
   float32 object -> camera, ``translations`` (n, 3) float32 metres, ``model_list`` list of str,
-  ``handle_visibility`` (n,) int32, ``sizes`` (n, 3) float32 full extents in metres).
+  ``handle_visibility`` (n,) int32, ``sizes`` (n, 3) float32 full extents in metres,
+  ``handle_pixels`` (n,) int32 rendered handle pixels of each mug, 0 for the other categories).
 - ``obj_models/{split}.pkl``: dict model name -> (P, 3) float32 surface points normalised as
   NOCS does (divided by the box diagonal, so extents * scale = size in metres).
 - ``synth_{split}.json``: the seeds and scene configuration that made the split.
@@ -98,6 +99,7 @@ def scene_label(scene: SyntheticScene) -> tuple[np.ndarray, dict]:
         "model_list": [o.model_name for o in scene.objects],
         "handle_visibility": np.array([int(o.handle_visible) for o in scene.objects], np.int32),
         "sizes": sizes,
+        "handle_pixels": np.array([o.handle_pixels for o in scene.objects], np.int32),
     }
     return mask, label
 

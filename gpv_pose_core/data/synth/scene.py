@@ -178,6 +178,9 @@ class SceneObject:
         translation: (3,) float64 box centre in the camera frame, metres.
         size: (3,) float64 full box extents along the object's x, y, z, metres.
         handle_visible: mugs: whether handle pixels are seen; other categories: True.
+        handle_pixels: mugs: rendered pixels of the handle seen from the camera (before any
+            mask error; ``handle_visible`` is ``handle_pixels >= handle_min_pixels``); 0 for
+            the other categories.
         model_name: unique name of the procedural model.
         visible_pixels: number of labelled pixels in the exact (unmorphed) mask.
         model_points_m: (P, 3) float32 surface samples in the object frame, metres (or None).
@@ -197,6 +200,7 @@ class SceneObject:
     model_points_m: np.ndarray | None = None
     tilt_deg: float = 0.0
     mask_perturbation: MaskPerturbation | None = None
+    handle_pixels: int = 0
 
 
 @dataclass
@@ -564,11 +568,9 @@ def render_layout(
         per_category[shape.category_id] = number
         label = shape.category_id * 1000 + number
         label_of_owner[index] = label
-        handle_visible = (
-            bool(handle_counts[index] >= config.handle_min_pixels)
-            if shape.category_id == 6
-            else True
-        )
+        is_mug = shape.category_id == 6
+        handle_pixels = int(handle_counts[index]) if is_mug else 0
+        handle_visible = handle_pixels >= config.handle_min_pixels if is_mug else True
         points = _model_points(shape.mesh, config.model_points, rng)
         objects.append(
             SceneObject(
@@ -582,6 +584,7 @@ def render_layout(
                 visible_pixels=int(pixel_counts[index]),
                 model_points_m=points,
                 tilt_deg=float(tilts[index]),
+                handle_pixels=handle_pixels,
             )
         )
     instances = label_of_owner[owner].astype(np.int32)

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
+from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from gpv_pose_core.data.synth import SceneConfig, SensorNoiseConfig, SynthError, generate_scene
 from gpv_pose_core.data.synth.cameras import CAMERA_PRESETS, camera_preset
@@ -362,8 +363,33 @@ def test_handle_visibility_of_hand_made_mug_scenes(camera_xyz, tilt_deg, blocked
     (obj,) = scene.objects
     assert obj.handle_visible is visible
     assert obj.tilt_deg == 0.0  # the layout's own tilts list is empty
+    assert obj.handle_pixels == _handle_pixels_of(layout)
+    assert (obj.handle_pixels >= config.handle_min_pixels) is visible
+    assert 0 <= obj.handle_pixels < obj.visible_pixels
     _, label = scene_label(scene)
     assert label["handle_visibility"].tolist() == [int(visible)]
+    assert label["handle_pixels"].tolist() == [obj.handle_pixels]
+
+
+def _handle_pixels_of(layout: SceneLayout) -> int:
+    """Pixels whose first hit is a handle triangle of the layout's one mug (own ray cast)."""
+    (shape,), ((rotation, centre),) = layout.shapes, layout.poses
+    world_to_cam = layout.camera_to_world.T
+    meshes = [trimesh.Trimesh(np.asarray(shape.mesh.vertices) @ rotation.T + centre,
+                              shape.mesh.faces, process=False), *layout.clutter]
+    soup = trimesh.util.concatenate(
+        [trimesh.Trimesh((np.asarray(m.vertices) - layout.camera_position) @ world_to_cam.T,
+                         m.faces, process=False) for m in meshes])
+    k = layout.camera.matrix()
+    v, u = np.mgrid[0 : layout.camera.height, 0 : layout.camera.width]
+    rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones(u.shape)],
+                    axis=-1).reshape(-1, 3)
+    intersector = RayMeshIntersector(soup, scale_to_box=False)
+    first = intersector.intersects_first(np.zeros_like(rays), rays)
+    first = first[first >= 0]
+    is_handle = np.zeros(len(soup.faces), dtype=bool)
+    is_handle[: len(shape.mesh.faces)] = shape.handle_faces
+    return int(is_handle[first].sum())
 
 
 # --------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from gpv_pose_core.data.synth.nocs_writer import image_prefix, write_nocs_datase
 
 SMALL = SceneConfig(objects_min=2, objects_max=3, distractors_max=1)
 LABEL_KEYS = {
+    "handle_pixels",
     "instance_ids",
     "class_ids",
     "bboxes",
@@ -67,6 +68,8 @@ def test_written_split_matches_the_generated_scenes(tmp_path):
             np.testing.assert_allclose(label["rotations"][i], obj.rotation, atol=1e-6)
             np.testing.assert_allclose(label["translations"][i], obj.translation, atol=1e-6)
             assert label["handle_visibility"][i] == int(obj.handle_visible)
+            assert label["handle_pixels"][i] == obj.handle_pixels
+            assert obj.handle_pixels == 0 or obj.category_id == 6
             # The normalised model times the NOCS scale spans the box.
             points = models[obj.model_name] * label["scales"][i]
             extents = np.ptp(points, axis=0)
