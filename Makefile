@@ -24,7 +24,7 @@ demo: setup
 
 lint: setup
 	$(BIN)/ruff check gpv_pose_core msg_adapters gpv_pose_ros test launch setup.py
-	$(BIN)/mypy gpv_pose_core
+	$(BIN)/mypy gpv_pose_core msg_adapters gpv_pose_ros
 
 test: lint
 	$(BIN)/python -m pytest -m "not slow" -q

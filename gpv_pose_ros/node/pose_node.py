@@ -54,7 +54,7 @@ import re
 import threading
 import time
 import traceback
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import rclpy
 import torch
@@ -154,7 +154,13 @@ def _check_device(device: str) -> None:
         raise ParameterError(f"device={device!r}: only 'cpu' and 'cuda[:N]' are supported")
 
 
-class _PoseServing:
+if TYPE_CHECKING:
+    _NodeBase = Node  # what the mixin may call on its host (for the type checker only)
+else:
+    _NodeBase = object
+
+
+class _PoseServing(_NodeBase):
     """The pose pipeline of both node classes: load + warm up, start / stop serving, free.
 
     The host class is an rclpy ``Node`` (or ``LifecycleNode``); ``_init_serving`` runs in its
