@@ -28,6 +28,7 @@ from torch import Tensor, nn
 
 from gpv_pose_core.model.fast_path import fast_pose
 from gpv_pose_core.model.ops import gcn3d
+from gpv_pose_core.model.ops.batch_norm_relu import batch_norm_relu
 from gpv_pose_core.model.outputs import (
     FEATURE_CHANNELS,
     MIN_POINTS,
@@ -93,10 +94,10 @@ class PoseHead(nn.Module):
         over the ``B * N`` rows takes the same statistics as over ``(B, C, N)``.
         """
         batch, count, width = first.shape
-        x = F.relu(self.bn1(first.reshape(batch * count, width)))
-        x = F.relu(self.bn2(_pointwise(self.conv2, x)))
+        x = batch_norm_relu(first.reshape(batch * count, width), self.bn1)
+        x = batch_norm_relu(_pointwise(self.conv2, x), self.bn2)
         x = x.view(batch, count, -1).max(dim=1)[0]
-        x = F.relu(self.bn3(_pointwise(self.conv3, x)))
+        x = batch_norm_relu(_pointwise(self.conv3, x), self.bn3)
         x = self.drop1(x)
         return _pointwise(self.conv4, x)
 
@@ -107,9 +108,21 @@ def _pointwise(conv: nn.Conv1d, rows: Tensor) -> Tensor:
 
 
 def _pointwise_layers(layers: nn.Sequential, rows: Tensor, start: int = 0) -> Tensor:
-    """Conv1d(1x1) / BatchNorm1d / ReLU layers from ``start`` on, applied to rows ``(R, C)``."""
-    for layer in list(layers)[start:]:
-        rows = _pointwise(layer, rows) if isinstance(layer, nn.Conv1d) else layer(rows)
+    """Conv1d(1x1) / BatchNorm1d / ReLU layers from ``start`` on, applied to rows ``(R, C)``
+    (a BatchNorm1d followed by a ReLU as one ``batch_norm_relu``)."""
+    todo = list(layers)[start:]
+    i = 0
+    while i < len(todo):
+        layer = todo[i]
+        if isinstance(layer, nn.Conv1d):
+            rows = _pointwise(layer, rows)
+        elif (isinstance(layer, nn.BatchNorm1d) and i + 1 < len(todo)
+              and isinstance(todo[i + 1], nn.ReLU)):
+            rows = batch_norm_relu(rows, layer)
+            i += 1
+        else:
+            rows = layer(rows)
+        i += 1
     return rows
 
 
@@ -233,19 +246,20 @@ class FaceRecon(nn.Module):
         )
 
     @staticmethod
-    def _bn(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
-        """BatchNorm over channels of a ``(B, N, C)`` tensor."""
-        return bn(x.transpose(1, 2)).transpose(1, 2)
+    def _bn_relu(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
+        """ReLU(BatchNorm) over the channels of a ``(B, N, C)`` tensor (as rows)."""
+        batch, count, width = x.shape
+        return batch_norm_relu(x.reshape(batch * count, width), bn).view(batch, count, width)
 
     def encode(self, points: Tensor) -> EncoderFeatures:
         """Run the 3D-GCN encoder on centred points ``(B, N, 3)``; draws pool_1 then pool_2."""
         index = gcn3d.neighbor_indices(points, self.neighbor_num)
         f0 = F.relu(self.conv_0(index, points))
-        f1 = F.relu(self._bn(self.bn1, self.conv_1(index, points, f0)))
+        f1 = self._bn_relu(self.bn1, self.conv_1(index, points, f0))
         v1, p1 = self.pool_1(points, f1)
         index = gcn3d.neighbor_indices(v1, min(self.neighbor_num, v1.shape[1] // 8))
-        f2 = F.relu(self._bn(self.bn2, self.conv_2(index, v1, p1)))
-        f3 = F.relu(self._bn(self.bn3, self.conv_3(index, v1, f2)))
+        f2 = self._bn_relu(self.bn2, self.conv_2(index, v1, p1))
+        f3 = self._bn_relu(self.bn3, self.conv_3(index, v1, f2))
         v2, p2 = self.pool_2(v1, f3)
         index = gcn3d.neighbor_indices(v2, min(self.neighbor_num, v2.shape[1] // 8))
         f4 = self.conv_4(index, v2, p2)

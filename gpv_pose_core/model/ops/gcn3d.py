@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.ops.neighbor_max import neighbor_max
-from gpv_pose_core.model.ops.reference import cross_sq_dist, self_sq_dist
 
 __all__ = [
     "neighbor_indices",
@@ -51,10 +51,10 @@ def neighbor_indices(points: Tensor, k: int) -> Tensor:
 
     Returns:
         ``(B, N, k)`` long, nearest first; the nearest of the ``k + 1`` (the vertex itself) is
-        dropped.
+        dropped. The selection is ``torch.topk``'s over ``reference.self_sq_dist``'s table
+        (``gcn3d_kernels.knn``: on fp32 CPU tensors natively, without the table, where exact).
     """
-    dist = self_sq_dist(points)
-    return torch.topk(dist, k=k + 1, dim=-1, largest=False)[1][:, :, 1:]
+    return gcn3d_kernels.knn(points, points, k + 1, same=True)[:, :, 1:]
 
 
 def nearest_indices(target: Tensor, source: Tensor) -> Tensor:
@@ -63,8 +63,11 @@ def nearest_indices(target: Tensor, source: Tensor) -> Tensor:
     Args:
         target: ``(B, V1, 3)``.
         source: ``(B, V2, 3)``.
+
+    The selection is ``torch.topk``'s over ``reference.cross_sq_dist``'s table (see
+    ``neighbor_indices``).
     """
-    return torch.topk(cross_sq_dist(target, source), k=1, dim=-1, largest=False)[1][:, :, 0]
+    return gcn3d_kernels.knn(target, source, 1, same=False)[:, :, 0]
 
 
 def gather_rows(tensor: Tensor, index: Tensor) -> Tensor:

@@ -227,6 +227,16 @@ def _build_native() -> ctypes.CDLL:
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
         fn.restype = None
+    lib.gpv_bn_sums.argtypes = [ptr, ptr, i64, i64, ptr, c_int]
+    lib.gpv_bn_sums.restype = None
+    lib.gpv_bn_relu_apply.argtypes = [ptr, ptr, ptr, ptr, i64, i64, c_int]
+    lib.gpv_bn_relu_apply.restype = None
+    lib.gpv_bn_relu_grad_sums.argtypes = [ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, c_int]
+    lib.gpv_bn_relu_grad_sums.restype = None
+    lib.gpv_bn_relu_grad_input.argtypes = [
+        ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int
+    ]
+    lib.gpv_bn_relu_grad_input.restype = None
     lib.gpv_set_int8_vnni.argtypes = [c_int]
     lib.gpv_set_int8_vnni.restype = c_int
     lib.gpv_int8_vnni_flag.argtypes = []

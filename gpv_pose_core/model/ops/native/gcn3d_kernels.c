@@ -1303,3 +1303,116 @@ int gpv_i8_heads(const uint8_t *x, const float *sx, int64_t m, int64_t k1, const
     }
     return !failed;
 }
+
+/* ---- Batch norm with batch statistics + ReLU over rows (R, C), row-major fp32 (training) ----
+   y = max(x * scale + shift, 0) with per-column scale = weight / sqrt(var + eps) and
+   shift = bias - mean * scale. The column sums are taken over blocks of GPV_BN_BLOCK rows in
+   float and added to per-thread double partials ((threads, 2, C), zeroed by the caller, summed
+   by the caller in thread order): the results depend on the thread count, never on timing.
+   The backward recomputes the ReLU mask from x with the same float operations as the forward
+   (no contraction in ISO C mode), so it needs neither y nor a stored mask. */
+#define GPV_BN_BLOCK 32
+
+static inline int gpv_thread_num(void) {
+#ifdef _OPENMP
+    return omp_get_thread_num();
+#else
+    return 0;
+#endif
+}
+
+/* partials[t, 0, j] += sum of (x - centre[j]), partials[t, 1, j] += sum of its square. */
+void gpv_bn_sums(const float *x, const float *centre, int64_t rows, int64_t c,
+                 double *partials, int threads) {
+    const int64_t blocks = (rows + GPV_BN_BLOCK - 1) / GPV_BN_BLOCK;
+    #pragma omp parallel num_threads(threads)
+    {
+        double *s1 = partials + (int64_t)gpv_thread_num() * 2 * c, *s2 = s1 + c;
+        float *a1 = malloc((size_t)(2 * c) * sizeof(float)), *a2 = a1 + c;
+        #pragma omp for schedule(static)
+        for (int64_t b = 0; b < blocks; ++b) {
+            const int64_t r1 = (b + 1) * GPV_BN_BLOCK < rows ? (b + 1) * GPV_BN_BLOCK : rows;
+            memset(a1, 0, (size_t)(2 * c) * sizeof(float));
+            for (int64_t r = b * GPV_BN_BLOCK; r < r1; ++r) {
+                const float *xr = x + r * c;
+                #pragma omp simd
+                for (int64_t j = 0; j < c; ++j) {
+                    const float d = xr[j] - centre[j];
+                    a1[j] += d;
+                    a2[j] += d * d;
+                }
+            }
+            for (int64_t j = 0; j < c; ++j) {
+                s1[j] += a1[j];
+                s2[j] += a2[j];
+            }
+        }
+        free(a1);
+    }
+}
+
+/* y = max(x * scale + shift, 0). */
+void gpv_bn_relu_apply(const float *x, const float *scale, const float *shift, float *y,
+                       int64_t rows, int64_t c, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const float *xr = x + r * c;
+        float *yr = y + r * c;
+        #pragma omp simd
+        for (int64_t j = 0; j < c; ++j) {
+            const float v = xr[j] * scale[j] + shift[j];
+            yr[j] = v > 0.0f ? v : 0.0f;
+        }
+    }
+}
+
+/* With m = (x * scale + shift > 0): partials[t, 0, j] += sum of m * g and
+   partials[t, 1, j] += sum of m * g * (x - centre[j]). */
+void gpv_bn_relu_grad_sums(const float *g, const float *x, const float *scale,
+                           const float *shift, const float *centre, int64_t rows, int64_t c,
+                           double *partials, int threads) {
+    const int64_t blocks = (rows + GPV_BN_BLOCK - 1) / GPV_BN_BLOCK;
+    #pragma omp parallel num_threads(threads)
+    {
+        double *s1 = partials + (int64_t)gpv_thread_num() * 2 * c, *s2 = s1 + c;
+        float *a1 = malloc((size_t)(2 * c) * sizeof(float)), *a2 = a1 + c;
+        #pragma omp for schedule(static)
+        for (int64_t b = 0; b < blocks; ++b) {
+            const int64_t r1 = (b + 1) * GPV_BN_BLOCK < rows ? (b + 1) * GPV_BN_BLOCK : rows;
+            memset(a1, 0, (size_t)(2 * c) * sizeof(float));
+            for (int64_t r = b * GPV_BN_BLOCK; r < r1; ++r) {
+                const float *xr = x + r * c, *gr = g + r * c;
+                #pragma omp simd
+                for (int64_t j = 0; j < c; ++j) {
+                    const float v = xr[j] * scale[j] + shift[j];
+                    const float mg = v > 0.0f ? gr[j] : 0.0f;
+                    a1[j] += mg;
+                    a2[j] += mg * (xr[j] - centre[j]);
+                }
+            }
+            for (int64_t j = 0; j < c; ++j) {
+                s1[j] += a1[j];
+                s2[j] += a2[j];
+            }
+        }
+        free(a1);
+    }
+}
+
+/* dx = m * g * scale + k1 + k2 * (x - centre): the batch-norm input gradient (per-column k1,
+   k2; centred so that k1 stays of the gradient's size). */
+void gpv_bn_relu_grad_input(const float *g, const float *x, const float *scale,
+                            const float *shift, const float *centre, const float *k1,
+                            const float *k2, float *dx, int64_t rows, int64_t c, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < rows; ++r) {
+        const float *xr = x + r * c, *gr = g + r * c;
+        float *o = dx + r * c;
+        #pragma omp simd
+        for (int64_t j = 0; j < c; ++j) {
+            const float v = xr[j] * scale[j] + shift[j];
+            const float mg = v > 0.0f ? gr[j] * scale[j] : 0.0f;
+            o[j] = mg + (k1[j] + k2[j] * (xr[j] - centre[j]));
+        }
+    }
+}
