@@ -511,7 +511,39 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
    g' = g * feat_won (g without features), zeroed where theta_won <= 0 (the ReLU):
    grad_unit[c][w] += sum_r g'[r][w] * dirs[r][arg[r][w]][c], and (with features)
    grad_features[index[r][arg[r][w]]][w] += g[r][w] * theta_won[r][w]. Threads own column
-   blocks, so the scatter-add has no races; both outputs must be zeroed by the caller. */
+   blocks, so the scatter-add has no races; both outputs must be zeroed by the caller. The
+   direction sums run in float over blocks of GPV_NB_ROWS rows (a vectorisable loop, apart from
+   the scatter) and are added up in double. */
+#define GPV_NB_ROWS 32
+
+static inline void argmax_backward_sums(const float *grad, const float *dirs,
+                                        const uint8_t *arg, const float *theta_won,
+                                        const float *feat_won, int64_t r, int64_t k,
+                                        int64_t width, int64_t w0, int64_t n, float *a0,
+                                        float *a1, float *a2) {
+    const int64_t o = r * width + w0;
+    const float *d = dirs + r * k * 3;
+    if (feat_won) {
+        #pragma omp simd
+        for (int64_t w = 0; w < n; ++w) {
+            const int64_t j = arg[o + w];
+            const float gt = theta_won[o + w] > 0.0f ? grad[o + w] * feat_won[o + w] : 0.0f;
+            a0[w] += gt * d[3 * j];
+            a1[w] += gt * d[3 * j + 1];
+            a2[w] += gt * d[3 * j + 2];
+        }
+    } else {
+        #pragma omp simd
+        for (int64_t w = 0; w < n; ++w) {
+            const int64_t j = arg[o + w];
+            const float gt = theta_won[o + w] > 0.0f ? grad[o + w] : 0.0f;
+            a0[w] += gt * d[3 * j];
+            a1[w] += gt * d[3 * j + 1];
+            a2[w] += gt * d[3 * j + 2];
+        }
+    }
+}
+
 void gpv_neighbor_argmax_backward(const float *grad, const float *dirs, const int64_t *index,
                                   const uint8_t *arg, const float *theta_won,
                                   const float *feat_won, float *grad_unit,
@@ -523,22 +555,23 @@ void gpv_neighbor_argmax_backward(const float *grad, const float *dirs, const in
         const int64_t w0 = b * GPV_WB;
         const int64_t n = width - w0 < GPV_WB ? width - w0 : GPV_WB;
         double s0[GPV_WB], s1[GPV_WB], s2[GPV_WB];  /* sums over all rows: double */
+        float a0[GPV_WB], a1[GPV_WB], a2[GPV_WB];
         for (int w = 0; w < GPV_WB; ++w) { s0[w] = 0.0; s1[w] = 0.0; s2[w] = 0.0; }
-        for (int64_t r = 0; r < rows; ++r) {
-            const int64_t o = r * width + w0;
-            const float *d = dirs + r * k * 3;
-            for (int64_t w = 0; w < n; ++w) {
-                const float g = grad[o + w];
-                const float tw = theta_won[o + w];
-                const int64_t j = arg[o + w];
-                float gt = feat_won ? g * feat_won[o + w] : g;
-                gt = tw > 0.0f ? gt : 0.0f;
-                s0[w] += (double)(gt * d[3 * j]);
-                s1[w] += (double)(gt * d[3 * j + 1]);
-                s2[w] += (double)(gt * d[3 * j + 2]);
-                if (grad_features)
-                    grad_features[index[r * k + j] * width + w0 + w] += g * tw;
+        for (int64_t r0 = 0; r0 < rows; r0 += GPV_NB_ROWS) {
+            const int64_t r1 = r0 + GPV_NB_ROWS < rows ? r0 + GPV_NB_ROWS : rows;
+            for (int w = 0; w < GPV_WB; ++w) { a0[w] = 0.0f; a1[w] = 0.0f; a2[w] = 0.0f; }
+            for (int64_t r = r0; r < r1; ++r) {
+                argmax_backward_sums(grad, dirs, arg, theta_won, feat_won, r, k, width, w0, n,
+                                     a0, a1, a2);
+                if (grad_features) {
+                    const int64_t o = r * width + w0;
+                    const int64_t *ix = index + r * k;
+                    float *gf = grad_features + w0;
+                    for (int64_t w = 0; w < n; ++w)
+                        gf[ix[arg[o + w]] * width + w] += grad[o + w] * theta_won[o + w];
+                }
             }
+            for (int64_t w = 0; w < n; ++w) { s0[w] += a0[w]; s1[w] += a1[w]; s2[w] += a2[w]; }
         }
         for (int64_t w = 0; w < n; ++w) {
             grad_unit[w0 + w] += (float)s0[w];
