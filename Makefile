@@ -9,7 +9,7 @@ export ROS_DOMAIN_ID ?= $(shell python3 -c "import random; print(random.randint(
 
 setup: $(STAMP)
 
-$(STAMP): setup.py requirements.txt $(shell find interfaces -type f 2>/dev/null)
+$(STAMP): setup.py requirements.txt gpv_pose_core/model/ops/native/gcn3d_kernels.c $(shell find interfaces -type f 2>/dev/null)
 	python3 -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	# torch pinned first: the CPU build of 2.13.0 (other spellings may fetch a multi-GB CUDA build)

@@ -22,11 +22,12 @@ def _native_kernels() -> list[Extension]:
     isa = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = isa  # dataclasses look their module up there
     spec.loader.exec_module(isa)
+    tag = isa.source_tag_flag((Path(__file__).parent / NATIVE / "gcn3d_kernels.c").read_bytes())
     return [
         Extension(
             f"{NATIVE.replace('/', '.')}.{isa.library_stem(level)}",
             sources=[f"{NATIVE}/gcn3d_kernels.c"],
-            extra_compile_args=[*isa.COMMON_FLAGS, *level.compile_flags],
+            extra_compile_args=[*isa.COMMON_FLAGS, *level.compile_flags, tag],
             extra_link_args=["-fopenmp"],
             libraries=["m"],
             optional=True,

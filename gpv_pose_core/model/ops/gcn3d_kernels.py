@@ -136,7 +136,8 @@ def _compile_at_first_use(level: isa.IsaLevel) -> Path:
         cache = Path(tempfile.gettempdir()) / "gpv_pose_kernels"
         cache.mkdir(parents=True, exist_ok=True)
     source = _NATIVE_SOURCE_PATH.read_text(encoding="utf-8")
-    flags = [*isa.COMMON_FLAGS, *level.compile_flags]
+    flags = [*isa.COMMON_FLAGS, *level.compile_flags,
+             isa.source_tag_flag(_NATIVE_SOURCE_PATH.read_bytes())]
     try:
         return _compile(source, compiler, flags, cache)
     except (OSError, subprocess.SubprocessError):
@@ -144,33 +145,22 @@ def _compile_at_first_use(level: isa.IsaLevel) -> Path:
         return _compile(source, compiler, [f for f in flags if f != "-fopenmp"], cache)
 
 
-def _build_native() -> ctypes.CDLL:
-    """Load the library of the selected level: the one built at install, else (with a log line)
-    compiled now into the cache; a level that is absent and cannot be compiled falls back to
-    the next lower one."""
-    global _native_info
-    chosen = hardware.isa_level()
-    errors = []
-    lib_path = None
-    for level in isa.levels_up_to(chosen):
-        packaged = packaged_library(level)
-        if packaged is not None:
-            lib_path, how = packaged, "built at install"
-            break
-        _log.warning(
-            "gpv_pose: the %s native kernels were not built at install (pip install / colcon "
-            "build / make setup compile them); compiling them now (once, cached in %s)",
-            level.name, _native_cache_dir())
-        try:
-            lib_path, how = _compile_at_first_use(level), "compiled at first use"
-            break
-        except (OSError, subprocess.SubprocessError) as err:
-            errors.append(f"{level.name}: {err}")
-    if lib_path is None:
-        raise OSError("; ".join(errors))
-    _native_info = {"level": level.name, "selected": chosen.name, "how": how,
-                    "path": str(lib_path)}
-    lib = ctypes.CDLL(str(lib_path))
+def _stale(lib: ctypes.CDLL) -> str:
+    """Why ``lib`` was not built from the shipped C source ("" if it was)."""
+    try:
+        fn = lib.gpv_source_tag
+    except AttributeError:
+        return "from an older source (no source tag)"
+    fn.argtypes = []
+    fn.restype = ctypes.c_char_p
+    built = (fn() or b"").decode()
+    want = isa.source_tag(_NATIVE_SOURCE_PATH.read_bytes())
+    return "" if built == want else f"from another source (tag {built or 'none'}, not {want})"
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    """Argument and result types of every native function (AttributeError: a library built
+    from an older source lacks one)."""
     i64, ptr, c_int = ctypes.c_int64, ctypes.c_void_p, ctypes.c_int
     lib.gpv_surface_rows.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_surface_rows.restype = None
@@ -241,6 +231,46 @@ def _build_native() -> ctypes.CDLL:
     lib.gpv_set_int8_vnni.restype = c_int
     lib.gpv_int8_vnni_flag.argtypes = []
     lib.gpv_int8_vnni_flag.restype = ctypes.c_char_p
+
+
+def _build_native() -> ctypes.CDLL:
+    """Load the library of the selected level: the one built at install, else (with a log line)
+    compiled now into the cache; a level that is absent and cannot be compiled falls back to
+    the next lower one."""
+    global _native_info
+    chosen = hardware.isa_level()
+    errors = []
+    lib_path = None
+    for level in isa.levels_up_to(chosen):
+        packaged = packaged_library(level)
+        if packaged is not None:
+            lib_path, how = packaged, "built at install"
+            break
+        _log.warning(
+            "gpv_pose: the %s native kernels were not built at install (pip install / colcon "
+            "build / make setup compile them); compiling them now (once, cached in %s)",
+            level.name, _native_cache_dir())
+        try:
+            lib_path, how = _compile_at_first_use(level), "compiled at first use"
+            break
+        except (OSError, subprocess.SubprocessError) as err:
+            errors.append(f"{level.name}: {err}")
+    if lib_path is None:
+        raise OSError("; ".join(errors))
+    _native_info = {"level": level.name, "selected": chosen.name, "how": how,
+                    "path": str(lib_path)}
+    lib = ctypes.CDLL(str(lib_path))
+    stale = _stale(lib)
+    if stale and how == "built at install":
+        # Built from another version of the source (e.g. an editable install after a pull).
+        _log.warning(
+            "gpv_pose: the %s native kernels built at install are %s; compiling them now "
+            "(once, cached in %s); pip install / colcon build / make setup rebuilds them",
+            level.name, stale, _native_cache_dir())
+        lib_path, how = _compile_at_first_use(level), "compiled at first use"
+        _native_info.update(how=how, path=str(lib_path))
+        lib = ctypes.CDLL(str(lib_path))
+    _declare(lib)
     flag = lib.gpv_int8_vnni_flag().decode()
     try:
         wanted = int8_vnni_wanted(flag, cpu_flags(), os.environ)

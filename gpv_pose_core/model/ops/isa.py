@@ -15,6 +15,7 @@ Standard library only: ``setup.py`` loads this file by path, before torch is ins
 
 from __future__ import annotations
 
+import hashlib
 import os
 import platform
 from collections.abc import Iterable, Mapping, MutableMapping
@@ -84,6 +85,17 @@ _BY_NAME = {level.name: level for level in LEVELS}
 
 #: Flags of every build (OpenMP, C11, position-independent).
 COMMON_FLAGS = ("-O3", "-std=c11", "-fPIC", "-fopenmp")
+
+
+def source_tag(source: bytes) -> str:
+    """The tag of a C source (16 hex digits of its SHA-256) that a library built from it
+    returns from ``gpv_source_tag()``: a library built from another source is stale."""
+    return hashlib.sha256(source).hexdigest()[:16]
+
+
+def source_tag_flag(source: bytes) -> str:
+    """The compiler flag that builds ``source_tag(source)`` into the library."""
+    return f'-DGPV_SOURCE_TAG="{source_tag(source)}"'
 
 
 def _is_x86(machine: str | None = None) -> bool:

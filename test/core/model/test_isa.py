@@ -129,3 +129,38 @@ def test_missing_install_build_compiles_at_first_use_with_a_log_line(tmp_path, m
     assert lib is not None and k.native_kernels_info()["how"] == "compiled at first use"
     assert "not built at install" in caplog.text and str(tmp_path) in caplog.text
     assert list(tmp_path.rglob("*.so"))  # cached for the next process
+
+
+def test_a_stale_install_build_is_replaced_at_first_use_with_a_log_line(tmp_path, monkeypatch,
+                                                                        caplog):
+    """A library built at install from another version of the C source (its tag differs, or it
+    has none) is not loaded: the current source is compiled, with a log line."""
+    import logging
+    import shutil
+
+    from gpv_pose_core.model.ops import gcn3d_kernels as k
+
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no C compiler")
+    level = isa.levels_for()[0]  # generic
+    source = (REPO / "gpv_pose_core/model/ops/native/gcn3d_kernels.c").read_bytes()
+    stale = tmp_path / "stale.so"
+    subprocess.run([compiler, *isa.COMMON_FLAGS, *level.compile_flags,
+                    '-DGPV_SOURCE_TAG="0123456789abcdef"', "-shared",
+                    str(REPO / "gpv_pose_core/model/ops/native/gcn3d_kernels.c"), "-o",
+                    str(stale), "-lm"], check=True, capture_output=True, timeout=300)
+    monkeypatch.setattr(k, "packaged_library", lambda lvl: stale)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("GPV_POSE_ISA", "generic")
+    for name in ("_native_lib", "_native_state", "_native_info", "_knn_exact", "_amx_state"):
+        monkeypatch.setattr(k, name, getattr(k, name))  # restored after the test
+    assert "0123456789abcdef" in k._stale(k.ctypes.CDLL(str(stale)))
+    k._native_state, k._native_lib = "untried", None
+    with caplog.at_level(logging.WARNING, logger="gpv_pose"):
+        lib = k.native_kernels()
+    info = k.native_kernels_info()
+    assert lib is not None and info["how"] == "compiled at first use"
+    assert info["path"] != str(stale)
+    assert "from another source" in caplog.text
+    assert k._stale(lib) == "" and lib.gpv_source_tag().decode() == isa.source_tag(source)

@@ -12,6 +12,13 @@
 #include <immintrin.h>
 #endif
 
+/* The source's tag (isa.source_tag), passed by the build: a library whose tag differs from
+   the shipped source's was built from another version of this file. */
+#ifndef GPV_SOURCE_TAG
+#define GPV_SOURCE_TAG ""
+#endif
+const char *gpv_source_tag(void) { return GPV_SOURCE_TAG; }
+
 static inline float bf16_to_f32(uint16_t h) {
     uint32_t u = (uint32_t)h << 16;
     float f;
