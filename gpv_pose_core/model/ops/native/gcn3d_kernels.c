@@ -1361,9 +1361,33 @@ static inline int gpv_thread_num(void) {
 #endif
 }
 
-/* partials[t, 0, j] += sum of (x - centre[j]), partials[t, 1, j] += sum of its square. */
-void gpv_bn_sums(const float *x, const float *centre, int64_t rows, int64_t c,
-                 double *partials, int threads) {
+/* One row's contribution to a block's float column sums: without g, of d = x - centre and
+   d * d; with g, of m * g and m * g * d, where m = (x * scale + shift > 0). */
+static inline void bn_row_sums(const float *xr, const float *gr, const float *scale,
+                               const float *shift, const float *centre, int64_t c, float *a1,
+                               float *a2) {
+    if (gr == NULL) {
+        #pragma omp simd
+        for (int64_t j = 0; j < c; ++j) {
+            const float d = xr[j] - centre[j];
+            a1[j] += d;
+            a2[j] += d * d;
+        }
+    } else {
+        #pragma omp simd
+        for (int64_t j = 0; j < c; ++j) {
+            const float v = xr[j] * scale[j] + shift[j];
+            const float mg = v > 0.0f ? gr[j] : 0.0f;
+            a1[j] += mg;
+            a2[j] += mg * (xr[j] - centre[j]);
+        }
+    }
+}
+
+/* Column sums of bn_row_sums over all rows into partials[t, 0 | 1, :] (g may be NULL). */
+static void bn_column_sums(const float *x, const float *g, const float *scale,
+                           const float *shift, const float *centre, int64_t rows, int64_t c,
+                           double *partials, int threads) {
     const int64_t blocks = (rows + GPV_BN_BLOCK - 1) / GPV_BN_BLOCK;
     #pragma omp parallel num_threads(threads)
     {
@@ -1373,15 +1397,8 @@ void gpv_bn_sums(const float *x, const float *centre, int64_t rows, int64_t c,
         for (int64_t b = 0; b < blocks; ++b) {
             const int64_t r1 = (b + 1) * GPV_BN_BLOCK < rows ? (b + 1) * GPV_BN_BLOCK : rows;
             memset(a1, 0, (size_t)(2 * c) * sizeof(float));
-            for (int64_t r = b * GPV_BN_BLOCK; r < r1; ++r) {
-                const float *xr = x + r * c;
-                #pragma omp simd
-                for (int64_t j = 0; j < c; ++j) {
-                    const float d = xr[j] - centre[j];
-                    a1[j] += d;
-                    a2[j] += d * d;
-                }
-            }
+            for (int64_t r = b * GPV_BN_BLOCK; r < r1; ++r)
+                bn_row_sums(x + r * c, g ? g + r * c : NULL, scale, shift, centre, c, a1, a2);
             for (int64_t j = 0; j < c; ++j) {
                 s1[j] += a1[j];
                 s2[j] += a2[j];
@@ -1389,6 +1406,12 @@ void gpv_bn_sums(const float *x, const float *centre, int64_t rows, int64_t c,
         }
         free(a1);
     }
+}
+
+/* partials[t, 0, j] += sum of (x - centre[j]), partials[t, 1, j] += sum of its square. */
+void gpv_bn_sums(const float *x, const float *centre, int64_t rows, int64_t c,
+                 double *partials, int threads) {
+    bn_column_sums(x, NULL, NULL, NULL, centre, rows, c, partials, threads);
 }
 
 /* y = max(x * scale + shift, 0). */
@@ -1411,32 +1434,7 @@ void gpv_bn_relu_apply(const float *x, const float *scale, const float *shift, f
 void gpv_bn_relu_grad_sums(const float *g, const float *x, const float *scale,
                            const float *shift, const float *centre, int64_t rows, int64_t c,
                            double *partials, int threads) {
-    const int64_t blocks = (rows + GPV_BN_BLOCK - 1) / GPV_BN_BLOCK;
-    #pragma omp parallel num_threads(threads)
-    {
-        double *s1 = partials + (int64_t)gpv_thread_num() * 2 * c, *s2 = s1 + c;
-        float *a1 = malloc((size_t)(2 * c) * sizeof(float)), *a2 = a1 + c;
-        #pragma omp for schedule(static)
-        for (int64_t b = 0; b < blocks; ++b) {
-            const int64_t r1 = (b + 1) * GPV_BN_BLOCK < rows ? (b + 1) * GPV_BN_BLOCK : rows;
-            memset(a1, 0, (size_t)(2 * c) * sizeof(float));
-            for (int64_t r = b * GPV_BN_BLOCK; r < r1; ++r) {
-                const float *xr = x + r * c, *gr = g + r * c;
-                #pragma omp simd
-                for (int64_t j = 0; j < c; ++j) {
-                    const float v = xr[j] * scale[j] + shift[j];
-                    const float mg = v > 0.0f ? gr[j] : 0.0f;
-                    a1[j] += mg;
-                    a2[j] += mg * (xr[j] - centre[j]);
-                }
-            }
-            for (int64_t j = 0; j < c; ++j) {
-                s1[j] += a1[j];
-                s2[j] += a2[j];
-            }
-        }
-        free(a1);
-    }
+    bn_column_sums(x, g, scale, shift, centre, rows, c, partials, threads);
 }
 
 /* dx = m * g * scale + k1 + k2 * (x - centre): the batch-norm input gradient (per-column k1,
