@@ -135,6 +135,45 @@ def test_cache_round_trip_and_staleness(tmp_path):
     assert other.points.shape[1] == 64
 
 
+def test_cache_writers_at_the_same_time_do_not_collide(tmp_path, monkeypatch):
+    """Two runs extracting to one cache path at once, the second finishing while the first is
+    between writing and renaming: neither fails, and the file left is a whole cache."""
+    import threading
+
+    from gpv_pose_core.training import data as data_module
+
+    _dataset(tmp_path / "data", frames=2)
+    samples = extract_object_samples(tmp_path / "data", "train", cache_points=64, min_points=20)
+    cache = tmp_path / "cache.npz"
+    real_savez = data_module.np.savez
+    first_written, second_done = threading.Event(), threading.Event()
+
+    def savez_then_wait(file, **arrays):  # the first writer pauses before its rename
+        real_savez(file, **arrays)
+        if not first_written.is_set():
+            first_written.set()
+            second_done.wait(timeout=30)
+
+    monkeypatch.setattr(data_module.np, "savez", savez_then_wait)
+    errors: list[BaseException] = []
+
+    def first_writer() -> None:
+        try:
+            samples.save(cache, fingerprint="fp")
+        except BaseException as err:  # noqa: BLE001 - collected for the assertion
+            errors.append(err)
+
+    writer = threading.Thread(target=first_writer)
+    writer.start()
+    assert first_written.wait(timeout=30)
+    samples.save(cache, fingerprint="fp")  # the second run, start to end
+    second_done.set()
+    writer.join(timeout=30)
+    assert errors == []
+    np.testing.assert_array_equal(ObjectSamples.load(cache, "fp").points, samples.points)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache.npz", "data"]
+
+
 def test_step_batches_are_deterministic_and_sharded(tmp_path):
     _dataset(tmp_path, frames=4)
     samples = extract_object_samples(tmp_path, "train", cache_points=150, min_points=20)
