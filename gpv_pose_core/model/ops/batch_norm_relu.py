@@ -60,10 +60,10 @@ def batch_norm_relu(x: Tensor, bn: nn.BatchNorm1d) -> Tensor:
     (same values, gradients and running-statistics update as the reference to float rounding);
     otherwise ``batch_norm_relu_reference``.
     """
-    if not native_batch_norm_relu_applies(x, bn):
+    weight, bias = bn.weight, bn.bias
+    if weight is None or bias is None or not native_batch_norm_relu_applies(x, bn):
         return batch_norm_relu_reference(x, bn)
-    assert bn.weight is not None and bn.bias is not None  # checked above, for mypy
-    y, mean, var = _BatchNormReLURows.apply(x, bn.weight, bn.bias, bn.eps)
+    y, mean, var = _BatchNormReLURows.apply(x, weight, bias, bn.eps)
     _update_running_stats(bn, mean, var, x.shape[0])
     return y
 
