@@ -102,7 +102,9 @@ class _BatchNormReLURows(torch.autograd.Function):
         # Sums of x minus its first row (against cancellation in the sum of squares).
         centre = x[0].clone()
         partials = _partials(threads, width)
-        lib.gpv_bn_sums(x.data_ptr(), centre.data_ptr(), rows, width, partials.data_ptr(), threads)
+        if not lib.gpv_bn_sums(x.data_ptr(), centre.data_ptr(), rows, width,
+                               partials.data_ptr(), threads):
+            raise MemoryError("batch_norm_relu: the native kernels could not allocate")
         sums = partials.sum(0) / rows
         mean = centre.double() + sums[0]
         var = (sums[1] - sums[0] * sums[0]).clamp_min(0.0)
@@ -133,10 +135,11 @@ class _BatchNormReLURows(torch.autograd.Function):
         grad_y = grad_y.contiguous()
         centre = mean.float()
         partials = _partials(threads, width)
-        lib.gpv_bn_relu_grad_sums(
+        if not lib.gpv_bn_relu_grad_sums(
             grad_y.data_ptr(), x.data_ptr(), scale.data_ptr(), shift.data_ptr(),
             centre.data_ptr(), rows, width, partials.data_ptr(), threads,
-        )
+        ):
+            raise MemoryError("batch_norm_relu: the native kernels could not allocate")
         sum_g, sum_gc = partials.sum(0)  # sums of m * g and of m * g * (x - centre)
         # sum over rows of m * g * x_hat, with x_hat = (x - mean) * invstd
         sum_g_xhat = invstd * (sum_gc + (centre.double() - mean) * sum_g)

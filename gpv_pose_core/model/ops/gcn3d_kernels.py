@@ -218,11 +218,11 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
         fn.restype = None
     lib.gpv_bn_sums.argtypes = [ptr, ptr, i64, i64, ptr, c_int]
-    lib.gpv_bn_sums.restype = None
+    lib.gpv_bn_sums.restype = c_int
     lib.gpv_bn_relu_apply.argtypes = [ptr, ptr, ptr, ptr, i64, i64, c_int]
     lib.gpv_bn_relu_apply.restype = None
     lib.gpv_bn_relu_grad_sums.argtypes = [ptr, ptr, ptr, ptr, ptr, i64, i64, ptr, c_int]
-    lib.gpv_bn_relu_grad_sums.restype = None
+    lib.gpv_bn_relu_grad_sums.restype = c_int
     lib.gpv_bn_relu_grad_input.argtypes = [
         ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int
     ]

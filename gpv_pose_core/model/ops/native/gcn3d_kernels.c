@@ -1384,17 +1384,22 @@ static inline void bn_row_sums(const float *xr, const float *gr, const float *sc
     }
 }
 
-/* Column sums of bn_row_sums over all rows into partials[t, 0 | 1, :] (g may be NULL). */
-static void bn_column_sums(const float *x, const float *g, const float *scale,
-                           const float *shift, const float *centre, int64_t rows, int64_t c,
-                           double *partials, int threads) {
+/* Column sums of bn_row_sums over all rows into partials[t, 0 | 1, :] (g may be NULL).
+   Returns 0 where a thread could not allocate its block sums (the partials are then
+   incomplete). */
+static int bn_column_sums(const float *x, const float *g, const float *scale,
+                          const float *shift, const float *centre, int64_t rows, int64_t c,
+                          double *partials, int threads) {
     const int64_t blocks = (rows + GPV_BN_BLOCK - 1) / GPV_BN_BLOCK;
-    #pragma omp parallel num_threads(threads)
+    int failed = 0;
+    #pragma omp parallel num_threads(threads) reduction(|| : failed)
     {
         double *s1 = partials + (int64_t)gpv_thread_num() * 2 * c, *s2 = s1 + c;
         float *a1 = malloc((size_t)(2 * c) * sizeof(float)), *a2 = a1 + c;
+        failed = a1 == NULL;
         #pragma omp for schedule(static)
         for (int64_t b = 0; b < blocks; ++b) {
+            if (a1 == NULL) continue;
             const int64_t r1 = (b + 1) * GPV_BN_BLOCK < rows ? (b + 1) * GPV_BN_BLOCK : rows;
             memset(a1, 0, (size_t)(2 * c) * sizeof(float));
             for (int64_t r = b * GPV_BN_BLOCK; r < r1; ++r)
@@ -1406,12 +1411,14 @@ static void bn_column_sums(const float *x, const float *g, const float *scale,
         }
         free(a1);
     }
+    return !failed;
 }
 
-/* partials[t, 0, j] += sum of (x - centre[j]), partials[t, 1, j] += sum of its square. */
-void gpv_bn_sums(const float *x, const float *centre, int64_t rows, int64_t c,
-                 double *partials, int threads) {
-    bn_column_sums(x, NULL, NULL, NULL, centre, rows, c, partials, threads);
+/* partials[t, 0, j] += sum of (x - centre[j]), partials[t, 1, j] += sum of its square.
+   Returns 0 if out of memory. */
+int gpv_bn_sums(const float *x, const float *centre, int64_t rows, int64_t c,
+                double *partials, int threads) {
+    return bn_column_sums(x, NULL, NULL, NULL, centre, rows, c, partials, threads);
 }
 
 /* y = max(x * scale + shift, 0). */
@@ -1430,11 +1437,11 @@ void gpv_bn_relu_apply(const float *x, const float *scale, const float *shift, f
 }
 
 /* With m = (x * scale + shift > 0): partials[t, 0, j] += sum of m * g and
-   partials[t, 1, j] += sum of m * g * (x - centre[j]). */
-void gpv_bn_relu_grad_sums(const float *g, const float *x, const float *scale,
-                           const float *shift, const float *centre, int64_t rows, int64_t c,
-                           double *partials, int threads) {
-    bn_column_sums(x, g, scale, shift, centre, rows, c, partials, threads);
+   partials[t, 1, j] += sum of m * g * (x - centre[j]). Returns 0 if out of memory. */
+int gpv_bn_relu_grad_sums(const float *g, const float *x, const float *scale,
+                          const float *shift, const float *centre, int64_t rows, int64_t c,
+                          double *partials, int threads) {
+    return bn_column_sums(x, g, scale, shift, centre, rows, c, partials, threads);
 }
 
 /* dx = m * g * scale + k1 + k2 * (x - centre): the batch-norm input gradient (per-column k1,
