@@ -47,8 +47,8 @@ __all__ = ["fast_pose"]
 #   heads' second layers so that the (rows, 3072) activations stay in cache.
 # - on CPU in fp32 the surface/graph convolutions and the heads' gather-add-ReLU run as fused
 #   C loops (``gcn3d_kernels``, built at first use; torch fallback otherwise), and the
-#   k-nearest selections (kNN, pooling neighbours, nearest pooled vertex) use
-#   ``gcn3d_kernels.knn``:
+#   k-nearest selections (kNN and nearest pooled vertex through ``gcn3d``, as the training
+#   forward; pooling neighbours of the kept vertices only) use ``gcn3d_kernels.knn``:
 #   each distance row computed natively in the reference's arithmetic (checked bit for bit
 #   against the torch table once per process) and selected from at once, never a (B, V, V)
 #   table (the same selection as ``torch.topk``; ties go to ``torch.topk``).
@@ -268,11 +268,6 @@ def _fast_weights(net: GPVNet, low: bool, int8: bool = False) -> _FastWeights:
     return built
 
 
-def _level_neighbors(points: Tensor, k: int) -> Tensor:
-    """kNN ``(B, V, k)`` of a level, the vertex itself dropped (same as the reference)."""
-    return gcn3d_kernels.knn(points, points, k + 1, same=True)[:, :, 1:]
-
-
 def _graph_conv(
     fw: _FastWeights, i: int, directions: Tensor, row_index: Tensor, features: Tensor,
     bn: int | None = None,
@@ -310,11 +305,6 @@ def _graph_conv(
         act, y[:, :out_c], bias[:out_c],
         None if bn is None else fw.bn_scale[bn], None if bn is None else fw.bn_shift[bn],
     )
-
-
-def _nearest(target: Tensor, source: Tensor) -> Tensor:
-    """``gcn3d.nearest_indices`` (same distances) with the native selection: ``(B, V1)``."""
-    return gcn3d_kernels.knn(target, source, 1, same=False)[:, :, 0]
 
 
 def _pool_rows(points: Tensor, keep: Tensor, features: Tensor) -> Tensor:
@@ -437,7 +427,7 @@ def fast_pose(
     count2 = keep2.shape[0]
 
     # Level 0: all points.
-    idx0 = _level_neighbors(centred, NEIGHBOR_NUM)
+    idx0 = gcn3d.neighbor_indices(centred, NEIGHBOR_NUM)
     dirs0 = gcn3d.neighbor_directions(centred, idx0).reshape(batch * count, NEIGHBOR_NUM, 3)
     rows0 = reference.flat_neighbor_index(idx0)
     f0 = gcn3d_kernels.surface_rows(dirs0, fw.units[0], SUPPORT_NUM).clamp_(min=0)
@@ -447,7 +437,7 @@ def fast_pose(
     v1 = centred[:, keep1, :]
     p1 = _pool_rows(centred, keep1, f1)
     k1 = min(NEIGHBOR_NUM, count1 // 8)
-    idx1 = _level_neighbors(v1, k1)
+    idx1 = gcn3d.neighbor_indices(v1, k1)
     dirs1 = gcn3d.neighbor_directions(v1, idx1).reshape(batch * count1, k1, 3)
     rows1 = reference.flat_neighbor_index(idx1)
     f2 = _graph_conv(fw, 1, dirs1, rows1, p1, bn=1)
@@ -457,14 +447,14 @@ def fast_pose(
     v2 = v1[:, keep2, :]
     p2 = _pool_rows(v1, keep2, f3)
     k2 = min(NEIGHBOR_NUM, count2 // 8)
-    idx2 = _level_neighbors(v2, k2)
+    idx2 = gcn3d.neighbor_indices(v2, k2)
     dirs2 = gcn3d.neighbor_directions(v2, idx2).reshape(batch * count2, k2, 3)
     f4 = _graph_conv(fw, 3, dirs2, reference.flat_neighbor_index(idx2), p2)
 
     # Back to all points: each point's nearest pooled vertex, as flat rows.
     arange_b = torch.arange(batch, device=device).view(batch, 1)
-    up1 = (_nearest(centred, v1) + arange_b * count1).reshape(-1)
-    up2 = (_nearest(centred, v2) + arange_b * count2).reshape(-1)
+    up1 = (gcn3d.nearest_indices(centred, v1) + arange_b * count1).reshape(-1)
+    up2 = (gcn3d.nearest_indices(centred, v2) + arange_b * count2).reshape(-1)
     # The heads only need each object's max over its points, so their rows may come in any
     # order within an object: grouped by nearest level-2, then level-1 vertex, consecutive rows
     # gather the same rows of a1 / a2 (each 12 KB) from cache instead of memory. Measured
