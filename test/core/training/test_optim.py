@@ -83,7 +83,8 @@ def test_ranger_reduces_a_quadratic_and_resumes_exactly():
             loss = 0.5 * torch.sum(((weight - target) @ hess) * (weight - target))
             loss.backward()
             opt.step()
-        return float(0.5 * torch.sum(((weight - target) @ hess) * (weight - target)))
+        final = weight.detach() - target
+        return float(0.5 * torch.sum((final @ hess) * final))
 
     w_full = torch.nn.Parameter(torch.zeros(4, 3, dtype=torch.float64))
     # Centralisation constrains 2-D weights (row means stay fixed), so it is off here.
