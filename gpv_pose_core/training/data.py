@@ -102,6 +102,14 @@ class ObjectSamples:
         path.parent.mkdir(parents=True, exist_ok=True)
         # one per writer: runs sharing a cache path may write it at the same time
         tmp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}.tmp.npz")
+        try:
+            self._write(tmp, fingerprint)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # no half-written file left beside the cache
+            raise
+
+    def _write(self, tmp: Path, fingerprint: str) -> None:
         np.savez(
             tmp,
             version=np.array(CACHE_VERSION),
@@ -117,7 +125,6 @@ class ObjectSamples:
             prefixes=np.array(self.prefixes, dtype=str),
             skipped=np.array(self.skipped),
         )
-        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str],

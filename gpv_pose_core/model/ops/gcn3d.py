@@ -52,7 +52,9 @@ def neighbor_indices(points: Tensor, k: int) -> Tensor:
     Returns:
         ``(B, N, k)`` long, nearest first; the nearest of the ``k + 1`` (the vertex itself) is
         dropped. The selection is ``torch.topk``'s over ``reference.self_sq_dist``'s table
-        (``gcn3d_kernels.knn``: on fp32 CPU tensors natively, without the table, where exact).
+        (``gcn3d_kernels.knn``: on fp32 CPU tensors natively, without the table, where exact;
+        equally distant neighbours inside the k may come in another order, which the layers,
+        maxima over the neighbours, do not see).
     """
     return gcn3d_kernels.knn(points, points, k + 1, same=True)[:, :, 1:]
 

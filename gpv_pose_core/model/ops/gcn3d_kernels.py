@@ -784,8 +784,10 @@ def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
 
     On contiguous fp32 CPU tensors a native partial selection runs (one pass per row); rows
     where equal distances could change the answer (a tie with the k-th, or the two nearest
-    equal), rows with NaN, and other tensors go to ``torch.topk``, so the result is always
-    ``torch.topk``'s (quantised depth gives exact ties; its tie order is its own).
+    equal), rows with NaN, and other tensors go to ``torch.topk``, so the selected set and
+    the nearest are always ``torch.topk``'s (quantised depth gives exact ties); only entries
+    of equal distance inside the ``k`` may come in another order than ``torch.topk``'s (seen
+    on 2 of 16,448 rows of random points).
     """
     batch, count, width = dist.shape
     lib = native_kernels() if _native_ok(dist) and dist.is_contiguous() else None

@@ -174,6 +174,23 @@ def test_cache_writers_at_the_same_time_do_not_collide(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache.npz", "data"]
 
 
+def test_a_failed_cache_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    from gpv_pose_core.training import data as data_module
+
+    _dataset(tmp_path / "data", frames=2)
+    samples = extract_object_samples(tmp_path / "data", "train", cache_points=64, min_points=20)
+
+    def savez_then_fail(file, **arrays):  # e.g. the disk filled up half-way
+        with open(file, "wb") as fh:
+            fh.write(b"partial")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(data_module.np, "savez", savez_then_fail)
+    with pytest.raises(OSError, match="No space"):
+        samples.save(tmp_path / "cache.npz", fingerprint="fp")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
 def test_step_batches_are_deterministic_and_sharded(tmp_path):
     _dataset(tmp_path, frames=4)
     samples = extract_object_samples(tmp_path, "train", cache_points=150, min_points=20)
