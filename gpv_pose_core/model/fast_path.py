@@ -51,7 +51,7 @@ __all__ = ["fast_pose"]
 #   forward; pooling neighbours of the kept vertices only) use ``gcn3d_kernels.knn``:
 #   each distance row computed natively in the reference's arithmetic (checked bit for bit
 #   against the torch table once per process) and selected from at once, never a (B, V, V)
-#   table (the same selection as ``torch.topk``; ties go to ``torch.topk``).
+#   table (the same selection as ``reference.smallest_k``, equal distances by vertex index).
 # ``precision="bf16"`` runs the per-point head products (first and second layers), the
 # level-2 graph convolution's ``X @ W + b`` (``_BF16_CONVS``) and the level-2 first-layer
 # product in bfloat16 with fp32 sums around them: the level-2 term's folded biases and

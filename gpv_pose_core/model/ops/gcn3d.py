@@ -6,8 +6,10 @@ metres), features ``(B, N, C)``, neighbour indices ``(B, N, K)`` long.
 Conventions that change numbers and therefore follow the authors' release exactly:
 
 - Neighbourhoods are the ``k`` nearest vertices by squared Euclidean distance computed as
-  ``-2 * <p, q> + |q|^2 + |p|^2`` and ranked with ``torch.topk``; the ``k + 1`` nearest are
-  taken and the first (normally the vertex itself) is dropped.
+  ``-2 * <p, q> + |q|^2 + |p|^2``; the ``k + 1`` nearest are taken and the first (normally the
+  vertex itself) is dropped. The authors rank with ``torch.topk``; we rank with
+  ``reference.smallest_k``, which is ``torch.topk``'s answer wherever the distances differ and
+  orders equal distances by vertex index (``torch.topk`` leaves that order unspecified).
 - Directions are normalised with ``F.normalize`` (eps 1e-12): neighbour directions over the last
   axis, the learned support directions over axis 0.
 - Pooling takes the maximum over each vertex's 4 neighbours (self excluded), then keeps the
@@ -51,10 +53,9 @@ def neighbor_indices(points: Tensor, k: int) -> Tensor:
 
     Returns:
         ``(B, N, k)`` long, nearest first; the nearest of the ``k + 1`` (the vertex itself) is
-        dropped. The selection is ``torch.topk``'s over ``reference.self_sq_dist``'s table
-        (``gcn3d_kernels.knn``: on fp32 CPU tensors natively, without the table, where exact;
-        equally distant neighbours inside the k may come in another order, which the layers,
-        maxima over the neighbours, do not see).
+        dropped. The selection is ``reference.smallest_k``'s over ``reference.self_sq_dist``'s
+        table (equal distances by vertex index; ``gcn3d_kernels.knn``: on fp32 CPU tensors
+        natively, without the table, with the same answer).
     """
     return gcn3d_kernels.knn(points, points, k + 1, same=True)[:, :, 1:]
 
@@ -66,7 +67,7 @@ def nearest_indices(target: Tensor, source: Tensor) -> Tensor:
         target: ``(B, V1, 3)``.
         source: ``(B, V2, 3)``.
 
-    The selection is ``torch.topk``'s over ``reference.cross_sq_dist``'s table (see
+    The selection is ``reference.smallest_k``'s over ``reference.cross_sq_dist``'s table (see
     ``neighbor_indices``).
     """
     return gcn3d_kernels.knn(target, source, 1, same=False)[:, :, 0]

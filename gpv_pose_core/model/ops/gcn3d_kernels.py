@@ -38,6 +38,7 @@ from gpv_pose_core.model.ops.reference import (
     self_sq_dist,
     surface_conv_rows,
 )
+from gpv_pose_core.model.ops.reference import smallest_k as reference_smallest_k
 
 __all__ = [
     "amx_available",
@@ -775,25 +776,23 @@ def centre_affine_relu(
 
 def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
     """Column indices ``(B, R, k)`` of the ``k`` smallest entries of rows of ``dist``, nearest
-    first: the selection of ``torch.topk(dist[:, rows], k, largest=False)``.
+    first, equal values in column order: ``reference.smallest_k(dist[:, rows], k)``.
 
     Args:
         dist: ``(B, V, W)`` distances (any unit).
         k: how many; ``k <= W``.
         rows: ``(R,)`` long row subset shared by the batch (None: all ``V`` rows).
 
-    On contiguous fp32 CPU tensors a native partial selection runs (one pass per row); rows
-    where equal distances could change the answer (a tie with the k-th, or the two nearest
-    equal), rows with NaN, and other tensors go to ``torch.topk``, so the selected set and
-    the nearest are always ``torch.topk``'s (quantised depth gives exact ties); only entries
-    of equal distance inside the ``k`` may come in another order than ``torch.topk``'s (seen
-    on 2 of 16,448 rows of random points).
+    On contiguous fp32 CPU tensors a native partial selection runs (one pass per row, entries
+    visited in column order and taken only when strictly below the current k-th, which is
+    the reference's order of equal values); rows it cannot fill with numbers (NaN, inf) and
+    other tensors go to the reference.
     """
     batch, count, width = dist.shape
     lib = native_kernels() if _native_ok(dist) and dist.is_contiguous() else None
     if lib is None or k > width:
         sub = dist if rows is None else dist[:, rows, :]
-        return torch.topk(sub, k=k, dim=-1, largest=False)[1]
+        return reference_smallest_k(sub, k)
     base = torch.arange(batch, device=dist.device).view(batch, 1) * count
     local = torch.arange(count, device=dist.device) if rows is None else rows.to(torch.int64)
     sel = (base + local.view(1, -1)).reshape(-1).contiguous()
@@ -808,12 +807,11 @@ def smallest_k(dist: Tensor, k: int, rows: Tensor | None = None) -> Tensor:
         out.data_ptr(),
         torch.get_num_threads(),
     )
-    flagged = out[:, -1] < 0
-    if bool(flagged.any()):
-        # Ties (or NaN) in these rows: torch.topk decides, row by row as it would in one call.
-        again = flagged.nonzero()[:, 0]
+    unfilled = out[:, -1] < 0
+    if bool(unfilled.any()):
+        again = unfilled.nonzero()[:, 0]
         table = dist.view(batch * count, width).index_select(0, sel.index_select(0, again))
-        out[again] = torch.topk(table, k=k, dim=-1, largest=False)[1]
+        out[again] = reference_smallest_k(table, k)
     return out.view(batch, -1, k)
 
 
@@ -887,8 +885,8 @@ def knn(
 
     On fp32 CPU tensors a native kernel computes each distance row in the reference's
     arithmetic (checked once per shape and thread count, bit for bit, against the torch
-    tables) and selects from it, without a ``(B, V1, V2)`` table; rows with ties fall back as
-    in ``smallest_k``. Anything else builds the torch table.
+    tables) and selects from it as ``smallest_k`` does, without a ``(B, V1, V2)`` table.
+    Anything else builds the torch table.
     """
     batch, _, _ = target.shape
     width = source.shape[1]
@@ -900,17 +898,17 @@ def knn(
     lib.gpv_knn(t.data_ptr(), t_sq.data_ptr(), sel.data_ptr(), sel.shape[0], target.shape[1],
                 soa.data_ptr(), s_sq.data_ptr(), width, k, int(same), out.data_ptr(),
                 torch.get_num_threads())
-    flagged = out[:, -1] < 0
-    if bool(flagged.any()):
-        # Ties (or NaN): torch.topk decides these rows, on their distance rows (equal to the
-        # reference table's, as checked above).
-        again = flagged.nonzero()[:, 0]
+    unfilled = out[:, -1] < 0
+    if bool(unfilled.any()):
+        # Rows with fewer than k numbers (NaN, inf): the reference selects from their distance
+        # rows (equal to the reference table's, as checked above).
+        again = unfilled.nonzero()[:, 0]
         rows_again = sel.index_select(0, again).contiguous()
         table = torch.empty(rows_again.shape[0], width)
         lib.gpv_dist_rows(t.data_ptr(), t_sq.data_ptr(), rows_again.data_ptr(),
                           rows_again.shape[0], target.shape[1], soa.data_ptr(), s_sq.data_ptr(),
                           width, int(same), table.data_ptr())
-        out[again] = torch.topk(table, k=k, dim=-1, largest=False)[1]
+        out[again] = reference_smallest_k(table, k)
     return out.view(batch, -1, k)
 
 

@@ -2,8 +2,9 @@
 
 Each function here is the one reference of its operation: the native kernels of
 ``gcn3d_kernels`` are tested against it and fall back to it, and the layers of ``gcn3d`` use it.
-Distances keep the authors' operation order (it decides neighbour ranks on ties). Pure torch;
-imports nothing else of the package.
+Distances keep the authors' operation order (it decides which distances come out exactly
+equal), and ``smallest_k`` defines the neighbour selection. Pure torch; imports nothing else of
+the package.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ __all__ = [
     "flat_neighbor_index",
     "graph_conv_rows",
     "self_sq_dist",
+    "smallest_k",
     "surface_conv_rows",
 ]
 
@@ -37,6 +39,32 @@ def cross_sq_dist(target: Tensor, source: Tensor) -> Tensor:
     s_sq = torch.sum(source**2, dim=2)
     t_sq = torch.sum(target**2, dim=2)
     return s_sq.unsqueeze(1) + t_sq.unsqueeze(2) - 2 * inner
+
+
+def smallest_k(dist: Tensor, k: int) -> Tensor:
+    """Indices ``(..., k)`` of the ``k`` smallest entries along the last axis of ``dist``,
+    nearest first; equal values in index order (the first ``k`` of a stable ascending sort),
+    NaN after every number.
+
+    This is the neighbour selection of the whole package. The authors rank with ``torch.topk``,
+    which leaves the order of equal values unspecified (it differs between CPU and CUDA and
+    between sizes); back-projected integer depth gives exactly equal distances on about a fifth
+    of the rows (left and right pixel neighbours at the same depth). Where the ``k + 1``
+    smallest are distinct numbers this is ``torch.topk``'s answer, and it is computed with it;
+    the other rows are sorted.
+
+    Args:
+        dist: ``(..., W)`` distances (any unit), any float dtype and device.
+        k: how many; ``k <= W``.
+    """
+    width = dist.shape[-1]
+    if k >= width:
+        return torch.sort(dist, dim=-1, stable=True)[1][..., :k]
+    values, index = torch.topk(dist, k + 1, dim=-1, largest=False, sorted=True)
+    ambiguous = (values[..., 1:] == values[..., :-1]).any(dim=-1) | values.isnan().any(dim=-1)
+    if bool(ambiguous.any()):
+        index[ambiguous] = torch.sort(dist[ambiguous], dim=-1, stable=True)[1][..., : k + 1]
+    return index[..., :k]
 
 
 # The reference formulation materialises (B, N, K, S * C) tensors (hundreds of MB for a batch

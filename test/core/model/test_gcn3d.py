@@ -232,27 +232,46 @@ def test_smallest_k_matches_sorting(native: bool, monkeypatch) -> None:
     assert gcn3d_kernels.smallest_k(dist, 1)[:, :, 0].tolist() == dist.argmin(dim=2).tolist()
 
 
-def test_smallest_k_native_ties_and_nan() -> None:
-    if gcn3d_kernels.native_kernels() is None:
+@pytest.mark.parametrize("native", [False, True])
+def test_smallest_k_ties_by_index_and_nan_last(native: bool, monkeypatch) -> None:
+    if native and gcn3d_kernels.native_kernels() is None:
         pytest.skip(f"native kernels: {gcn3d_kernels.native_kernels_status()}")
+    if not native:
+        monkeypatch.setenv("GPV_POSE_NATIVE_KERNELS", "0")
     nan = float("nan")
     dist = torch.tensor(
         [
             [
-                [3.0, 1.0, 1.0, 0.5, 1.0, 2.0],  # tie at the 3rd: torch.topk decides
-                [1.0, nan, 0.0, 2.0, 0.0, 5.0],  # two nearest equal: torch.topk decides
+                [3.0, 1.0, 1.0, 0.5, 1.0, 2.0],  # a tie at the 3rd: the lower indices
+                [1.0, nan, 0.0, 2.0, 0.0, 5.0],  # the two nearest equal
                 [1.0, nan, 0.0, 2.0, 0.5, 5.0],  # no tie: NaN is never selected
-                [0.0, 0.0, 0.0, 0.5, 1.0, 2.0],  # tie at the first and the 3rd
+                [0.0, 0.0, 0.0, 0.5, 1.0, 2.0],  # a tie at the first and the 3rd
+                [-0.0, 0.0, 2.0, -0.0, 1.0, 2.0],  # -0.0 equals 0.0
             ]
         ]
     )
     got = gcn3d_kernels.smallest_k(dist, 3)
-    expected = torch.topk(dist, 3, dim=-1, largest=False)[1]
-    assert torch.equal(got[0, :2], expected[0, :2]) and torch.equal(got[0, 3], expected[0, 3])
-    assert got[0, 2].tolist() == [2, 4, 0]
-    # Too few non-NaN entries: torch.topk (NaN ranked last).
-    few = torch.tensor([[[nan, 1.0, nan]]])
-    assert gcn3d_kernels.smallest_k(few, 2)[0, 0, 0].item() == 1
+    assert got[0].tolist() == [[3, 1, 2], [2, 4, 0], [2, 4, 0], [0, 1, 2], [0, 1, 3]]
+    # Too few numbers: NaN after them, in index order.
+    few = torch.tensor([[[nan, 1.0, nan, nan]]])
+    assert gcn3d_kernels.smallest_k(few, 3)[0, 0].tolist() == [1, 0, 2]
+    infs = torch.tensor([[[float("inf"), 1.0, nan, float("inf")]]])
+    assert gcn3d_kernels.smallest_k(infs, 3)[0, 0].tolist() == [1, 0, 3]
+
+
+def test_reference_smallest_k_is_a_stable_sort() -> None:
+    """Against Python's stable sort on rows with many equal values, every k up to the width,
+    and against torch.topk where the values are distinct."""
+    gen = torch.Generator().manual_seed(3)
+    dist = torch.randint(0, 6, (2, 30, 9), generator=gen).float()
+    for k in range(1, 10):
+        assert reference.smallest_k(dist, k).tolist() == _sorted_smallest(dist, k), k
+    distinct = torch.rand(4, 50, 40, generator=gen, dtype=torch.float64)
+    for k in (1, 10, 39, 40):
+        want = torch.topk(distinct, k, dim=-1, largest=False)[1]
+        assert torch.equal(reference.smallest_k(distinct, k), want), k
+    # Any leading shape; a CUDA-style caller would pass a device tensor the same way.
+    assert reference.smallest_k(dist[0, 0], 4).tolist() == _sorted_smallest(dist[:1, :1], 4)[0][0]
 
 
 def test_cross_sq_dist_matches_explicit(cloud: torch.Tensor) -> None:
@@ -296,8 +315,9 @@ def _need_native() -> None:
 
 @pytest.mark.parametrize("native", [False, True])
 @pytest.mark.parametrize("quantised", [False, True])
-def test_knn_matches_topk_on_the_reference_tables(native: bool, quantised: bool,
-                                                  monkeypatch) -> None:
+def test_knn_matches_the_reference_selection_on_the_reference_tables(
+    native: bool, quantised: bool, monkeypatch
+) -> None:
     if native:
         _need_native()
     else:
@@ -318,13 +338,11 @@ def test_knn_matches_topk_on_the_reference_tables(native: bool, quantised: bool,
                  else reference.cross_sq_dist(target, source))
         if subset is not None:
             table = table[:, subset, :]
-        want = torch.topk(table, k, dim=-1, largest=False)[1]
         got = gcn3d_kernels.knn(target, source, k, subset, same=same)
-        assert got.shape == want.shape
-        # The same neighbour sets, and the same nearest (callers drop it, or take it alone);
-        # the order inside a set of equal distances is torch.topk's own.
-        assert torch.equal(got.sort(dim=-1)[0], want.sort(dim=-1)[0])
-        assert torch.equal(got[..., 0], want[..., 0])
+        # Exactly the stable sort's first k, order included (equal distances by index).
+        assert got.tolist() == _sorted_smallest(table, k)
+        if not quantised:  # distinct distances: torch.topk's answer, as the authors rank
+            assert torch.equal(got, torch.topk(table, k, dim=-1, largest=False)[1])
 
 
 @pytest.mark.parametrize("threads", [1, 2])
@@ -337,7 +355,7 @@ def test_knn_native_check_per_shape_speaks_for_other_clouds(
     an odd one). Where it passes, the native distance rows of other clouds of that shape are
     bit-identical to the torch tables and the neighbours are torch's; where torch rounds
     differently (MKL's AVX2 kernels for some widths, a single matrix split over threads), it
-    fails and knn builds the torch tables."""
+    fails and knn builds the torch tables. The selection is the reference's either way."""
     _need_native()
     lib = gcn3d_kernels.native_kernels()
     same = n_target == n_source
@@ -357,8 +375,7 @@ def test_knn_native_check_per_shape_speaks_for_other_clouds(
         if exact:
             assert torch.equal(got_table.view_as(want_table), want_table)
         got = gcn3d_kernels.knn(target, source, 10, same=same)
-        want = torch.topk(want_table, 10, dim=-1, largest=False)[1]
-        assert torch.equal(got.sort(dim=-1)[0], want.sort(dim=-1)[0])
+        assert torch.equal(got, reference.smallest_k(want_table, 10))
     finally:
         torch.set_num_threads(previous)
 
@@ -484,11 +501,11 @@ def test_smallest_k_native_bound_path_with_nan_and_inf() -> None:
     dist[0, 1, ::3] = float("nan")
     dist[1, 2, 5:290] = float("inf")  # only 16 finite entries
     dist[1, 3] = torch.linspace(1.0, 0.0, 301)  # strictly decreasing: every entry improves
+    dist[1, 4] = torch.randint(0, 9, (301,), generator=gen).float()  # equal values everywhere
+    dist[1, 5] = torch.round(dist[1, 5] * 20) / 20
     for k in (1, 5, 11, 32, 40):
         got = gcn3d_kernels.smallest_k(dist, k)
-        want = torch.topk(dist, k, dim=-1, largest=False)[1]
-        assert torch.equal(got.sort(dim=-1)[0], want.sort(dim=-1)[0]), k
-        assert torch.equal(got[..., 0], want[..., 0]), k
+        assert torch.equal(got, reference.smallest_k(dist, k)), k
 
 
 _needs_amx = pytest.mark.skipif(not gcn3d_kernels.amx_available(),

@@ -215,7 +215,8 @@ def test_forward_pose_generator_gives_the_default_generators_draws(training: boo
 
 def test_forward_pose_equals_forward_with_distance_ties(net: GPVNet) -> None:
     """Points on a 4 mm grid (like back-projected integer depth): many exactly equal neighbour
-    distances and duplicate points; the fast path's selections must still be torch.topk's."""
+    distances and duplicate points; the fast path must select the same neighbours as the full
+    forward (``reference.smallest_k``: equal distances by vertex index)."""
     points = torch.round(_points(2, 1028, seed=4) / 0.004) * 0.004
     dist = ((points.unsqueeze(2) - points.unsqueeze(1)) ** 2).sum(-1)
     kth = torch.sort(dist, dim=2)[0]

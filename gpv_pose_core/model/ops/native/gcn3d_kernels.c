@@ -673,15 +673,14 @@ void gpv_pair_dots(const float *a, int64_t lda, const int64_t *ia, const float *
     }
 }
 
-/* The k smallest entries of selected rows of a distance table, nearest first.
+/* The k smallest entries of selected rows of a distance table, nearest first, equal values
+   in column order (reference.smallest_k: a stable sort's first k).
    dist: rows of n floats (row stride ld); sel[r] = row of dist to scan; out[r * k ...] gets
    the column indices. Blocks of 16 columns are first compared with the current k-th value at
-   once; most blocks need no insertion. Only values strictly below the current k-th enter, so
-   NaN and +inf never do.
-   Rows whose answer could depend on how equal distances are ordered (another entry equal to
-   the k-th, or the two nearest equal: callers drop the first) and rows that could not be
-   filled get out[r * k + k - 1] = -1: the caller answers those rows with torch.topk, so the
-   selection is always the one torch.topk makes. */
+   once; most blocks need no insertion. Entries are visited in column order and enter only
+   when strictly below the current k-th (and after the equal ones already in), which is the
+   stable order; NaN and +inf never enter. Rows that could not be filled with k such entries
+   get out[r * k + k - 1] = -1: the caller answers those with the reference. */
 static inline void insert_sorted(float *best, int64_t *idx, int64_t k, float v, int64_t c) {
     int64_t p = k - 1;
     while (p > 0 && best[p - 1] > v) {
@@ -693,16 +692,16 @@ static inline void insert_sorted(float *best, int64_t *idx, int64_t k, float v, 
     idx[p] = c;
 }
 
-/* The k smallest of row[0 .. n) into idx (nearest first); returns 0 where the answer could
-   depend on how equal distances are ordered, or the row could not be filled (see above). */
+/* The k smallest of row[0 .. n) into idx (nearest first, equal values in column order);
+   returns 0 where the row could not be filled (see above). */
 #define GPV_LANES 32
 
 static inline int select_k(const float *row, int64_t n, int64_t k, int64_t *idx) {
     float best[k];
     for (int64_t i = 0; i < k; ++i) { best[i] = INFINITY; idx[i] = -1; }
     /* Bound: the k-th smallest of the GPV_LANES column minima of the row read as
-       (n / GPV_LANES, GPV_LANES) (distinct entries, so at least k entries are <= it and
-       every one of the k smallest is too). Entries above the bound are skipped; the rest
+       (n / GPV_LANES, GPV_LANES) (entries at distinct places, so at least k entries are <=
+       it and every one of the k smallest is too). Entries above the bound are skipped; the rest
        are visited in column order exactly as without the bound, so the selection is the
        same, with few scalar steps. */
     float bound = INFINITY;
@@ -766,10 +765,7 @@ static inline int select_k(const float *row, int64_t n, int64_t k, int64_t *idx)
             worst = best[k - 1];
         }
     }
-    int64_t within = 0;
-    #pragma omp simd reduction(+:within)
-    for (int64_t c = 0; c < n; ++c) within += row[c] <= worst;
-    return !(within != k || (k > 1 && best[0] == best[1]));
+    return idx[k - 1] >= 0;
 }
 
 void gpv_smallest_k(const float *dist, int64_t ld, const int64_t *sel, int64_t rows,
