@@ -84,7 +84,9 @@ def test_needs_features_and_index_together() -> None:
 
 
 @pytest.mark.parametrize("with_features", [True, False])
-@pytest.mark.parametrize("width", [5, 64, 130])
+# 5: scalar columns only; 64: whole vector blocks with and without features (AVX-512 and
+# AVX2); 96: the AVX2 surface block, AVX-512 blocks plus 16-column blocks; 130: blocks + tail.
+@pytest.mark.parametrize("width", [5, 64, 96, 130])
 def test_native_fp32_path_matches_plain_autograd(with_features: bool, width: int) -> None:
     """fp32 CPU runs the native forward (uint8 winners) and backward kernels."""
     from gpv_pose_core.model.ops.gcn3d_kernels import native_kernels
@@ -128,3 +130,39 @@ def test_under_autocast_the_maximum_runs_in_fp32() -> None:
     ours.sum().backward()
     assert feats.grad is not None and feats.grad.dtype == torch.bfloat16
     assert torch.count_nonzero(feats.grad) > 0
+
+
+@pytest.mark.parametrize("with_features", [True, False])
+@pytest.mark.parametrize("width", [64, 96, 37])
+def test_native_argmax_winner_is_the_first_of_equal_values(with_features: bool,
+                                                          width: int) -> None:
+    """Neighbours repeated (same direction, same feature row) give exactly equal values: the
+    native forward's winner is the first of them in every column, on every vector path."""
+    from gpv_pose_core.model.ops.gcn3d_kernels import native_kernels, neighbor_argmax
+
+    if native_kernels() is None:
+        pytest.skip("native kernels unavailable here (no C compiler)")
+    gen = torch.Generator().manual_seed(7)
+    rows = 23  # k = 6 neighbours: three, then the same three again
+    base = F.normalize(torch.randn(rows, 3, 3, generator=gen), dim=-1)
+    dirs = torch.cat([base, base], dim=1).contiguous()  # neighbour j and j + 3 are equal
+    unit = F.normalize(torch.randn(3, width, generator=gen), dim=0)
+    table = torch.randn(rows, width, generator=gen)
+    index = torch.randint(0, rows, (rows, 3), generator=gen)
+    index = torch.cat([index, index], dim=1).contiguous() if with_features else None
+    out = neighbor_argmax(dirs, index, table if with_features else None, unit)
+    assert out is not None
+    best, arg, theta_won, feat_won = out
+    # Independent: float64 values per neighbour, the first index reaching the maximum.
+    theta = torch.relu(dirs.double() @ unit.double())  # (rows, k, width)
+    values = theta * table.double()[index] if index is not None else theta
+    first = (values == values.amax(dim=1, keepdim=True)).double().argmax(dim=1)
+    assert arg.dtype == torch.uint8
+    assert torch.all(arg.long() < 3)  # never the later copy
+    assert torch.equal(arg.long(), first)
+    torch.testing.assert_close(best.double(), values.amax(dim=1), rtol=1e-5, atol=1e-6)
+    won = theta.gather(1, arg.long().unsqueeze(1)).squeeze(1)
+    torch.testing.assert_close(theta_won.double(), won, rtol=1e-5, atol=1e-6)
+    if index is not None:
+        assert feat_won is not None
+        assert torch.equal(feat_won, table.gather(0, index.gather(1, arg.long())))

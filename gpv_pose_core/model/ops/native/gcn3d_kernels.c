@@ -473,6 +473,179 @@ static inline void argmax_block_surface(const float *d, int64_t k, const float *
         for (int w = 0; w < GPV_WB; ++w) theta_won[w] = a[w];
 }
 
+/* Register-blocked argmax blocks (the compiler's versions of the two loops above spill or
+   stay scalar: measured 2-3x slower). Same arithmetic and tie rule: t = d0 * u0, then two
+   FMAs; a value wins only when strictly greater (the first k keeps a tie; NaN never wins).
+   With features a block is GPV_AVF columns, without GPV_AVS; both divide the network's widths
+   (multiples of 64). */
+#if defined(__AVX512F__)
+#define GPV_HAVE_ARGMAX_VEC 1
+#define GPV_AVF 32
+#define GPV_AVS 64
+static inline void argmax_features_vec(const float *d, const int64_t *ix, int64_t k,
+                                       const float *support, int64_t ld_support,
+                                       const float *u0, const float *u1, const float *u2,
+                                       float *best, uint8_t *arg, float *theta_won,
+                                       float *feat_won) {
+    const __m512 zero = _mm512_setzero_ps();
+    const __m512 ua0 = _mm512_loadu_ps(u0), ub0 = _mm512_loadu_ps(u0 + 16);
+    const __m512 ua1 = _mm512_loadu_ps(u1), ub1 = _mm512_loadu_ps(u1 + 16);
+    const __m512 ua2 = _mm512_loadu_ps(u2), ub2 = _mm512_loadu_ps(u2 + 16);
+    __m512 aa = _mm512_set1_ps(-INFINITY), ab = aa;
+    __m512 ta = zero, tb = zero, fa = zero, fb = zero, ka = zero, kb = zero;
+    for (int64_t j = 0; j < k; ++j) {
+        const __m512 d0 = _mm512_set1_ps(d[3 * j]);
+        const __m512 d1 = _mm512_set1_ps(d[3 * j + 1]);
+        const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
+        const __m512 jf = _mm512_set1_ps((float)j);
+        const float *row = support + ix[j] * ld_support;
+        __m512 t = _mm512_fmadd_ps(d2, ua2, _mm512_fmadd_ps(d1, ua1, _mm512_mul_ps(d0, ua0)));
+        t = _mm512_max_ps(t, zero);
+        __m512 f = _mm512_loadu_ps(row);
+        __m512 v = _mm512_mul_ps(t, f);
+        __mmask16 m = _mm512_cmp_ps_mask(v, aa, _CMP_GT_OQ);
+        aa = _mm512_mask_mov_ps(aa, m, v);
+        ta = _mm512_mask_mov_ps(ta, m, t);
+        fa = _mm512_mask_mov_ps(fa, m, f);
+        ka = _mm512_mask_mov_ps(ka, m, jf);
+        t = _mm512_fmadd_ps(d2, ub2, _mm512_fmadd_ps(d1, ub1, _mm512_mul_ps(d0, ub0)));
+        t = _mm512_max_ps(t, zero);
+        f = _mm512_loadu_ps(row + 16);
+        v = _mm512_mul_ps(t, f);
+        m = _mm512_cmp_ps_mask(v, ab, _CMP_GT_OQ);
+        ab = _mm512_mask_mov_ps(ab, m, v);
+        tb = _mm512_mask_mov_ps(tb, m, t);
+        fb = _mm512_mask_mov_ps(fb, m, f);
+        kb = _mm512_mask_mov_ps(kb, m, jf);
+    }
+    _mm512_storeu_ps(best, aa);
+    _mm512_storeu_ps(best + 16, ab);
+    _mm_storeu_si128((__m128i *)arg, _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(ka)));
+    _mm_storeu_si128((__m128i *)(arg + 16), _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(kb)));
+    if (theta_won) { _mm512_storeu_ps(theta_won, ta); _mm512_storeu_ps(theta_won + 16, tb); }
+    if (feat_won) { _mm512_storeu_ps(feat_won, fa); _mm512_storeu_ps(feat_won + 16, fb); }
+}
+
+static inline void argmax_surface_vec(const float *d, int64_t k, const float *u0,
+                                      const float *u1, const float *u2, float *best,
+                                      uint8_t *arg, float *theta_won) {
+    const __m512 zero = _mm512_setzero_ps();
+    __m512 a[4], kk[4], v0[4], v1[4], v2[4];
+    for (int q = 0; q < 4; ++q) {
+        a[q] = _mm512_set1_ps(-INFINITY);
+        kk[q] = zero;
+        v0[q] = _mm512_loadu_ps(u0 + 16 * q);
+        v1[q] = _mm512_loadu_ps(u1 + 16 * q);
+        v2[q] = _mm512_loadu_ps(u2 + 16 * q);
+    }
+    for (int64_t j = 0; j < k; ++j) {
+        const __m512 d0 = _mm512_set1_ps(d[3 * j]);
+        const __m512 d1 = _mm512_set1_ps(d[3 * j + 1]);
+        const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
+        const __m512 jf = _mm512_set1_ps((float)j);
+        for (int q = 0; q < 4; ++q) {
+            __m512 t = _mm512_fmadd_ps(d2, v2[q],
+                                       _mm512_fmadd_ps(d1, v1[q], _mm512_mul_ps(d0, v0[q])));
+            t = _mm512_max_ps(t, zero);
+            const __mmask16 m = _mm512_cmp_ps_mask(t, a[q], _CMP_GT_OQ);
+            a[q] = _mm512_mask_mov_ps(a[q], m, t);
+            kk[q] = _mm512_mask_mov_ps(kk[q], m, jf);
+        }
+    }
+    for (int q = 0; q < 4; ++q) {
+        _mm512_storeu_ps(best + 16 * q, a[q]);
+        _mm_storeu_si128((__m128i *)(arg + 16 * q),
+                         _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(kk[q])));
+        if (theta_won) _mm512_storeu_ps(theta_won + 16 * q, a[q]);
+    }
+}
+#elif defined(__AVX2__) && defined(__FMA__)
+#define GPV_HAVE_ARGMAX_VEC 1
+#define GPV_AVF 16
+#define GPV_AVS 32
+/* 8 lanes' winner indices (exact small floats) -> 8 bytes. */
+static inline void store_arg8(uint8_t *arg, __m256 kf) {
+    const __m256i ki = _mm256_cvttps_epi32(kf);
+    const __m128i w = _mm_packus_epi32(_mm256_castsi256_si128(ki),
+                                       _mm256_extracti128_si256(ki, 1));
+    _mm_storel_epi64((__m128i *)arg, _mm_packus_epi16(w, w));
+}
+
+static inline void argmax_features_vec(const float *d, const int64_t *ix, int64_t k,
+                                       const float *support, int64_t ld_support,
+                                       const float *u0, const float *u1, const float *u2,
+                                       float *best, uint8_t *arg, float *theta_won,
+                                       float *feat_won) {
+    /* 16 registers: the eight running values stay, the directions are reloaded (L1). */
+    const __m256 zero = _mm256_setzero_ps();
+    __m256 aa = _mm256_set1_ps(-INFINITY), ab = aa;
+    __m256 ta = zero, tb = zero, fa = zero, fb = zero, ka = zero, kb = zero;
+    for (int64_t j = 0; j < k; ++j) {
+        const __m256 d0 = _mm256_broadcast_ss(d + 3 * j);
+        const __m256 d1 = _mm256_broadcast_ss(d + 3 * j + 1);
+        const __m256 d2 = _mm256_broadcast_ss(d + 3 * j + 2);
+        const __m256 jf = _mm256_set1_ps((float)j);
+        const float *row = support + ix[j] * ld_support;
+        __m256 t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0));
+        t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1), t);
+        t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2), t);
+        t = _mm256_max_ps(t, zero);
+        __m256 f = _mm256_loadu_ps(row);
+        __m256 v = _mm256_mul_ps(t, f);
+        __m256 m = _mm256_cmp_ps(v, aa, _CMP_GT_OQ);
+        aa = _mm256_blendv_ps(aa, v, m);
+        ta = _mm256_blendv_ps(ta, t, m);
+        fa = _mm256_blendv_ps(fa, f, m);
+        ka = _mm256_blendv_ps(ka, jf, m);
+        t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0 + 8));
+        t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1 + 8), t);
+        t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2 + 8), t);
+        t = _mm256_max_ps(t, zero);
+        f = _mm256_loadu_ps(row + 8);
+        v = _mm256_mul_ps(t, f);
+        m = _mm256_cmp_ps(v, ab, _CMP_GT_OQ);
+        ab = _mm256_blendv_ps(ab, v, m);
+        tb = _mm256_blendv_ps(tb, t, m);
+        fb = _mm256_blendv_ps(fb, f, m);
+        kb = _mm256_blendv_ps(kb, jf, m);
+    }
+    _mm256_storeu_ps(best, aa);
+    _mm256_storeu_ps(best + 8, ab);
+    store_arg8(arg, ka);
+    store_arg8(arg + 8, kb);
+    if (theta_won) { _mm256_storeu_ps(theta_won, ta); _mm256_storeu_ps(theta_won + 8, tb); }
+    if (feat_won) { _mm256_storeu_ps(feat_won, fa); _mm256_storeu_ps(feat_won + 8, fb); }
+}
+
+static inline void argmax_surface_vec(const float *d, int64_t k, const float *u0,
+                                      const float *u1, const float *u2, float *best,
+                                      uint8_t *arg, float *theta_won) {
+    const __m256 zero = _mm256_setzero_ps();
+    __m256 a[4], kk[4];
+    for (int q = 0; q < 4; ++q) { a[q] = _mm256_set1_ps(-INFINITY); kk[q] = zero; }
+    for (int64_t j = 0; j < k; ++j) {
+        const __m256 d0 = _mm256_broadcast_ss(d + 3 * j);
+        const __m256 d1 = _mm256_broadcast_ss(d + 3 * j + 1);
+        const __m256 d2 = _mm256_broadcast_ss(d + 3 * j + 2);
+        const __m256 jf = _mm256_set1_ps((float)j);
+        for (int q = 0; q < 4; ++q) {
+            __m256 t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0 + 8 * q));
+            t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1 + 8 * q), t);
+            t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2 + 8 * q), t);
+            t = _mm256_max_ps(t, zero);
+            const __m256 m = _mm256_cmp_ps(t, a[q], _CMP_GT_OQ);
+            a[q] = _mm256_blendv_ps(a[q], t, m);
+            kk[q] = _mm256_blendv_ps(kk[q], jf, m);
+        }
+    }
+    for (int q = 0; q < 4; ++q) {
+        _mm256_storeu_ps(best + 8 * q, a[q]);
+        store_arg8(arg + 8 * q, kk[q]);
+        if (theta_won) _mm256_storeu_ps(theta_won + 8 * q, a[q]);
+    }
+}
+#endif
+
 void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *support,
                          int64_t ld_support, const float *units, float *best, uint8_t *arg,
                          float *theta_won, float *feat_won, int64_t rows, int64_t k,
@@ -481,22 +654,41 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t wb = index ? GPV_AB : GPV_WB;
     const int64_t blocked = width - width % wb;
+#ifdef GPV_HAVE_ARGMAX_VEC
+    const int64_t vb = index ? GPV_AVF : GPV_AVS;
+    const int64_t vec_cols = width - width % vb;
+#else
+    const int64_t vec_cols = 0;
+#endif
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t r = 0; r < rows; ++r) {
         const float *d = dirs + r * k * 3;
         const int64_t *ix = index ? index + r * k : NULL;
         const int64_t o = r * width;
+#ifdef GPV_HAVE_ARGMAX_VEC
         if (ix)
-            for (int64_t w0 = 0; w0 < blocked; w0 += GPV_AB)
+            for (int64_t w0 = 0; w0 < vec_cols; w0 += GPV_AVF)
+                argmax_features_vec(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0,
+                                    u2 + w0, best + o + w0, arg + o + w0,
+                                    theta_won ? theta_won + o + w0 : NULL,
+                                    feat_won ? feat_won + o + w0 : NULL);
+        else
+            for (int64_t w0 = 0; w0 < vec_cols; w0 += GPV_AVS)
+                argmax_surface_vec(d, k, u0 + w0, u1 + w0, u2 + w0, best + o + w0,
+                                   arg + o + w0, theta_won ? theta_won + o + w0 : NULL);
+#endif
+        if (ix)
+            for (int64_t w0 = vec_cols; w0 + GPV_AB <= blocked; w0 += GPV_AB)
                 argmax_block_features(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0,
                                       u2 + w0, best + o + w0, arg + o + w0,
                                       theta_won ? theta_won + o + w0 : NULL,
                                       feat_won ? feat_won + o + w0 : NULL);
         else
-            for (int64_t w0 = 0; w0 < blocked; w0 += GPV_WB)
+            for (int64_t w0 = vec_cols; w0 + GPV_WB <= blocked; w0 += GPV_WB)
                 argmax_block_surface(d, k, u0 + w0, u1 + w0, u2 + w0, best + o + w0,
                                      arg + o + w0, theta_won ? theta_won + o + w0 : NULL);
-        for (int64_t w = blocked; w < width; ++w) {
+        const int64_t tail = blocked > vec_cols ? blocked : vec_cols;
+        for (int64_t w = tail; w < width; ++w) {
             float a = -INFINITY, tw = 0.0f, fw = 0.0f;
             int64_t ai = 0;
             for (int64_t j = 0; j < k; ++j) {
