@@ -709,11 +709,87 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
 /* Backward of gpv_neighbor_argmax for the support directions and features. With
    g' = g * feat_won (g without features), zeroed where theta_won <= 0 (the ReLU):
    grad_unit[c][w] += sum_r g'[r][w] * dirs[r][arg[r][w]][c], and (with features)
-   grad_features[index[r][arg[r][w]]][w] += g[r][w] * theta_won[r][w]. Threads own column
-   blocks, so the scatter-add has no races; both outputs must be zeroed by the caller. The
-   direction sums run in float over blocks of GPV_NB_ROWS rows (a vectorisable loop, apart from
-   the scatter) and are added up in double. */
+   grad_features[index[r][arg[r][w]]][w] += g[r][w] * theta_won[r][w]. Each thread owns one
+   contiguous column range (whole 16-column blocks) and walks the rows in order over it, so the
+   scatter-add has no races and the reads stream (a thread per 64-column block striding over
+   the rows was ~1.5x slower); both outputs must be zeroed by the caller. The direction sums
+   run in float over blocks of GPV_NB_ROWS rows and are added up in double. */
 #define GPV_NB_ROWS 32
+
+/* The winner's direction per column by a permute of the row's k directions (k <= 16: one
+   AVX-512 vector, or two AVX2 vectors), instead of the compiler's gathers (measured 3-5x
+   slower); the columns [0, vec) of a block, the rest scalar. */
+#if defined(__AVX512F__)
+static inline int64_t argmax_backward_sums_vec(const float *grad, const float *d,
+                                               const uint8_t *arg, const float *theta_won,
+                                               const float *feat_won, int64_t o, int64_t k,
+                                               int64_t n, float *a0, float *a1, float *a2) {
+    if (k > 16) return 0;
+    const __m512 zero = _mm512_setzero_ps();
+    const __m512i by3 = _mm512_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33, 36, 39,
+                                          42, 45);
+    const __mmask16 km = (__mmask16)((1u << k) - 1u);
+    const __m512 dx = _mm512_mask_i32gather_ps(zero, km, by3, d, 4);
+    const __m512 dy = _mm512_mask_i32gather_ps(zero, km, by3, d + 1, 4);
+    const __m512 dz = _mm512_mask_i32gather_ps(zero, km, by3, d + 2, 4);
+    const int64_t vec = n - n % 16;
+    for (int64_t w = 0; w < vec; w += 16) {
+        const __m512i j = _mm512_cvtepu8_epi32(_mm_loadu_si128((const __m128i *)(arg + o + w)));
+        __m512 g = _mm512_loadu_ps(grad + o + w);
+        if (feat_won) g = _mm512_mul_ps(g, _mm512_loadu_ps(feat_won + o + w));
+        const __mmask16 pos = _mm512_cmp_ps_mask(_mm512_loadu_ps(theta_won + o + w), zero,
+                                                 _CMP_GT_OQ);
+        g = _mm512_maskz_mov_ps(pos, g);
+        _mm512_storeu_ps(a0 + w, _mm512_fmadd_ps(g, _mm512_permutexvar_ps(j, dx),
+                                                 _mm512_loadu_ps(a0 + w)));
+        _mm512_storeu_ps(a1 + w, _mm512_fmadd_ps(g, _mm512_permutexvar_ps(j, dy),
+                                                 _mm512_loadu_ps(a1 + w)));
+        _mm512_storeu_ps(a2 + w, _mm512_fmadd_ps(g, _mm512_permutexvar_ps(j, dz),
+                                                 _mm512_loadu_ps(a2 + w)));
+    }
+    return vec;
+}
+#elif defined(__AVX2__) && defined(__FMA__)
+static inline __m256 permute16_ps(__m256 lo, __m256 hi, __m256i j) {
+    const __m256 from_lo = _mm256_permutevar8x32_ps(lo, j);
+    const __m256 from_hi = _mm256_permutevar8x32_ps(hi, j);
+    const __m256 upper = _mm256_castsi256_ps(_mm256_cmpgt_epi32(j, _mm256_set1_epi32(7)));
+    return _mm256_blendv_ps(from_lo, from_hi, upper);
+}
+
+static inline int64_t argmax_backward_sums_vec(const float *grad, const float *d,
+                                               const uint8_t *arg, const float *theta_won,
+                                               const float *feat_won, int64_t o, int64_t k,
+                                               int64_t n, float *a0, float *a1, float *a2) {
+    if (k > 16) return 0;
+    float c[3][16];
+    for (int q = 0; q < 16; ++q) {
+        const int in = q < k;
+        c[0][q] = in ? d[3 * q] : 0.0f;
+        c[1][q] = in ? d[3 * q + 1] : 0.0f;
+        c[2][q] = in ? d[3 * q + 2] : 0.0f;
+    }
+    const __m256 x0 = _mm256_loadu_ps(c[0]), x1 = _mm256_loadu_ps(c[0] + 8);
+    const __m256 y0 = _mm256_loadu_ps(c[1]), y1 = _mm256_loadu_ps(c[1] + 8);
+    const __m256 z0 = _mm256_loadu_ps(c[2]), z1 = _mm256_loadu_ps(c[2] + 8);
+    const __m256 zero = _mm256_setzero_ps();
+    const int64_t vec = n - n % 8;
+    for (int64_t w = 0; w < vec; w += 8) {
+        const __m256i j = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)(arg + o + w)));
+        __m256 g = _mm256_loadu_ps(grad + o + w);
+        if (feat_won) g = _mm256_mul_ps(g, _mm256_loadu_ps(feat_won + o + w));
+        g = _mm256_and_ps(g, _mm256_cmp_ps(_mm256_loadu_ps(theta_won + o + w), zero,
+                                           _CMP_GT_OQ));
+        _mm256_storeu_ps(a0 + w, _mm256_fmadd_ps(g, permute16_ps(x0, x1, j),
+                                                 _mm256_loadu_ps(a0 + w)));
+        _mm256_storeu_ps(a1 + w, _mm256_fmadd_ps(g, permute16_ps(y0, y1, j),
+                                                 _mm256_loadu_ps(a1 + w)));
+        _mm256_storeu_ps(a2 + w, _mm256_fmadd_ps(g, permute16_ps(z0, z1, j),
+                                                 _mm256_loadu_ps(a2 + w)));
+    }
+    return vec;
+}
+#endif
 
 static inline void argmax_backward_sums(const float *grad, const float *dirs,
                                         const uint8_t *arg, const float *theta_won,
@@ -722,9 +798,13 @@ static inline void argmax_backward_sums(const float *grad, const float *dirs,
                                         float *a1, float *a2) {
     const int64_t o = r * width + w0;
     const float *d = dirs + r * k * 3;
+    int64_t done = 0;
+#if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
+    done = argmax_backward_sums_vec(grad, d, arg, theta_won, feat_won, o, k, n, a0, a1, a2);
+#endif
     if (feat_won) {
         #pragma omp simd
-        for (int64_t w = 0; w < n; ++w) {
+        for (int64_t w = done; w < n; ++w) {
             const int64_t j = arg[o + w];
             const float gt = theta_won[o + w] > 0.0f ? grad[o + w] * feat_won[o + w] : 0.0f;
             a0[w] += gt * d[3 * j];
@@ -733,7 +813,7 @@ static inline void argmax_backward_sums(const float *grad, const float *dirs,
         }
     } else {
         #pragma omp simd
-        for (int64_t w = 0; w < n; ++w) {
+        for (int64_t w = done; w < n; ++w) {
             const int64_t j = arg[o + w];
             const float gt = theta_won[o + w] > 0.0f ? grad[o + w] : 0.0f;
             a0[w] += gt * d[3 * j];
@@ -748,34 +828,43 @@ void gpv_neighbor_argmax_backward(const float *grad, const float *dirs, const in
                                   const float *feat_won, float *grad_unit,
                                   float *grad_features, int64_t rows, int64_t k,
                                   int64_t width, int threads) {
-    const int64_t blocks = (width + GPV_WB - 1) / GPV_WB;
-    #pragma omp parallel for num_threads(threads) schedule(static)
-    for (int64_t b = 0; b < blocks; ++b) {
-        const int64_t w0 = b * GPV_WB;
-        const int64_t n = width - w0 < GPV_WB ? width - w0 : GPV_WB;
-        double s0[GPV_WB], s1[GPV_WB], s2[GPV_WB];  /* sums over all rows: double */
-        float a0[GPV_WB], a1[GPV_WB], a2[GPV_WB];
-        for (int w = 0; w < GPV_WB; ++w) { s0[w] = 0.0; s1[w] = 0.0; s2[w] = 0.0; }
-        for (int64_t r0 = 0; r0 < rows; r0 += GPV_NB_ROWS) {
-            const int64_t r1 = r0 + GPV_NB_ROWS < rows ? r0 + GPV_NB_ROWS : rows;
-            for (int w = 0; w < GPV_WB; ++w) { a0[w] = 0.0f; a1[w] = 0.0f; a2[w] = 0.0f; }
-            for (int64_t r = r0; r < r1; ++r) {
-                argmax_backward_sums(grad, dirs, arg, theta_won, feat_won, r, k, width, w0, n,
-                                     a0, a1, a2);
-                if (grad_features) {
-                    const int64_t o = r * width + w0;
-                    const int64_t *ix = index + r * k;
-                    float *gf = grad_features + w0;
-                    for (int64_t w = 0; w < n; ++w)
-                        gf[ix[arg[o + w]] * width + w] += grad[o + w] * theta_won[o + w];
+    const int64_t blocks = (width + 15) / 16;
+    #pragma omp parallel num_threads(threads)
+    {
+#ifdef _OPENMP
+        const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
+#else
+        const int64_t tid = 0, nt = 1;
+#endif
+        const int64_t w0 = 16 * (blocks * tid / nt);
+        const int64_t w1 = 16 * (blocks * (tid + 1) / nt) < width
+                               ? 16 * (blocks * (tid + 1) / nt) : width;
+        const int64_t n = w1 - w0;
+        if (n > 0) {
+            double s0[n], s1[n], s2[n];  /* sums over all rows: double */
+            float a0[n], a1[n], a2[n];
+            for (int64_t w = 0; w < n; ++w) { s0[w] = 0.0; s1[w] = 0.0; s2[w] = 0.0; }
+            for (int64_t r0 = 0; r0 < rows; r0 += GPV_NB_ROWS) {
+                const int64_t r1 = r0 + GPV_NB_ROWS < rows ? r0 + GPV_NB_ROWS : rows;
+                for (int64_t w = 0; w < n; ++w) { a0[w] = 0.0f; a1[w] = 0.0f; a2[w] = 0.0f; }
+                for (int64_t r = r0; r < r1; ++r) {
+                    argmax_backward_sums(grad, dirs, arg, theta_won, feat_won, r, k, width,
+                                         w0, n, a0, a1, a2);
+                    if (grad_features) {
+                        const int64_t o = r * width + w0;
+                        const int64_t *ix = index + r * k;
+                        float *gf = grad_features + w0;
+                        for (int64_t w = 0; w < n; ++w)
+                            gf[ix[arg[o + w]] * width + w] += grad[o + w] * theta_won[o + w];
+                    }
                 }
+                for (int64_t w = 0; w < n; ++w) { s0[w] += a0[w]; s1[w] += a1[w]; s2[w] += a2[w]; }
             }
-            for (int64_t w = 0; w < n; ++w) { s0[w] += a0[w]; s1[w] += a1[w]; s2[w] += a2[w]; }
-        }
-        for (int64_t w = 0; w < n; ++w) {
-            grad_unit[w0 + w] += (float)s0[w];
-            grad_unit[width + w0 + w] += (float)s1[w];
-            grad_unit[2 * width + w0 + w] += (float)s2[w];
+            for (int64_t w = 0; w < n; ++w) {
+                grad_unit[w0 + w] += (float)s0[w];
+                grad_unit[width + w0 + w] += (float)s1[w];
+                grad_unit[2 * width + w0 + w] += (float)s2[w];
+            }
         }
     }
 }
