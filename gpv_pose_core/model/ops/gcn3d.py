@@ -173,9 +173,14 @@ class GraphConv(nn.Module):
         batch, count, _ = index.shape
         dirs = neighbor_directions(points, index)
         support = F.normalize(self.directions, dim=0)
-        out = features @ self.weights + self.bias
-        centre = out[:, :, : self.out_channel]
-        best = neighbor_max(dirs, support, out[:, :, self.out_channel :], index)
+        # The centre and support parts as two products with the bias fused: the same sums as
+        # slicing ``X @ W + b``, but the backward writes each part's gradient once instead of
+        # two zero-filled full-width tensors added up (4 passes over (B, N, (S + 1) * C) fewer).
+        rows = features.reshape(batch * count, -1)
+        c = self.out_channel
+        centre = torch.addmm(self.bias[:c], rows, self.weights[:, :c]).view(batch, count, c)
+        parts = torch.addmm(self.bias[c:], rows, self.weights[:, c:]).view(batch, count, -1)
+        best = neighbor_max(dirs, support, parts, index)
         return centre + best.view(batch, count, self.support_num, self.out_channel).sum(dim=2)
 
 
