@@ -487,6 +487,7 @@ static inline void argmax_features_vec(const float *d, const int64_t *ix, int64_
                                        const float *u0, const float *u1, const float *u2,
                                        float *best, uint8_t *arg, float *theta_won,
                                        float *feat_won) {
+    /* Two 16-column halves in named registers (arrays of vectors here were spilled). */
     const __m512 zero = _mm512_setzero_ps();
     const __m512 ua0 = _mm512_loadu_ps(u0), ub0 = _mm512_loadu_ps(u0 + 16);
     const __m512 ua1 = _mm512_loadu_ps(u1), ub1 = _mm512_loadu_ps(u1 + 16);
@@ -499,24 +500,21 @@ static inline void argmax_features_vec(const float *d, const int64_t *ix, int64_
         const __m512 d2 = _mm512_set1_ps(d[3 * j + 2]);
         const __m512 jf = _mm512_set1_ps((float)j);
         const float *row = support + ix[j] * ld_support;
-        __m512 t = _mm512_fmadd_ps(d2, ua2, _mm512_fmadd_ps(d1, ua1, _mm512_mul_ps(d0, ua0)));
-        t = _mm512_max_ps(t, zero);
-        __m512 f = _mm512_loadu_ps(row);
-        __m512 v = _mm512_mul_ps(t, f);
-        __mmask16 m = _mm512_cmp_ps_mask(v, aa, _CMP_GT_OQ);
-        aa = _mm512_mask_mov_ps(aa, m, v);
-        ta = _mm512_mask_mov_ps(ta, m, t);
-        fa = _mm512_mask_mov_ps(fa, m, f);
-        ka = _mm512_mask_mov_ps(ka, m, jf);
-        t = _mm512_fmadd_ps(d2, ub2, _mm512_fmadd_ps(d1, ub1, _mm512_mul_ps(d0, ub0)));
-        t = _mm512_max_ps(t, zero);
-        f = _mm512_loadu_ps(row + 16);
-        v = _mm512_mul_ps(t, f);
-        m = _mm512_cmp_ps_mask(v, ab, _CMP_GT_OQ);
-        ab = _mm512_mask_mov_ps(ab, m, v);
-        tb = _mm512_mask_mov_ps(tb, m, t);
-        fb = _mm512_mask_mov_ps(fb, m, f);
-        kb = _mm512_mask_mov_ps(kb, m, jf);
+#define GPV_ARGMAX_STEP(A, T, F, K, U0, U1, U2, OFF)                                          \
+        {                                                                                    \
+            __m512 t = _mm512_fmadd_ps(d2, U2, _mm512_fmadd_ps(d1, U1, _mm512_mul_ps(d0, U0))); \
+            t = _mm512_max_ps(t, zero);                                                      \
+            const __m512 f = _mm512_loadu_ps(row + OFF);                                     \
+            const __m512 v = _mm512_mul_ps(t, f);                                            \
+            const __mmask16 m = _mm512_cmp_ps_mask(v, A, _CMP_GT_OQ);                        \
+            A = _mm512_mask_mov_ps(A, m, v);                                                 \
+            T = _mm512_mask_mov_ps(T, m, t);                                                 \
+            F = _mm512_mask_mov_ps(F, m, f);                                                 \
+            K = _mm512_mask_mov_ps(K, m, jf);                                                \
+        }
+        GPV_ARGMAX_STEP(aa, ta, fa, ka, ua0, ua1, ua2, 0)
+        GPV_ARGMAX_STEP(ab, tb, fb, kb, ub0, ub1, ub2, 16)
+#undef GPV_ARGMAX_STEP
     }
     _mm512_storeu_ps(best, aa);
     _mm512_storeu_ps(best + 16, ab);
@@ -578,43 +576,37 @@ static inline void argmax_features_vec(const float *d, const int64_t *ix, int64_
                                        float *feat_won) {
     /* 16 registers: the eight running values stay, the directions are reloaded (L1). */
     const __m256 zero = _mm256_setzero_ps();
-    __m256 aa = _mm256_set1_ps(-INFINITY), ab = aa;
-    __m256 ta = zero, tb = zero, fa = zero, fb = zero, ka = zero, kb = zero;
+    __m256 a[2], tw[2], fw[2], kk[2];
+    for (int q = 0; q < 2; ++q) {
+        a[q] = _mm256_set1_ps(-INFINITY);
+        tw[q] = fw[q] = kk[q] = zero;
+    }
     for (int64_t j = 0; j < k; ++j) {
         const __m256 d0 = _mm256_broadcast_ss(d + 3 * j);
         const __m256 d1 = _mm256_broadcast_ss(d + 3 * j + 1);
         const __m256 d2 = _mm256_broadcast_ss(d + 3 * j + 2);
         const __m256 jf = _mm256_set1_ps((float)j);
         const float *row = support + ix[j] * ld_support;
-        __m256 t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0));
-        t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1), t);
-        t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2), t);
-        t = _mm256_max_ps(t, zero);
-        __m256 f = _mm256_loadu_ps(row);
-        __m256 v = _mm256_mul_ps(t, f);
-        __m256 m = _mm256_cmp_ps(v, aa, _CMP_GT_OQ);
-        aa = _mm256_blendv_ps(aa, v, m);
-        ta = _mm256_blendv_ps(ta, t, m);
-        fa = _mm256_blendv_ps(fa, f, m);
-        ka = _mm256_blendv_ps(ka, jf, m);
-        t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0 + 8));
-        t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1 + 8), t);
-        t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2 + 8), t);
-        t = _mm256_max_ps(t, zero);
-        f = _mm256_loadu_ps(row + 8);
-        v = _mm256_mul_ps(t, f);
-        m = _mm256_cmp_ps(v, ab, _CMP_GT_OQ);
-        ab = _mm256_blendv_ps(ab, v, m);
-        tb = _mm256_blendv_ps(tb, t, m);
-        fb = _mm256_blendv_ps(fb, f, m);
-        kb = _mm256_blendv_ps(kb, jf, m);
+        for (int q = 0; q < 2; ++q) {
+            __m256 t = _mm256_mul_ps(d0, _mm256_loadu_ps(u0 + 8 * q));
+            t = _mm256_fmadd_ps(d1, _mm256_loadu_ps(u1 + 8 * q), t);
+            t = _mm256_fmadd_ps(d2, _mm256_loadu_ps(u2 + 8 * q), t);
+            t = _mm256_max_ps(t, zero);
+            const __m256 f = _mm256_loadu_ps(row + 8 * q);
+            const __m256 v = _mm256_mul_ps(t, f);
+            const __m256 m = _mm256_cmp_ps(v, a[q], _CMP_GT_OQ);
+            a[q] = _mm256_blendv_ps(a[q], v, m);
+            tw[q] = _mm256_blendv_ps(tw[q], t, m);
+            fw[q] = _mm256_blendv_ps(fw[q], f, m);
+            kk[q] = _mm256_blendv_ps(kk[q], jf, m);
+        }
     }
-    _mm256_storeu_ps(best, aa);
-    _mm256_storeu_ps(best + 8, ab);
-    store_arg8(arg, ka);
-    store_arg8(arg + 8, kb);
-    if (theta_won) { _mm256_storeu_ps(theta_won, ta); _mm256_storeu_ps(theta_won + 8, tb); }
-    if (feat_won) { _mm256_storeu_ps(feat_won, fa); _mm256_storeu_ps(feat_won + 8, fb); }
+    for (int q = 0; q < 2; ++q) {
+        _mm256_storeu_ps(best + 8 * q, a[q]);
+        store_arg8(arg + 8 * q, kk[q]);
+        if (theta_won) _mm256_storeu_ps(theta_won + 8 * q, tw[q]);
+        if (feat_won) _mm256_storeu_ps(feat_won + 8 * q, fw[q]);
+    }
 }
 
 static inline void argmax_surface_vec(const float *d, int64_t k, const float *u0,
