@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from gpv_pose_core.model.fast_path import fast_pose
 from gpv_pose_core.model.ops import gcn3d
 from gpv_pose_core.model.ops.batch_norm_relu import batch_norm_relu
+from gpv_pose_core.model.ops.row_pair_sum import row_pair_sum
 from gpv_pose_core.model.outputs import (
     FEATURE_CHANNELS,
     MIN_POINTS,
@@ -142,7 +143,7 @@ def factored_first_layer(
     The level-1 (f2, f3) and level-2 (f4) parts are copies of a pooled vertex's features, so
     their products are taken at the N / 4 and N / 16 vertices; the one-hot part is one weight
     column per object, added to the level-2 rows (each point takes exactly one of its object's).
-    Each point's two coarse rows are then summed in one pass (``embedding_bag``) and the
+    Each point's two coarse rows are then summed in one pass (``row_pair_sum``) and the
     per-point product is accumulated onto that sum in place (``addmm_``): one full-size
     ``(B * N, Cout)`` tensor is written instead of five, forward, and two full-size gradient
     passes are saved backward. The same sums as the convolution over the concatenated
@@ -157,7 +158,7 @@ def factored_first_layer(
     level_1 = torch.cat([enc.f2, enc.f3], dim=2) @ weight[:, 256:768].t()  # (B, N1, Cout)
     level_2 = enc.f4 @ weight[:, 768:1280].t() + per_object.unsqueeze(1)  # (B, N2, Cout)
     table = torch.cat([level_1.reshape(-1, out_channels), level_2.reshape(-1, out_channels)])
-    out = F.embedding_bag(_coarse_rows(enc), table, mode="sum")  # (B * N, Cout)
+    out = row_pair_sum(table, _coarse_rows(enc))  # (B * N, Cout)
     per_point = [enc.f0, enc.f1]
     w_point = weight[:, :256]
     if centred is not None:

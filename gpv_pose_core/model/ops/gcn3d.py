@@ -134,11 +134,9 @@ class SurfaceConv(nn.Module):
 
     def forward(self, index: Tensor, points: Tensor) -> Tensor:
         """Args: index ``(B, N, K)``, points ``(B, N, 3)``. Returns ``(B, N, kernel_num)``."""
-        batch, count, _ = index.shape
         dirs = neighbor_directions(points, index)
         support = F.normalize(self.directions, dim=0)
-        best = neighbor_max(dirs, support)  # (B, N, S * kernel_num)
-        return best.view(batch, count, self.support_num, self.kernel_num).sum(dim=2)
+        return neighbor_max(dirs, support, support_num=self.support_num)
 
 
 class GraphConv(nn.Module):
@@ -180,8 +178,7 @@ class GraphConv(nn.Module):
         c = self.out_channel
         centre = torch.addmm(self.bias[:c], rows, self.weights[:, :c]).view(batch, count, c)
         parts = torch.addmm(self.bias[c:], rows, self.weights[:, c:]).view(batch, count, -1)
-        best = neighbor_max(dirs, support, parts, index)
-        return centre + best.view(batch, count, self.support_num, self.out_channel).sum(dim=2)
+        return centre + neighbor_max(dirs, support, parts, index, support_num=self.support_num)
 
 
 class GraphPool(nn.Module):
@@ -197,9 +194,11 @@ class GraphPool(nn.Module):
         ``torch.randperm(N)``.
         """
         index = neighbor_indices(points, self.neighbor_num)
-        pooled = gather_rows(features, index).max(dim=2)[0]
         keep = pool_sample_indices(points.shape[1], points.device)
-        return points[:, keep, :], pooled[:, keep, :]
+        # Only the kept quarter's maxima are used: gather and reduce just those rows (the
+        # same values and winners as pooling every vertex and then keeping, 4x less work).
+        pooled = gather_rows(features, index[:, keep]).max(dim=2)[0]
+        return points[:, keep, :], pooled
 
 
 # --------------------------------------------------------------------------------------------

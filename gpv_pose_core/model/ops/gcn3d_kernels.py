@@ -171,11 +171,11 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.gpv_graph_rows.restype = None
     lib.gpv_graph_rows_bf16.argtypes = [ptr, ptr, ptr, i64, ptr, ptr, i64, i64, i64, i64, c_int]
     lib.gpv_neighbor_argmax.argtypes = [
-        ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
+        ptr, ptr, ptr, i64, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, i64, c_int
     ]
     lib.gpv_neighbor_argmax.restype = None
     lib.gpv_neighbor_argmax_backward.argtypes = [
-        ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, c_int
+        ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, i64, i64, c_int
     ]
     lib.gpv_neighbor_argmax_backward.restype = None
     lib.gpv_graph_rows_bf16.restype = c_int
@@ -228,6 +228,10 @@ def _declare(lib: ctypes.CDLL) -> None:
         ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int
     ]
     lib.gpv_bn_relu_grad_input.restype = None
+    lib.gpv_row_pair_sum.argtypes = [ptr, ptr, ptr, i64, i64, c_int]
+    lib.gpv_row_pair_sum.restype = None
+    lib.gpv_row_pair_sum_backward.argtypes = [ptr, ptr, i64, i64, ptr, c_int]
+    lib.gpv_row_pair_sum_backward.restype = None
     lib.gpv_set_int8_vnni.argtypes = [c_int]
     lib.gpv_set_int8_vnni.restype = c_int
     lib.gpv_int8_vnni_flag.argtypes = []
@@ -1119,20 +1123,24 @@ def neighbor_argmax(
     row_index: Tensor | None,
     support_features: Tensor | None,
     support_unit: Tensor,
+    support_num: int = 1,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor | None] | None:
     """The neighbour maximum per column with its winner, natively; None where the native
-    kernels do not apply (then ``gcn3d_grad`` computes it with torch).
+    kernels do not apply (then ``neighbor_max`` computes it with torch).
 
     Args:
         directions: ``(R, K, 3)`` unit neighbour directions, K <= 255.
         row_index: ``(R, K)`` long rows of ``support_features`` (None: surface convolution).
         support_features: ``(R', W)`` (rows contiguous, any row stride) or None.
         support_unit: ``(3, W)``.
+        support_num: S > 1 (dividing W): return the maxima summed over the S supports of the
+            support-major columns ``s * (W / S) + c``, ``(R, W / S)``.
 
     Returns:
-        ``best (R, W)`` = max over k of ``ReLU(d_k . u) * f[row_k]`` (or ``ReLU(d_k . u)``),
-        ``arg (R, W)`` uint8, the first k reaching it, and the winner's ReLU value (``best``
-        itself without features) and feature (None without features), fp32.
+        ``best (R, W)`` = max over k of ``ReLU(d_k . u) * f[row_k]`` (or ``ReLU(d_k . u)``;
+        ``(R, W / S)`` summed over supports), ``arg (R, W)`` uint8, the first k reaching it, and
+        the winner's ReLU value (``best`` itself without features and supports) and feature
+        (None without features), fp32.
     """
     tensors = [directions, support_unit] + ([] if support_features is None else [support_features])
     lib = native_kernels() if _native_ok(*tensors) and directions.shape[1] <= 255 else None
@@ -1140,12 +1148,17 @@ def neighbor_argmax(
         return None
     rows, k, _ = directions.shape
     width = support_unit.shape[1]
+    if support_num < 1 or width % support_num:
+        raise ValueError(f"neighbor_argmax: {support_num} supports do not divide {width} columns")
     directions = directions.detach().contiguous()
     support_unit = support_unit.detach().contiguous()
-    best = torch.empty(rows, width, dtype=torch.float32)
+    best = torch.empty(rows, width // support_num, dtype=torch.float32)
     arg = torch.empty(rows, width, dtype=torch.uint8)
     theta_won, feat_won = best, None
     index_ptr = features_ptr = theta_ptr = feat_won_ptr = None
+    if support_num > 1:
+        theta_won = torch.empty(rows, width, dtype=torch.float32)
+        theta_ptr = theta_won.data_ptr()
     ld = 0
     if support_features is not None:
         if row_index is None:
@@ -1154,7 +1167,8 @@ def neighbor_argmax(
         if support_features.stride(1) != 1:
             support_features = support_features.contiguous()
         row_index = row_index.to(torch.int64).contiguous()
-        theta_won = torch.empty(rows, width, dtype=torch.float32)
+        if support_num == 1:
+            theta_won = torch.empty(rows, width, dtype=torch.float32)
         feat_won = torch.empty(rows, width, dtype=torch.float32)
         index_ptr, features_ptr = row_index.data_ptr(), support_features.data_ptr()
         theta_ptr, feat_won_ptr = theta_won.data_ptr(), feat_won.data_ptr()
@@ -1172,6 +1186,7 @@ def neighbor_argmax(
         rows,
         k,
         width,
+        support_num,
         torch.get_num_threads(),
     )
     return best, arg, theta_won, feat_won
@@ -1187,12 +1202,16 @@ def neighbor_argmax_backward(
     feature_rows: int | None,
 ) -> tuple[Tensor, Tensor | None]:
     """Gradients of ``neighbor_argmax``'s ``best`` for the support directions ``(3, W)`` and,
-    with features, the ``(feature_rows, W)`` support features, from ``grad (R, W)``; the
-    outputs of a native ``neighbor_argmax`` call (``arg`` uint8) and its inputs."""
+    with features, the ``(feature_rows, W)`` support features, from ``grad (R, W)`` (or
+    ``(R, W / S)``: the gradient of the sum over S supports); the outputs of a native
+    ``neighbor_argmax`` call (``arg`` uint8) and its inputs."""
     lib = native_kernels()
     if lib is None:  # only reachable if the forward ran natively
         raise RuntimeError("the native kernels are not loaded")
-    rows, width = grad.shape
+    rows, width = arg.shape
+    c_num = grad.shape[1]
+    if grad.shape[0] != rows or width % c_num:
+        raise ValueError(f"neighbor_argmax_backward: grad {tuple(grad.shape)} for arg {tuple(arg.shape)}")
     k = directions.shape[1]
     grad = grad.contiguous()
     grad_unit = torch.zeros(3, width, dtype=torch.float32)
@@ -1213,6 +1232,7 @@ def neighbor_argmax_backward(
         rows,
         k,
         width,
+        c_num,
         torch.get_num_threads(),
     )
     return grad_unit, grad_features

@@ -36,6 +36,7 @@ class _NeighborMax(torch.autograd.Function):
         support_unit: Tensor,
         support_features: Tensor | None,
         index: Tensor | None,
+        support_num: int,
     ) -> Tensor:
         batch, count, k, _ = directions.shape
         width = support_unit.shape[1]
@@ -47,9 +48,9 @@ class _NeighborMax(torch.autograd.Function):
             feature_rows = support_features.reshape(batch * vertices, width)
             offsets = torch.arange(batch, device=index.device).view(batch, 1, 1) * vertices
             flat_index = (index + offsets).reshape(rows, k)
-        native = neighbor_argmax(dirs, flat_index, feature_rows, support_unit)
+        native = neighbor_argmax(dirs, flat_index, feature_rows, support_unit, support_num)
         if native is not None:
-            best, arg, theta_won, feature_won = native
+            best, arg, theta_won, feature_won = native  # best summed over the supports
             rows_done = rows
         else:
             best = dirs.new_empty(rows, width)
@@ -73,18 +74,21 @@ class _NeighborMax(torch.autograd.Function):
                 won = arg[lo:hi].unsqueeze(1)
                 feature_won[lo:hi] = gathered.gather(1, won).squeeze(1)
             theta_won[lo:hi] = theta.gather(1, arg[lo:hi].unsqueeze(1)).squeeze(1)
+        if native is None and support_num > 1:
+            best = best.view(rows, support_num, width // support_num).sum(dim=1)
         ctx.shape = (batch, count, k, width)
         ctx.feature_shape = None if support_features is None else support_features.shape
         ctx.save_for_backward(dirs, support_unit, flat_index, arg, theta_won, feature_won)
-        return best.view(batch, count, width)
+        return best.view(batch, count, -1)
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         dirs, support_unit, flat_index, arg, theta_won, feature_won = ctx.saved_tensors
         batch, count, k, width = ctx.shape
-        need_dirs, need_unit, need_features, _ = ctx.needs_input_grad
-        grad = grad.reshape(batch * count, width)
+        need_dirs, need_unit, need_features, _, _ = ctx.needs_input_grad
+        rows = batch * count
+        grad = grad.reshape(rows, -1)  # (rows, W / S): shared by the S columns it summed
         grad_dirs = grad_unit = grad_features = None
         feature_shape = ctx.feature_shape
         if arg.dtype == torch.uint8 and (need_unit or need_features):
@@ -101,7 +105,9 @@ class _NeighborMax(torch.autograd.Function):
                 grad_features = None
             need_unit = need_features = False
         if not (need_unit or need_dirs or need_features):
-            return grad_dirs, grad_unit, grad_features, None
+            return grad_dirs, grad_unit, grad_features, None, None
+        if grad.shape[1] != width:
+            grad = grad.unsqueeze(1).expand(rows, width // grad.shape[1], -1).reshape(rows, width)
         arg = arg.long()
         # d best / d theta at the winner, then through the ReLU (zero where it clipped).
         grad_theta = grad if feature_won is None else grad * feature_won
@@ -120,7 +126,7 @@ class _NeighborMax(torch.autograd.Function):
             grad_features = grad.new_zeros(feature_shape[0] * feature_shape[1], width)
             grad_features.scatter_add_(0, winner_rows, grad * theta_won)
             grad_features = grad_features.view(feature_shape)
-        return grad_dirs, grad_unit, grad_features, None
+        return grad_dirs, grad_unit, grad_features, None, None
 
 
 def neighbor_max(
@@ -128,8 +134,10 @@ def neighbor_max(
     support_unit: Tensor,
     support_features: Tensor | None = None,
     index: Tensor | None = None,
+    support_num: int = 1,
 ) -> Tensor:
-    """Maximum over neighbours of the 3D-GCN response, ``(B, N, W)``.
+    """Maximum over neighbours of the 3D-GCN response, ``(B, N, W)``, or its sum over the
+    supports, ``(B, N, W / support_num)``.
 
     Args:
         directions: ``(B, N, K, 3)`` unit directions from each vertex to its K neighbours.
@@ -137,13 +145,21 @@ def neighbor_max(
         support_features: ``(B, V, W)`` support features of the V vertices the neighbours are
             drawn from (graph convolution), or None (surface convolution: the feature is 1).
         index: ``(B, N, K)`` long, the neighbours' rows of ``support_features`` (with it).
+        support_num: S; with S > 1 (dividing W) the maxima of the support-major columns
+            ``j = s * (W / S) + c`` are summed over s, as both convolutions do, without the
+            ``(B, N, W)`` maxima ever being stored (native kernels) or their gradient expanded.
 
     Returns:
-        ``max_k ReLU(d_k . u_j) * f[index_k, j]`` (or ``max_k ReLU(d_k . u_j)``): the values of
-        the plain computation, with gradients for every floating input.
+        ``max_k ReLU(d_k . u_j) * f[index_k, j]`` (or ``max_k ReLU(d_k . u_j)``), summed over
+        the supports for S > 1: the values of the plain computation, with gradients for every
+        floating input.
     """
     if (support_features is None) != (index is None):
         raise ValueError("neighbor_max needs both support_features and index, or neither")
+    if support_num < 1 or support_unit.shape[1] % support_num:
+        raise ValueError(
+            f"neighbor_max: {support_num} supports do not divide {support_unit.shape[1]} columns"
+        )
     device_type = directions.device.type
     if torch.is_autocast_enabled(device_type):
         # Under autocast (bf16 training) the maximum runs in fp32: the native kernels take
@@ -154,5 +170,6 @@ def neighbor_max(
                 support_unit.float(),
                 None if support_features is None else support_features.float(),
                 index,
+                support_num,
             )
-    return _NeighborMax.apply(directions, support_unit, support_features, index)
+    return _NeighborMax.apply(directions, support_unit, support_features, index, support_num)

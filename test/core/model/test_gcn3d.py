@@ -111,6 +111,23 @@ def test_pool_matches_loop_and_draws_randperm(cloud: torch.Tensor) -> None:
             assert torch.equal(f_pool[b, out_i], expected)
 
 
+def test_pool_gradient_equals_pooling_every_vertex_then_keeping(cloud: torch.Tensor) -> None:
+    """Only the kept vertices are reduced: the same values and feature gradients as the max
+    over every vertex's neighbours followed by the keep."""
+    feats = torch.randn(2, 24, 6, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 6, 6, dtype=torch.float64)
+    torch.manual_seed(9)
+    _, pooled = gcn3d.GraphPool()(cloud, feats)
+    torch.manual_seed(9)
+    keep = torch.randperm(24)[: 24 // 4]
+    index = gcn3d.neighbor_indices(cloud, 4)
+    plain = gcn3d.gather_rows(feats, index).max(dim=2)[0][:, keep, :]
+    assert torch.equal(pooled, plain)
+    (got,) = torch.autograd.grad((pooled * weight).sum(), feats)
+    (want,) = torch.autograd.grad((plain * weight).sum(), feats)
+    assert torch.equal(got, want)
+
+
 def test_gather_rows_matches_indexing() -> None:
     table = torch.arange(2 * 5 * 3, dtype=torch.float32).reshape(2, 5, 3)
     index = torch.tensor([[[0, 4], [1, 1]], [[3, 2], [0, 0]]])

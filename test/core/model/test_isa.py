@@ -104,7 +104,7 @@ def test_every_level_against_the_torch_reference(level, tmp_path):
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-x",
          "test/core/model/test_gcn3d.py", "test/core/model/test_network.py",
          "test/core/model/test_neighbor_max.py", "test/core/model/test_int8.py",
-         "test/core/model/test_batch_norm_relu.py"],
+         "test/core/model/test_batch_norm_relu.py", "test/core/model/test_row_pair_sum.py"],
         env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
     assert " passed" in proc.stdout

@@ -166,3 +166,75 @@ def test_native_argmax_winner_is_the_first_of_equal_values(with_features: bool,
     if index is not None:
         assert feat_won is not None
         assert torch.equal(feat_won, table.gather(0, index.gather(1, arg.long())))
+
+
+def _support_sum(best: torch.Tensor, support_num: int) -> torch.Tensor:
+    batch, count, width = best.shape
+    return best.view(batch, count, support_num, width // support_num).sum(dim=2)
+
+
+@pytest.mark.parametrize("with_features", [True, False])
+def test_support_sum_equals_summing_the_plain_maxima(with_features: bool) -> None:
+    """support_num = S: the maxima summed over the S support-major column groups, gradients
+    included (torch path, float64)."""
+    gen = torch.Generator().manual_seed(11)
+    batch, count, rows, k, support_num, c_num = 2, 7, 9, 4, 3, 5
+    width = support_num * c_num
+    dirs = F.normalize(torch.randn(batch, count, k, 3, generator=gen, dtype=torch.float64), dim=-1)
+    unit = F.normalize(torch.randn(3, width, generator=gen, dtype=torch.float64), dim=0)
+    feats = torch.randn(batch, rows, width, generator=gen, dtype=torch.float64)
+    index = torch.randint(0, rows, (batch, count, k), generator=gen)
+    leaves = [dirs.requires_grad_(True), unit.requires_grad_(True)]
+    if with_features:
+        leaves.append(feats.requires_grad_(True))
+    else:
+        feats, index = None, None
+    ours = neighbor_max(dirs, unit, feats, index, support_num=support_num)
+    ref = _support_sum(_plain(dirs, unit, feats, index), support_num)
+    assert ours.shape == (batch, count, c_num)
+    torch.testing.assert_close(ours, ref, rtol=1e-12, atol=1e-12)
+    weight = torch.randn(batch, count, c_num, generator=gen, dtype=torch.float64)
+    got = torch.autograd.grad((ours * weight).sum(), leaves)
+    want = torch.autograd.grad((ref * weight).sum(), leaves)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("with_features", [True, False])
+# (S, C): vector blocks inside one support (4 x 16, 3 x 32), the network's 7 supports over 64
+# columns (the two threads' column ranges split a support), and 65 columns (tails, a support
+# boundary inside a vector block).
+@pytest.mark.parametrize("supports", [(4, 16), (3, 32), (7, 64), (2, 65)])
+def test_native_support_sum_matches_plain_autograd(with_features: bool,
+                                                   supports: tuple[int, int]) -> None:
+    """fp32 CPU: the native forward sums the supports itself and the backward takes the
+    (R, C) gradient of that sum; both against plain autograd over the summed maxima."""
+    from gpv_pose_core.model.ops.gcn3d_kernels import native_kernels
+
+    if native_kernels() is None:
+        pytest.skip("native kernels unavailable here (no C compiler)")
+    support_num, c_num = supports
+    width = support_num * c_num
+    gen = torch.Generator().manual_seed(width)
+    batch, count, rows, k = 3, 40, 50, 10
+    dirs = F.normalize(torch.randn(batch, count, k, 3, generator=gen), dim=-1)
+    dirs.requires_grad_(True)
+    unit = F.normalize(torch.randn(3, width, generator=gen), dim=0).requires_grad_(True)
+    table = torch.randn(batch, rows, width + 3, generator=gen).requires_grad_(True)
+    feats = table[:, :, 3:] if with_features else None
+    index = torch.randint(0, rows, (batch, count, k), generator=gen) if with_features else None
+    weight = torch.randn(batch, count, c_num, generator=gen)
+    ours = neighbor_max(dirs, unit, feats, index, support_num=support_num)
+    ref = _support_sum(_plain(dirs, unit, feats, index), support_num)
+    torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-5)
+    leaves = [dirs, unit] + ([table] if with_features else [])
+    got = torch.autograd.grad((ours * weight).sum(), leaves)
+    want = torch.autograd.grad((ref * weight).sum(), leaves)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+
+
+def test_support_num_must_divide_the_columns() -> None:
+    dirs, unit, feats, index = _inputs(1, True)
+    with pytest.raises(ValueError, match="supports do not divide"):
+        neighbor_max(dirs, unit, feats, index, support_num=2)

@@ -404,10 +404,10 @@ void gpv_graph_rows(const float *dirs, const int64_t *index, const float *suppor
     }
 }
 
-/* The neighbour maximum per column with its winner, for training (gcn3d_grad): for each row r
-   and column w, best = max_j v_j with v_j = ReLU(d_j . u_w) * support[index_j, w] (or
-   ReLU(d_j . u_w) when index is NULL), the first j reaching it (arg), and the winner's ReLU value
-   and feature (theta_won, feat_won; feat_won unused when index is NULL). */
+/* The neighbour maximum per column with its winner, for training (neighbor_max.py): for each
+   row r and column w, best = max_j v_j with v_j = ReLU(d_j . u_w) * support[index_j, w] (or
+   ReLU(d_j . u_w) when index is NULL), the first j reaching it (arg), and the winner's ReLU
+   value and feature (theta_won, feat_won; feat_won unused when index is NULL). */
 /* Column blocks of the argmax kernels, chosen so that a block's running values stay in
    registers over the neighbour loop: with features four per column (16 columns, one 512-bit
    vector each; 64 columns spilled them and ran ~4x slower), without (the surface convolution)
@@ -641,8 +641,12 @@ static inline void argmax_surface_vec(const float *d, int64_t k, const float *u0
 void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *support,
                          int64_t ld_support, const float *units, float *best, uint8_t *arg,
                          float *theta_won, float *feat_won, int64_t rows, int64_t k,
-                         int64_t width, int threads) {
-    /* k <= 255 (arg is uint8); theta_won / feat_won may be NULL (not written). */
+                         int64_t width, int64_t s_num, int threads) {
+    /* k <= 255 (arg is uint8); theta_won / feat_won may be NULL (not written). With s_num > 1
+       (dividing width), best is (rows, width / s_num): the sum over the s_num supports of the
+       support-major columns s * (width / s_num) + c, in order of s (the graph and surface
+       convolutions' sum), from a row of maxima that never leaves the thread's stack. */
+    const int64_t c_num = s_num > 1 ? width / s_num : width;
     const float *u0 = units, *u1 = units + width, *u2 = units + 2 * width;
     const int64_t wb = index ? GPV_AB : GPV_WB;
     const int64_t blocked = width - width % wb;
@@ -657,27 +661,29 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
         const float *d = dirs + r * k * 3;
         const int64_t *ix = index ? index + r * k : NULL;
         const int64_t o = r * width;
+        float row_best[s_num > 1 ? width : 1];
+        float *const brow = s_num > 1 ? row_best : best + o;  /* the row's maxima (brow[w]) */
 #ifdef GPV_HAVE_ARGMAX_VEC
         if (ix)
             for (int64_t w0 = 0; w0 < vec_cols; w0 += GPV_AVF)
                 argmax_features_vec(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0,
-                                    u2 + w0, best + o + w0, arg + o + w0,
+                                    u2 + w0, brow + w0, arg + o + w0,
                                     theta_won ? theta_won + o + w0 : NULL,
                                     feat_won ? feat_won + o + w0 : NULL);
         else
             for (int64_t w0 = 0; w0 < vec_cols; w0 += GPV_AVS)
-                argmax_surface_vec(d, k, u0 + w0, u1 + w0, u2 + w0, best + o + w0,
+                argmax_surface_vec(d, k, u0 + w0, u1 + w0, u2 + w0, brow + w0,
                                    arg + o + w0, theta_won ? theta_won + o + w0 : NULL);
 #endif
         if (ix)
             for (int64_t w0 = vec_cols; w0 + GPV_AB <= blocked; w0 += GPV_AB)
                 argmax_block_features(d, ix, k, support + w0, ld_support, u0 + w0, u1 + w0,
-                                      u2 + w0, best + o + w0, arg + o + w0,
+                                      u2 + w0, brow + w0, arg + o + w0,
                                       theta_won ? theta_won + o + w0 : NULL,
                                       feat_won ? feat_won + o + w0 : NULL);
         else
             for (int64_t w0 = vec_cols; w0 + GPV_WB <= blocked; w0 += GPV_WB)
-                argmax_block_surface(d, k, u0 + w0, u1 + w0, u2 + w0, best + o + w0,
+                argmax_block_surface(d, k, u0 + w0, u1 + w0, u2 + w0, brow + w0,
                                      arg + o + w0, theta_won ? theta_won + o + w0 : NULL);
         const int64_t tail = blocked > vec_cols ? blocked : vec_cols;
         for (int64_t w = tail; w < width; ++w) {
@@ -690,16 +696,28 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
                 float p = ix ? t * f : t;
                 if (p > a) { a = p; tw = t; fw = f; ai = j; }
             }
-            best[o + w] = a;
+            brow[w] = a;
             arg[o + w] = (uint8_t)ai;
             if (theta_won) theta_won[o + w] = tw;
             if (feat_won) feat_won[o + w] = fw;
         }
+        if (s_num > 1) {
+            float *out = best + r * c_num;
+            for (int64_t c = 0; c < c_num; ++c) out[c] = row_best[c];
+            for (int64_t q = 1; q < s_num; ++q) {
+                const float *part = row_best + q * c_num;
+                #pragma omp simd
+                for (int64_t c = 0; c < c_num; ++c) out[c] += part[c];
+            }
+        }
     }
 }
 
-/* Backward of gpv_neighbor_argmax for the support directions and features. With
-   g' = g * feat_won (g without features), zeroed where theta_won <= 0 (the ReLU):
+/* Backward of gpv_neighbor_argmax for the support directions and features. The gradient of
+   column w of row r is g[r][w] = grad[r * c_num + w % c_num] (c_num = width: grad is
+   (rows, width); c_num = width / s_num: grad is that of gpv_neighbor_argmax's support sum,
+   (rows, c_num), shared by the s_num columns it summed). With g' = g * feat_won (g without
+   features), zeroed where theta_won <= 0 (the ReLU):
    grad_unit[c][w] += sum_r g'[r][w] * dirs[r][arg[r][w]][c], and (with features)
    grad_features[index[r][arg[r][w]]][w] += g[r][w] * theta_won[r][w]. Each thread owns one
    contiguous column range (whole 16-column blocks) and walks the rows in order over it, so the
@@ -710,12 +728,13 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
 
 /* The winner's direction per column by a permute of the row's k directions (k <= 16: one
    AVX-512 vector, or two AVX2 vectors), instead of the compiler's gathers (measured 3-5x
-   slower); the columns [0, vec) of a block, the rest scalar. */
+   slower); the columns [0, vec) of a segment of n columns (pointers at its first column,
+   g contiguous over it), the rest scalar. */
 #if defined(__AVX512F__)
-static inline int64_t argmax_backward_sums_vec(const float *grad, const float *d,
+static inline int64_t argmax_backward_sums_vec(const float *g_in, const float *d,
                                                const uint8_t *arg, const float *theta_won,
-                                               const float *feat_won, int64_t o, int64_t k,
-                                               int64_t n, float *a0, float *a1, float *a2) {
+                                               const float *feat_won, int64_t k, int64_t n,
+                                               float *a0, float *a1, float *a2) {
     if (k > 16) return 0;
     const __m512 zero = _mm512_setzero_ps();
     const __m512i by3 = _mm512_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33, 36, 39,
@@ -726,10 +745,10 @@ static inline int64_t argmax_backward_sums_vec(const float *grad, const float *d
     const __m512 dz = _mm512_mask_i32gather_ps(zero, km, by3, d + 2, 4);
     const int64_t vec = n - n % 16;
     for (int64_t w = 0; w < vec; w += 16) {
-        const __m512i j = _mm512_cvtepu8_epi32(_mm_loadu_si128((const __m128i *)(arg + o + w)));
-        __m512 g = _mm512_loadu_ps(grad + o + w);
-        if (feat_won) g = _mm512_mul_ps(g, _mm512_loadu_ps(feat_won + o + w));
-        const __mmask16 pos = _mm512_cmp_ps_mask(_mm512_loadu_ps(theta_won + o + w), zero,
+        const __m512i j = _mm512_cvtepu8_epi32(_mm_loadu_si128((const __m128i *)(arg + w)));
+        __m512 g = _mm512_loadu_ps(g_in + w);
+        if (feat_won) g = _mm512_mul_ps(g, _mm512_loadu_ps(feat_won + w));
+        const __mmask16 pos = _mm512_cmp_ps_mask(_mm512_loadu_ps(theta_won + w), zero,
                                                  _CMP_GT_OQ);
         g = _mm512_maskz_mov_ps(pos, g);
         _mm512_storeu_ps(a0 + w, _mm512_fmadd_ps(g, _mm512_permutexvar_ps(j, dx),
@@ -749,10 +768,10 @@ static inline __m256 permute16_ps(__m256 lo, __m256 hi, __m256i j) {
     return _mm256_blendv_ps(from_lo, from_hi, upper);
 }
 
-static inline int64_t argmax_backward_sums_vec(const float *grad, const float *d,
+static inline int64_t argmax_backward_sums_vec(const float *g_in, const float *d,
                                                const uint8_t *arg, const float *theta_won,
-                                               const float *feat_won, int64_t o, int64_t k,
-                                               int64_t n, float *a0, float *a1, float *a2) {
+                                               const float *feat_won, int64_t k, int64_t n,
+                                               float *a0, float *a1, float *a2) {
     if (k > 16) return 0;
     float c[3][16];
     for (int q = 0; q < 16; ++q) {
@@ -767,10 +786,10 @@ static inline int64_t argmax_backward_sums_vec(const float *grad, const float *d
     const __m256 zero = _mm256_setzero_ps();
     const int64_t vec = n - n % 8;
     for (int64_t w = 0; w < vec; w += 8) {
-        const __m256i j = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)(arg + o + w)));
-        __m256 g = _mm256_loadu_ps(grad + o + w);
-        if (feat_won) g = _mm256_mul_ps(g, _mm256_loadu_ps(feat_won + o + w));
-        g = _mm256_and_ps(g, _mm256_cmp_ps(_mm256_loadu_ps(theta_won + o + w), zero,
+        const __m256i j = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)(arg + w)));
+        __m256 g = _mm256_loadu_ps(g_in + w);
+        if (feat_won) g = _mm256_mul_ps(g, _mm256_loadu_ps(feat_won + w));
+        g = _mm256_and_ps(g, _mm256_cmp_ps(_mm256_loadu_ps(theta_won + w), zero,
                                            _CMP_GT_OQ));
         _mm256_storeu_ps(a0 + w, _mm256_fmadd_ps(g, permute16_ps(x0, x1, j),
                                                  _mm256_loadu_ps(a0 + w)));
@@ -783,22 +802,20 @@ static inline int64_t argmax_backward_sums_vec(const float *grad, const float *d
 }
 #endif
 
-static inline void argmax_backward_sums(const float *grad, const float *dirs,
-                                        const uint8_t *arg, const float *theta_won,
-                                        const float *feat_won, int64_t r, int64_t k,
-                                        int64_t width, int64_t w0, int64_t n, float *a0,
-                                        float *a1, float *a2) {
-    const int64_t o = r * width + w0;
-    const float *d = dirs + r * k * 3;
+/* One row's segment of n columns: g, arg, theta_won, feat_won point at its first column. */
+static inline void argmax_backward_sums(const float *g, const float *d, const uint8_t *arg,
+                                        const float *theta_won, const float *feat_won,
+                                        int64_t k, int64_t n, float *a0, float *a1,
+                                        float *a2) {
     int64_t done = 0;
 #if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
-    done = argmax_backward_sums_vec(grad, d, arg, theta_won, feat_won, o, k, n, a0, a1, a2);
+    done = argmax_backward_sums_vec(g, d, arg, theta_won, feat_won, k, n, a0, a1, a2);
 #endif
     if (feat_won) {
         #pragma omp simd
         for (int64_t w = done; w < n; ++w) {
-            const int64_t j = arg[o + w];
-            const float gt = theta_won[o + w] > 0.0f ? grad[o + w] * feat_won[o + w] : 0.0f;
+            const int64_t j = arg[w];
+            const float gt = theta_won[w] > 0.0f ? g[w] * feat_won[w] : 0.0f;
             a0[w] += gt * d[3 * j];
             a1[w] += gt * d[3 * j + 1];
             a2[w] += gt * d[3 * j + 2];
@@ -806,8 +823,8 @@ static inline void argmax_backward_sums(const float *grad, const float *dirs,
     } else {
         #pragma omp simd
         for (int64_t w = done; w < n; ++w) {
-            const int64_t j = arg[o + w];
-            const float gt = theta_won[o + w] > 0.0f ? grad[o + w] : 0.0f;
+            const int64_t j = arg[w];
+            const float gt = theta_won[w] > 0.0f ? g[w] : 0.0f;
             a0[w] += gt * d[3 * j];
             a1[w] += gt * d[3 * j + 1];
             a2[w] += gt * d[3 * j + 2];
@@ -819,7 +836,7 @@ void gpv_neighbor_argmax_backward(const float *grad, const float *dirs, const in
                                   const uint8_t *arg, const float *theta_won,
                                   const float *feat_won, float *grad_unit,
                                   float *grad_features, int64_t rows, int64_t k,
-                                  int64_t width, int threads) {
+                                  int64_t width, int64_t c_num, int threads) {
     const int64_t blocks = (width + 15) / 16;
     #pragma omp parallel num_threads(threads)
     {
@@ -840,14 +857,25 @@ void gpv_neighbor_argmax_backward(const float *grad, const float *dirs, const in
                 const int64_t r1 = r0 + GPV_NB_ROWS < rows ? r0 + GPV_NB_ROWS : rows;
                 for (int64_t w = 0; w < n; ++w) { a0[w] = 0.0f; a1[w] = 0.0f; a2[w] = 0.0f; }
                 for (int64_t r = r0; r < r1; ++r) {
-                    argmax_backward_sums(grad, dirs, arg, theta_won, feat_won, r, k, width,
-                                         w0, n, a0, a1, a2);
-                    if (grad_features) {
-                        const int64_t o = r * width + w0;
-                        const int64_t *ix = index + r * k;
-                        float *gf = grad_features + w0;
-                        for (int64_t w = 0; w < n; ++w)
-                            gf[ix[arg[o + w]] * width + w] += grad[o + w] * theta_won[o + w];
+                    const int64_t o = r * width;
+                    const float *d = dirs + r * k * 3;
+                    /* Segments of the range that stay inside one c_num-column span, over which
+                       the row's gradient is contiguous. */
+                    for (int64_t a = w0; a < w1;) {
+                        const int64_t span_end = (a / c_num + 1) * c_num;
+                        const int64_t b = span_end < w1 ? span_end : w1;
+                        const float *g = grad + r * c_num + a % c_num;
+                        argmax_backward_sums(g, d, arg + o + a, theta_won + o + a,
+                                             feat_won ? feat_won + o + a : NULL, k, b - a,
+                                             a0 + (a - w0), a1 + (a - w0), a2 + (a - w0));
+                        if (grad_features) {
+                            const int64_t *ix = index + r * k;
+                            const uint8_t *aw = arg + o;
+                            for (int64_t w = a; w < b; ++w)
+                                grad_features[ix[aw[w]] * width + w] +=
+                                    g[w - a] * theta_won[o + w];
+                        }
+                        a = b;
                     }
                 }
                 for (int64_t w = 0; w < n; ++w) { s0[w] += a0[w]; s1[w] += a1[w]; s2[w] += a2[w]; }
@@ -1727,6 +1755,48 @@ void gpv_bn_relu_grad_input(const float *g, const float *x, const float *scale,
             const float v = xr[j] * scale[j] + shift[j];
             const float mg = v > 0.0f ? gr[j] * scale[j] : 0.0f;
             o[j] = mg + (k1[j] + k2[j] * (xr[j] - centre[j]));
+        }
+    }
+}
+
+/* out[r] = table[rows[r, 0]] + table[rows[r, 1]], rows of c values (indices checked by the
+   caller). */
+void gpv_row_pair_sum(const float *table, const int64_t *rows, float *out, int64_t n,
+                      int64_t c, int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < n; ++r) {
+        const float *a = table + rows[2 * r] * c, *b = table + rows[2 * r + 1] * c;
+        float *o = out + r * c;
+        #pragma omp simd
+        for (int64_t j = 0; j < c; ++j) o[j] = a[j] + b[j];
+    }
+}
+
+/* The gradient of gpv_row_pair_sum for the table: gtable[rows[r, i]] += grad[r] for every r
+   in order, i = 0 then 1, into a zeroed gtable (table_rows x c). Each thread owns one
+   contiguous range of columns (multiples of 16), so there is no race and the sums do not
+   depend on the thread count. */
+void gpv_row_pair_sum_backward(const float *grad, const int64_t *rows, int64_t n, int64_t c,
+                               float *gtable, int threads) {
+    const int64_t chunks = (c + 15) / 16;
+    #pragma omp parallel num_threads(threads)
+    {
+#ifdef _OPENMP
+        const int64_t t = omp_get_thread_num(), nt = omp_get_num_threads();
+#else
+        const int64_t t = 0, nt = 1;
+#endif
+        const int64_t lo = chunks * t / nt * 16, hi_raw = chunks * (t + 1) / nt * 16;
+        const int64_t hi = hi_raw < c ? hi_raw : c;
+        if (lo < hi) {
+            for (int64_t r = 0; r < n; ++r) {
+                const float *g = grad + r * c;
+                float *a = gtable + rows[2 * r] * c, *b = gtable + rows[2 * r + 1] * c;
+                #pragma omp simd
+                for (int64_t j = lo; j < hi; ++j) a[j] += g[j];
+                #pragma omp simd
+                for (int64_t j = lo; j < hi; ++j) b[j] += g[j];
+            }
         }
     }
 }
