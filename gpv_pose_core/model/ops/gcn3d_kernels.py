@@ -1211,7 +1211,9 @@ def neighbor_argmax_backward(
     rows, width = arg.shape
     c_num = grad.shape[1]
     if grad.shape[0] != rows or width % c_num:
-        raise ValueError(f"neighbor_argmax_backward: grad {tuple(grad.shape)} for arg {tuple(arg.shape)}")
+        raise ValueError(
+            f"neighbor_argmax_backward: grad {tuple(grad.shape)} for arg {tuple(arg.shape)}"
+        )
     k = directions.shape[1]
     grad = grad.contiguous()
     grad_unit = torch.zeros(3, width, dtype=torch.float32)
