@@ -149,28 +149,47 @@ def factored_first_layer(
     passes are saved backward. The same sums as the convolution over the concatenated
     feature, in another order (float rounding), at about a third of the multiply-adds.
     """
-    weight = conv.weight[:, :, 0]  # (Cout, Cin)
+    weight = conv.weight.flatten(1)  # (Cout, Cin)
     batch, count, _ = enc.f0.shape
     out_channels = weight.shape[0]
-    per_object = weight[:, 1280:FEATURE_CHANNELS].t().index_select(0, category_index.long())
+    # One split (its backward writes the weight gradient once) rather than five slices (each
+    # slice's backward zero-fills a full-size gradient and adds it up).
+    w_f01, w_f23, w_f4, w_one_hot, w_centred = weight.split(
+        [256, 512, 512, FEATURE_CHANNELS - 1280, weight.shape[1] - FEATURE_CHANNELS], dim=1
+    )
+    per_object = w_one_hot.t().index_select(0, category_index.long())
     if conv.bias is not None:
         per_object = per_object + conv.bias  # (B, Cout)
-    level_1 = torch.cat([enc.f2, enc.f3], dim=2) @ weight[:, 256:768].t()  # (B, N1, Cout)
-    level_2 = enc.f4 @ weight[:, 768:1280].t() + per_object.unsqueeze(1)  # (B, N2, Cout)
+    level_1 = _level_1_features(enc) @ w_f23.t()  # (B, N1, Cout)
+    level_2 = enc.f4 @ w_f4.t() + per_object.unsqueeze(1)  # (B, N2, Cout)
     table = torch.cat([level_1.reshape(-1, out_channels), level_2.reshape(-1, out_channels)])
     out = row_pair_sum(table, _coarse_rows(enc))  # (B * N, Cout)
-    per_point = [enc.f0, enc.f1]
-    w_point = weight[:, :256]
-    if centred is not None:
-        per_point.append(centred)
-        w_point = torch.cat([w_point, weight[:, FEATURE_CHANNELS:]], dim=1)
-    out = out.addmm_(torch.cat(per_point, dim=2).reshape(batch * count, -1), w_point.t())
-    return out.view(batch, count, out_channels)
+    if centred is None:
+        return out.addmm_(_point_rows(enc), w_f01.t()).view(batch, count, out_channels)
+    rows = torch.cat([enc.f0, enc.f1, centred], dim=2).reshape(batch * count, -1)
+    w_point = torch.cat([w_f01, w_centred], dim=1)
+    return out.addmm_(rows, w_point.t()).view(batch, count, out_channels)
+
+
+def _point_rows(enc: EncoderFeatures) -> Tensor:
+    """``(B * N, 256)``: f0 and f1 side by side, one row per point."""
+    if enc.point_rows is not None:
+        return enc.point_rows
+    return torch.cat([enc.f0, enc.f1], dim=2).reshape(-1, 256)
+
+
+def _level_1_features(enc: EncoderFeatures) -> Tensor:
+    """``(B, N1, 512)``: f2 and f3 side by side."""
+    if enc.level_1 is not None:
+        return enc.level_1
+    return torch.cat([enc.f2, enc.f3], dim=2)
 
 
 def _coarse_rows(enc: EncoderFeatures) -> Tensor:
     """``(B * N, 2)`` rows of each point's level-1 and level-2 vertex in the table
     ``[level_1 (B * N1 rows); level_2 (B * N2 rows)]`` of ``factored_first_layer``."""
+    if enc.coarse_rows is not None:
+        return enc.coarse_rows
     batch, count = enc.nearest_1.shape
     v1, v2 = enc.f2.shape[1], enc.f4.shape[1]
     offsets = torch.arange(batch, device=enc.nearest_1.device).view(batch, 1)
@@ -193,6 +212,11 @@ class EncoderFeatures(NamedTuple):
     f4: Tensor  # (B, N2, 512) at pooled level 2
     nearest_1: Tensor  # (B, N) index of each point's nearest level-1 vertex
     nearest_2: Tensor  # (B, N) index of each point's nearest level-2 vertex
+    # The four heads' first layers (``factored_first_layer``) share these, made once by
+    # ``FaceRecon.encode`` (None: each layer makes its own).
+    point_rows: Tensor | None = None  # (B * N, 256) f0 | f1
+    level_1: Tensor | None = None  # (B, N1, 512) f2 | f3
+    coarse_rows: Tensor | None = None  # (B * N, 2) long, see _coarse_rows
 
 
 class FaceRecon(nn.Module):
@@ -264,7 +288,7 @@ class FaceRecon(nn.Module):
         v2, p2 = self.pool_2(v1, f3)
         index = gcn3d.neighbor_indices(v2, min(self.neighbor_num, v2.shape[1] // 8))
         f4 = self.conv_4(index, v2, p2)
-        return EncoderFeatures(
+        enc = EncoderFeatures(
             f0=f0,
             f1=f1,
             f2=f2,
@@ -272,6 +296,10 @@ class FaceRecon(nn.Module):
             f4=f4,
             nearest_1=gcn3d.nearest_indices(points, v1),
             nearest_2=gcn3d.nearest_indices(points, v2),
+        )
+        return enc._replace(
+            point_rows=_point_rows(enc), level_1=_level_1_features(enc),
+            coarse_rows=_coarse_rows(enc),
         )
 
     @staticmethod
@@ -316,14 +344,15 @@ class FaceRecon(nn.Module):
         h = _pointwise_layers(self.conv1d_block, first.reshape(batch * count, -1), start=1)
         recon = _pointwise_layers(self.recon_head, h)
         face_conv = _first_conv(self.face_head)
-        weight = face_conv.weight[:, :, 0]  # (512, 512 + 256 + 3): global, h, points
+        # (512, 512 | 256 + 3): the global feature's columns, then h's and the points'
+        w_global, w_point = face_conv.weight.flatten(1).split([512, 256 + 3], dim=1)
         global_feat = enc.f4.max(dim=1)[0]  # (B, 512)
-        per_object = global_feat @ weight[:, :512].t()
+        per_object = global_feat @ w_global.t()
         if face_conv.bias is not None:
             per_object = per_object + face_conv.bias
         # per-object rows, then the per-point product accumulated onto them in place
         face_first = per_object.repeat_interleave(count, dim=0).addmm_(
-            torch.cat([h, points.reshape(batch * count, 3)], dim=1), weight[:, 512:].t()
+            torch.cat([h, points.reshape(batch * count, 3)], dim=1), w_point.t()
         )
         face = _pointwise_layers(self.face_head, face_first, start=1)
         return recon.view(batch, count, 3), face.view(batch, count, -1)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gc
 import math
 import os
 import sys
@@ -488,6 +489,9 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
         _prune_checkpoints(out / "checkpoints", config.keep_checkpoints)
         return ckpt
 
+    # Everything made so far (torch, the model, the sample cache) lives for the whole run:
+    # frozen, the collections the steps' allocations trigger no longer walk it (~1 % of a step).
+    gc.freeze()
     try:
         for batch in loader:
             if step >= end_step:
