@@ -84,7 +84,11 @@ LEVELS: tuple[IsaLevel, ...] = (
 _BY_NAME = {level.name: level for level in LEVELS}
 
 #: Flags of every build (OpenMP, C11, position-independent).
-COMMON_FLAGS = ("-O3", "-std=c11", "-fPIC", "-fopenmp")
+#: ``-fno-trapping-math``: floating-point operations raise no signals here, so gcc may compute
+#: both sides of a select and vectorise it; without it, a select feeding an addition kept
+#: ``gpv_bn_relu_grad_input`` scalar below AVX-512 (no masks): 3.6x slower on AVX2. It
+#: changes no value (no reassociation, rounding and NaN rules as before).
+COMMON_FLAGS = ("-O3", "-std=c11", "-fPIC", "-fopenmp", "-fno-trapping-math")
 
 
 def source_tag(source: bytes) -> str:
