@@ -83,36 +83,6 @@ def test_needs_features_and_index_together() -> None:
         neighbor_max(dirs, unit, feats, None)
 
 
-@pytest.mark.parametrize("with_features", [True, False])
-# 5: scalar columns only; 64: whole vector blocks with and without features (AVX-512 and
-# AVX2); 96: the AVX2 surface block, AVX-512 blocks plus 16-column blocks; 130: blocks + tail.
-@pytest.mark.parametrize("width", [5, 64, 96, 130])
-def test_native_fp32_path_matches_plain_autograd(with_features: bool, width: int) -> None:
-    """fp32 CPU runs the native forward (uint8 winners) and backward kernels."""
-    from gpv_pose_core.model.ops.gcn3d_kernels import native_kernels
-
-    if native_kernels() is None:
-        pytest.skip("native kernels unavailable here (no C compiler); the torch path is tested")
-    gen = torch.Generator().manual_seed(width)
-    batch, count, rows, k = 3, 40, 50, 10
-    dirs = F.normalize(torch.randn(batch, count, k, 3, generator=gen), dim=-1)
-    dirs.requires_grad_(True)
-    unit = F.normalize(torch.randn(3, width, generator=gen), dim=0).requires_grad_(True)
-    table = torch.randn(batch, rows, width + 3, generator=gen).requires_grad_(True)
-    # A column slice, as GraphConv passes it (row stride != width).
-    feats = table[:, :, 3:] if with_features else None
-    index = torch.randint(0, rows, (batch, count, k), generator=gen) if with_features else None
-    weight = torch.randn(batch, count, width, generator=gen)
-    ours = neighbor_max(dirs, unit, feats, index)
-    ref = _plain(dirs, unit, feats, index)
-    torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-6)
-    leaves = [dirs, unit] + ([table] if with_features else [])
-    got = torch.autograd.grad((ours * weight).sum(), leaves)
-    want = torch.autograd.grad((ref * weight).sum(), leaves)
-    for g, w in zip(got, want, strict=True):
-        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
-
-
 def test_under_autocast_the_maximum_runs_in_fp32() -> None:
     """bf16 training (autocast): bf16 support features come in, the maximum is taken in fp32
     (the value of the plain fp32 computation on those features) and gradients reach them."""
@@ -201,18 +171,23 @@ def test_support_sum_equals_summing_the_plain_maxima(with_features: bool) -> Non
 
 
 @pytest.mark.parametrize("with_features", [True, False])
-# (S, C): vector blocks inside one support (4 x 16, 3 x 32), the network's 7 supports over 64
-# columns (the two threads' column ranges split a support), and 65 columns (tails, a support
-# boundary inside a vector block).
-@pytest.mark.parametrize("supports", [(4, 16), (3, 32), (7, 64), (2, 65)])
-def test_native_support_sum_matches_plain_autograd(with_features: bool,
-                                                   supports: tuple[int, int]) -> None:
-    """fp32 CPU: the native forward sums the supports itself and the backward takes the
-    (R, C) gradient of that sum; both against plain autograd over the summed maxima."""
+# (S, C), one support (S = 1): 5 scalar columns only; 64 whole vector blocks with and without
+# features (AVX-512 and AVX2); 96 the AVX2 surface block, AVX-512 blocks plus 16-column
+# blocks; 130 blocks + tail. Summed supports: vector blocks inside one support (4 x 16,
+# 3 x 32), the network's 7 supports over 64 columns (the two threads' column ranges split a
+# support), and 65 columns (tails, a support boundary inside a vector block).
+@pytest.mark.parametrize(
+    "supports", [(1, 5), (1, 64), (1, 96), (1, 130), (4, 16), (3, 32), (7, 64), (2, 65)]
+)
+def test_native_fp32_path_matches_plain_autograd(with_features: bool,
+                                                 supports: tuple[int, int]) -> None:
+    """fp32 CPU runs the native forward (uint8 winners; with S > 1 it sums the supports
+    itself) and backward kernels (taking the (R, C) gradient of that sum); both against plain
+    autograd over the (summed) maxima."""
     from gpv_pose_core.model.ops.gcn3d_kernels import native_kernels
 
     if native_kernels() is None:
-        pytest.skip("native kernels unavailable here (no C compiler)")
+        pytest.skip("native kernels unavailable here (no C compiler); the torch path is tested")
     support_num, c_num = supports
     width = support_num * c_num
     gen = torch.Generator().manual_seed(width)
@@ -221,6 +196,7 @@ def test_native_support_sum_matches_plain_autograd(with_features: bool,
     dirs.requires_grad_(True)
     unit = F.normalize(torch.randn(3, width, generator=gen), dim=0).requires_grad_(True)
     table = torch.randn(batch, rows, width + 3, generator=gen).requires_grad_(True)
+    # A column slice, as GraphConv passes it (row stride != width).
     feats = table[:, :, 3:] if with_features else None
     index = torch.randint(0, rows, (batch, count, k), generator=gen) if with_features else None
     weight = torch.randn(batch, count, c_num, generator=gen)

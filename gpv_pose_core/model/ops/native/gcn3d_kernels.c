@@ -713,6 +713,20 @@ void gpv_neighbor_argmax(const float *dirs, const int64_t *index, const float *s
     }
 }
 
+/* This thread's share [*lo, *hi) of c columns inside a parallel region: whole 16-column
+   blocks, contiguous, in thread order (the last one may end in a partial block). */
+static inline void thread_columns(int64_t c, int64_t *lo, int64_t *hi) {
+#ifdef _OPENMP
+    const int64_t t = omp_get_thread_num(), nt = omp_get_num_threads();
+#else
+    const int64_t t = 0, nt = 1;
+#endif
+    const int64_t blocks = (c + 15) / 16;
+    const int64_t end = 16 * (blocks * (t + 1) / nt);
+    *lo = 16 * (blocks * t / nt);
+    *hi = end < c ? end : c;
+}
+
 /* Backward of gpv_neighbor_argmax for the support directions and features. The gradient of
    column w of row r is g[r][w] = grad[r * c_num + w % c_num] (c_num = width: grad is
    (rows, width); c_num = width / s_num: grad is that of gpv_neighbor_argmax's support sum,
@@ -837,17 +851,10 @@ void gpv_neighbor_argmax_backward(const float *grad, const float *dirs, const in
                                   const float *feat_won, float *grad_unit,
                                   float *grad_features, int64_t rows, int64_t k,
                                   int64_t width, int64_t c_num, int threads) {
-    const int64_t blocks = (width + 15) / 16;
     #pragma omp parallel num_threads(threads)
     {
-#ifdef _OPENMP
-        const int64_t tid = omp_get_thread_num(), nt = omp_get_num_threads();
-#else
-        const int64_t tid = 0, nt = 1;
-#endif
-        const int64_t w0 = 16 * (blocks * tid / nt);
-        const int64_t w1 = 16 * (blocks * (tid + 1) / nt) < width
-                               ? 16 * (blocks * (tid + 1) / nt) : width;
+        int64_t w0, w1;
+        thread_columns(width, &w0, &w1);
         const int64_t n = w1 - w0;
         if (n > 0) {
             double s0[n], s1[n], s2[n];  /* sums over all rows: double */
@@ -1778,16 +1785,10 @@ void gpv_row_pair_sum(const float *table, const int64_t *rows, float *out, int64
    depend on the thread count. */
 void gpv_row_pair_sum_backward(const float *grad, const int64_t *rows, int64_t n, int64_t c,
                                float *gtable, int threads) {
-    const int64_t chunks = (c + 15) / 16;
     #pragma omp parallel num_threads(threads)
     {
-#ifdef _OPENMP
-        const int64_t t = omp_get_thread_num(), nt = omp_get_num_threads();
-#else
-        const int64_t t = 0, nt = 1;
-#endif
-        const int64_t lo = chunks * t / nt * 16, hi_raw = chunks * (t + 1) / nt * 16;
-        const int64_t hi = hi_raw < c ? hi_raw : c;
+        int64_t lo, hi;
+        thread_columns(c, &lo, &hi);
         if (lo < hi) {
             for (int64_t r = 0; r < n; ++r) {
                 const float *g = grad + r * c;
