@@ -27,13 +27,17 @@ equals training k, resuming and training k more.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import gc
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -170,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
 
     keep_freed_memory()  # large activations: reuse freed heap instead of fresh mmap pages
     try:
-        result = train(config, resume=resume, progress=not args.no_progress)
+        with _sigterm_as_interrupt():
+            result = train(config, resume=resume, progress=not args.no_progress)
     except (TrainError, ValueError, OSError) as err:
         print(f"gpv-pose train: {err}", file=sys.stderr)
         return 1
@@ -178,6 +183,28 @@ def run(args: argparse.Namespace) -> int:
           f"{result.steps_per_second:.3f} steps/s; loss {result.first_loss:.4f} -> "
           f"{result.last_loss:.4f}; model {result.checkpoint}")
     return 0
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While training from the command line, SIGTERM (``kill``, ``docker stop``, a batch
+    scheduler's time limit) stops the run as Ctrl-C does: with a checkpoint of the last finished
+    step, to continue with ``--resume``. Background jobs of a non-interactive shell ignore
+    SIGINT, so this is their one graceful stop. Not under torchrun (WORLD_SIZE > 1): there the
+    launcher stops every rank at once and rank 0 alone saves."""
+    if (int(os.environ.get("WORLD_SIZE", "1")) > 1
+            or threading.current_thread() is not threading.main_thread()):
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 # --------------------------------------------------------------------------------------------

@@ -466,3 +466,49 @@ def test_resume_at_1028_points_from_the_command_line_is_exact(tmp_path):
     # a flag that contradicts the saved settings is refused, naming it
     assert run(parser.parse_args(["--out", str(tmp_path / "split"), "--resume",
                                   "--num-points", "256", "--no-progress"])) == 1
+
+
+def test_sigterm_stops_the_cli_run_with_a_checkpoint_to_resume(tmp_path):
+    """``kill`` (SIGTERM) during ``gpv-pose train``: it saves the last finished step and exits
+    cleanly, and ``--resume`` continues from that step. Started as a background job of a
+    non-interactive shell would be (SIGINT ignored), where SIGTERM is the only graceful stop."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    _dataset(tmp_path / "data")
+    run_dir = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "gpv_pose_ros.cli", "train",
+        "--data", str(tmp_path / "data"), "--out", str(run_dir), "--steps", "30",
+        "--batch-size", "2", "--num-points", "128", "--threads", "1", "--no-progress",
+        "--log-every", "1", "--checkpoint-every", "1000",
+        "--set", "cache_points=128", "--set", "min_points=20",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    log = run_dir / "train_log.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.exists() and len(log.read_text().splitlines()) >= 3:  # header + 2 steps
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[1][-2000:]
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    assert "interrupted; saving step" in err
+    state = torch.load(run_dir / "train_state.pt", weights_only=False)
+    stopped = int(state["step"])
+    assert 2 <= stopped < 30
+    assert f"finished at step {stopped};" in out
+    # --resume continues from there to the end of the schedule
+    cont = subprocess.run([sys.executable, "-m", "gpv_pose_ros.cli", "train", "--out",
+                           str(run_dir), "--resume", "--no-progress"],
+                          capture_output=True, text=True, timeout=240)
+    assert cont.returncode == 0, cont.stderr[-2000:]
+    assert "finished at step 30;" in cont.stdout
+    with open(log) as f:
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert steps == list(range(1, 31))
