@@ -190,8 +190,9 @@ def _sigterm_as_interrupt() -> Iterator[None]:
     """While training from the command line, SIGTERM (``kill``, ``docker stop``, a batch
     scheduler's time limit) stops the run as Ctrl-C does: with a checkpoint of the last finished
     step, to continue with ``--resume``. Background jobs of a non-interactive shell ignore
-    SIGINT, so this is their one graceful stop. Not under torchrun (WORLD_SIZE > 1): there the
-    launcher stops every rank at once and rank 0 alone saves."""
+    SIGINT, so this is their one graceful stop. Not under torchrun (WORLD_SIZE > 1): its
+    launcher signals the ranks itself, and one rank stopping on its own would leave the others
+    waiting for it."""
     if (int(os.environ.get("WORLD_SIZE", "1")) > 1
             or threading.current_thread() is not threading.main_thread()):
         yield
