@@ -499,7 +499,7 @@ def test_sigterm_stops_the_cli_run_with_a_checkpoint_to_resume(tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err[-2000:]
     assert "interrupted; saving step" in err
-    state = torch.load(run_dir / "train_state.pt", weights_only=False)
+    state = torch.load(run_dir / "train_state.pt", weights_only=True)
     stopped = int(state["step"])
     assert 2 <= stopped < 30
     assert f"finished at step {stopped};" in out
