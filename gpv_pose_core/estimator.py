@@ -14,9 +14,12 @@ coordinates to camera coordinates (column vectors), ``translation`` is the objec
 metres, ``size`` the full box extents along the object's x, y, z in metres.
 
 All valid objects of a frame go through ``network.forward_pose`` as one batch under
-``torch.inference_mode()``. Per-object problems (empty or tiny mask, no valid depth, unknown
-category) skip that object with a reason (``FrameResult.skipped``); frame-level problems raise
-:class:`EstimatorInputError`.
+``torch.inference_mode()``. With ``samples = S > 1`` each object's points are drawn S times
+independently (the batch has S clouds per object) and its S estimates are averaged
+(:func:`gpv_pose_core.geometry.average_pose_samples`): S times the network's work per object,
+for steadier poses (the NOCS metrics per S: README). Per-object problems (empty or tiny mask,
+no valid depth, unknown category) skip that object with a reason (``FrameResult.skipped``);
+frame-level problems raise :class:`EstimatorInputError`.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -44,7 +47,12 @@ import torch
 from torch import Tensor
 
 from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
-from gpv_pose_core.geometry import recover_pose, symmetric_y_only
+from gpv_pose_core.geometry import (
+    PoseFields,
+    average_pose_samples,
+    recover_pose,
+    symmetric_y_only,
+)
 from gpv_pose_core.model.checkpoints import (
     load_network,
     read_metadata,
@@ -63,11 +71,12 @@ from gpv_pose_core.sampling import (
     DEFAULT_MIN_POINTS,
     DEFAULT_NUM_POINTS,
     DEFAULT_OUTLIER_MAD_FACTOR,
+    MAX_SAMPLES,
     SamplingError,
     category_outlier_band_m,
     depth_to_metres,
     label_pixel_groups,
-    sample_points_from_pixels,
+    sample_point_sets_from_pixels,
     validate_intrinsics,
 )
 
@@ -176,15 +185,6 @@ class PoseBatch(NamedTuple):
     conf_x: np.ndarray
 
 
-class _FloatPose(NamedTuple):
-    rot_y: Tensor
-    rot_x: Tensor
-    conf_y: Tensor
-    conf_x: Tensor
-    translation: Tensor
-    size_residual: Tensor
-
-
 def resolve_precision(
     precision: str, device: torch.device
 ) -> Literal["fp32", "bf16", "int8"]:
@@ -240,6 +240,9 @@ class PoseEstimator:
             ``category_outlier_band_m(category_id, outlier_min_band_m)`` (1.25 x its category's
             mean box diagonal, at least ``outlier_min_band_m``).
         num_threads: if given, ``torch.set_num_threads(num_threads)`` (a process-wide setting).
+        samples: point draws per object in :meth:`estimate_frame`, 1..``MAX_SAMPLES``; above 1
+            the draws' estimates are averaged (module docstring), at ``samples`` times the
+            network's work.
     """
 
     def __init__(
@@ -256,6 +259,7 @@ class PoseEstimator:
         outlier_mad_factor: float | None = DEFAULT_OUTLIER_MAD_FACTOR,
         outlier_min_band_m: float = CATEGORY_BAND_FLOOR_M,
         num_threads: int | None = None,
+        samples: int = 1,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -268,6 +272,11 @@ class PoseEstimator:
             raise EstimatorInputError(f"min_points must be >= 1, got {min_points}")
         if max_objects is not None and max_objects < 1:
             raise EstimatorInputError(f"max_objects must be >= 1 or None, got {max_objects}")
+        if isinstance(samples, bool) or not isinstance(samples, int) or not (
+            1 <= samples <= MAX_SAMPLES
+        ):
+            raise EstimatorInputError(
+                f"samples must be an int in 1..{MAX_SAMPLES}, got {samples!r}")
         if seed is not None and (not isinstance(seed, int) or seed < 0):
             raise EstimatorInputError(f"seed must be a non-negative int or None, got {seed!r}")
         if num_threads is not None:
@@ -299,6 +308,7 @@ class PoseEstimator:
         self.num_points = int(num_points)
         self.min_points = int(min_points)
         self.max_objects = max_objects
+        self.samples = samples
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -360,7 +370,9 @@ class PoseEstimator:
                 stack.enter_context(torch.autocast(self.device.type, dtype=torch.bfloat16))
             yield
 
-    def _run(self, points: Tensor, category_index: Tensor) -> PoseBatch:
+    def _run(self, points: Tensor, category_index: Tensor, samples: int = 1) -> PoseBatch:
+        """Poses of ``points (B * samples, N, 3)``, each object's ``samples`` clouds one after
+        another (``category_index`` one per cloud), averaged per object when ``samples > 1``."""
         options: dict[str, Any] = {}
         if self._native_precision:
             options["precision"] = self.precision
@@ -370,7 +382,7 @@ class PoseEstimator:
         with self._network_context():
             output = self._forward_pose(points, category_index, **options)
         with torch.inference_mode():
-            pose = _FloatPose(
+            pose = PoseFields(
                 output.rot_y.float(),
                 output.rot_x.float(),
                 output.conf_y.float(),
@@ -378,17 +390,21 @@ class PoseEstimator:
                 output.translation.float(),
                 output.size_residual.float(),
             )
-            recovered = recover_pose(
-                pose, category_index, self._mean_sizes_m, symmetric_y_only(category_index)
-            )
+            y_only = symmetric_y_only(category_index)
+            recovered = recover_pose(pose, category_index, self._mean_sizes_m, y_only)
+            conf_y, conf_x = pose.conf_y, pose.conf_x
+            if samples > 1:
+                recovered = average_pose_samples(recovered, samples, y_only[::samples])
+                conf_y = conf_y.view(-1, samples).mean(dim=1)
+                conf_x = conf_x.view(-1, samples).mean(dim=1)
             arrays = [
                 t.to("cpu", torch.float64).numpy()
                 for t in (
                     recovered.rotation,
                     recovered.translation,
                     recovered.size,
-                    pose.conf_y,
-                    pose.conf_x,
+                    conf_y,
+                    conf_x,
                 )
             ]
         return PoseBatch(*arrays)
@@ -547,12 +563,13 @@ class PoseEstimator:
         accepted: list[tuple[int, int, int]] = []
         for label, category_id, pixel_index in candidates:
             try:
-                points, count = sample_points_from_pixels(
+                points, count = sample_point_sets_from_pixels(
                     depth_flat,
                     pixel_index,
                     width,
                     K_arr,
                     num_points=self.num_points,
+                    sets=self.samples,
                     min_points=self.min_points,
                     rng=self._object_rng(label),
                     min_depth_m=self.min_depth_m,
@@ -569,9 +586,10 @@ class PoseEstimator:
 
         poses: list[ObjectPose] = []
         if accepted:
-            points_t = torch.from_numpy(np.stack(points_list)).to(self.device)
+            # (objects * samples, N, 3): each object's draws one after another
+            points_t = torch.from_numpy(np.concatenate(points_list)).to(self.device)
             index_t = torch.tensor([c - 1 for _, c, _ in accepted], device=self.device)
-            batch = self._run(points_t, index_t)
+            batch = self._run(points_t, index_t.repeat_interleave(self.samples), self.samples)
             for i, (label, category_id, count) in enumerate(accepted):
                 poses.append(
                     ObjectPose(

@@ -41,7 +41,9 @@ from gpv_pose_core.categories import CATEGORIES
 
 __all__ = [
     "GeometryError",
+    "PoseFields",
     "RecoveredPose",
+    "average_pose_samples",
     "calibrate_axes",
     "calibrate_rotation",
     "rotation_from_axes_y_first",
@@ -72,6 +74,17 @@ class _PoseFields(Protocol):
     def translation(self) -> Tensor: ...
     @property
     def size_residual(self) -> Tensor: ...
+
+
+class PoseFields(NamedTuple):
+    """The network's pose fields as plain tensors (shapes and units as ``PoseOutput``)."""
+
+    rot_y: Tensor
+    rot_x: Tensor
+    conf_y: Tensor
+    conf_x: Tensor
+    translation: Tensor
+    size_residual: Tensor
 
 
 class RecoveredPose(NamedTuple):
@@ -304,3 +317,60 @@ def recover_pose(
     # clamp to MIN_SIZE_M (the network is then far off; the size shows it, NaN stays NaN).
     size = torch.clamp(size, min=MIN_SIZE_M)
     return RecoveredPose(rotation=rotation, translation=translation, size=size)
+
+
+
+def average_pose_samples(pose: RecoveredPose, samples: int, y_only: Tensor) -> RecoveredPose:
+    """One pose per object from ``samples`` recovered estimates of each (independent draws).
+
+    The batch holds each object's estimates one after another (rows ``i * samples`` to
+    ``(i + 1) * samples - 1`` are object ``i``'s). Per object, the rotation is the chordal L2
+    mean of the estimates' rotations (the rotation nearest, in the Frobenius norm, to their
+    mean matrix; SVD, determinant kept +1). For a ``y_only`` object (rotationally symmetric
+    about y, whose x axis is arbitrary) it is built from the mean of the estimates' unit y axes
+    instead, with the first estimate's x axis made perpendicular to it; a mean y shorter than
+    1e-6 (estimates pointing opposite ways) keeps the first estimate's rotation. Translation
+    (metres) and size (metres) are plain means.
+
+    Args:
+        pose: :class:`RecoveredPose` with a leading batch of ``B * samples``.
+        samples: estimates per object, >= 1 (1 returns ``pose`` unchanged).
+        y_only: ``(B,)`` bool, per object.
+
+    Returns:
+        :class:`RecoveredPose` with a leading batch of ``B``.
+
+    Raises:
+        GeometryError: ``samples`` below 1 or not dividing the batch, or ``y_only`` not ``(B,)``.
+    """
+    rows = pose.rotation.shape[0]
+    if samples < 1 or rows % samples:
+        raise GeometryError(f"samples must be >= 1 and divide the batch of {rows}, got {samples}")
+    count = rows // samples
+    y_only = torch.as_tensor(y_only, device=pose.rotation.device).bool()
+    if y_only.shape != (count,):
+        raise GeometryError(f"y_only must be ({count},), got {tuple(y_only.shape)}")
+    if samples == 1:
+        return pose
+    rotations = pose.rotation.view(count, samples, 3, 3)
+    u, _, vh = torch.linalg.svd(rotations.mean(dim=1))
+    flip = torch.ones(count, 3, dtype=u.dtype, device=u.device)
+    flip[:, 2] = torch.sign(torch.linalg.det(u @ vh))
+    chordal = u @ (flip.unsqueeze(-1) * vh)
+    # y_only: mean y axis, the first estimate's x made perpendicular to it
+    first = rotations[:, 0]
+    y_mean = rotations[..., 1].mean(dim=1)
+    y_norm = torch.linalg.vector_norm(y_mean, dim=-1, keepdim=True)
+    y_axis = y_mean / y_norm.clamp_min(_PARALLEL_EPS)
+    x_axis = first[..., 0] - (first[..., 0] * y_axis).sum(-1, keepdim=True) * y_axis
+    x_norm = torch.linalg.vector_norm(x_axis, dim=-1, keepdim=True)
+    x_axis = x_axis / x_norm.clamp_min(_PARALLEL_EPS)
+    about_y = torch.stack([x_axis, y_axis, torch.linalg.cross(x_axis, y_axis)], dim=-1)
+    usable = ((y_norm > _PARALLEL_EPS) & (x_norm > _PARALLEL_EPS)).view(count, 1, 1)
+    about_y = torch.where(usable, about_y, first)
+    rotation = torch.where(y_only.view(count, 1, 1), about_y, chordal)
+    return RecoveredPose(
+        rotation=rotation,
+        translation=pose.translation.view(count, samples, 3).mean(dim=1),
+        size=pose.size.view(count, samples, 3).mean(dim=1),
+    )

@@ -25,7 +25,8 @@ Pipeline of :func:`sample_object_points` (all vectorised, numpy only):
 3. refuse (:class:`SamplingError`) when fewer than ``min_points`` points remain;
 4. return exactly ``num_points`` points drawn uniformly: without replacement when enough points
    exist; otherwise every point once plus uniform draws with replacement for the remainder,
-   shuffled.
+   shuffled. :func:`sample_point_sets_from_pixels` makes several such draws of one object,
+   independently (the estimator's ``samples``); its first draw is the single draw's.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ __all__ = [
     "DEFAULT_OUTLIER_MIN_BAND_M",
     "CATEGORY_BAND_FACTOR",
     "CATEGORY_BAND_FLOOR_M",
+    "MAX_SAMPLES",
     "category_outlier_band_m",
     "validate_intrinsics",
     "depth_to_metres",
@@ -52,6 +54,7 @@ __all__ = [
     "label_pixel_groups",
     "remove_depth_outliers",
     "sample_object_points",
+    "sample_point_sets_from_pixels",
     "sample_points_from_pixels",
 ]
 
@@ -66,6 +69,8 @@ DEFAULT_OUTLIER_MIN_BAND_M = 0.66
 CATEGORY_BAND_FACTOR = 1.25
 #: ... but never below this many metres.
 CATEGORY_BAND_FLOOR_M = 0.15
+#: Most point draws per object (the estimator's and node's ``samples``).
+MAX_SAMPLES = 16
 _MAD_TO_SIGMA = 1.4826
 _STAT_SAMPLES = 2048
 
@@ -258,8 +263,47 @@ def sample_points_from_pixels(
         ``(points, valid_count)``: ``(num_points, 3)`` float32 camera-frame points in metres and
         how many distinct valid points (after outlier removal) they were drawn from.
     """
+    sets, count = sample_point_sets_from_pixels(
+        depth_m_flat, pixel_index, width, K, num_points=num_points, sets=1,
+        min_points=min_points, rng=rng, min_depth_m=min_depth_m, max_depth_m=max_depth_m,
+        outlier_mad_factor=outlier_mad_factor, outlier_min_band_m=outlier_min_band_m,
+    )
+    return sets[0], count
+
+
+def sample_point_sets_from_pixels(
+    depth_m_flat: np.ndarray,
+    pixel_index: np.ndarray,
+    width: int,
+    K: np.ndarray,
+    num_points: int = DEFAULT_NUM_POINTS,
+    sets: int = 1,
+    min_points: int = DEFAULT_MIN_POINTS,
+    rng: np.random.Generator | None = None,
+    min_depth_m: float = DEFAULT_MIN_DEPTH_M,
+    max_depth_m: float = DEFAULT_MAX_DEPTH_M,
+    outlier_mad_factor: float | None = DEFAULT_OUTLIER_MAD_FACTOR,
+    outlier_min_band_m: float = DEFAULT_OUTLIER_MIN_BAND_M,
+) -> tuple[np.ndarray, int]:
+    """``sets`` independent draws of :func:`sample_points_from_pixels` from one object's pixels.
+
+    The valid pixels and the outlier rule are worked out once; each draw then takes
+    ``num_points`` of the kept points as step 4 of the module docstring, one after another from
+    ``rng`` (so the first draw is the one ``sample_points_from_pixels`` makes with the same
+    generator).
+
+    Returns:
+        ``(points, valid_count)``: ``(sets, num_points, 3)`` float32 camera-frame points in
+        metres and how many distinct valid points they were drawn from.
+
+    Raises:
+        SamplingError: ``num_points`` or ``sets`` below 1, an empty mask, or fewer than
+        ``min_points`` valid points.
+    """
     if num_points < 1:
         raise SamplingError(f"num_points must be >= 1, got {num_points}")
+    if sets < 1:
+        raise SamplingError(f"sets must be >= 1, got {sets}")
     if pixel_index.size == 0:
         raise SamplingError("the mask is empty (no pixel carries this label)")
     z_all = depth_m_flat[pixel_index]
@@ -286,18 +330,20 @@ def sample_points_from_pixels(
         )
     if rng is None:
         rng = np.random.default_rng()
-    if count >= num_points:
-        choice = rng.choice(count, size=num_points, replace=False)
-    else:
-        extra = rng.integers(0, count, size=num_points - count)
-        choice = np.concatenate((np.arange(count), extra))
-    # Raster order of the drawn pixels: neighbouring points then sit near each other in
-    # memory, which makes the network's neighbour gathers cache-friendly (measured: the
-    # 1028-point level-0 graph convolution 1.4x faster than on shuffled points). The set of
-    # points is the same; the network's pooling draw picks uniformly either way.
-    choice = np.sort(choice)
-    points = backproject_pixels(depth_m_flat, index_valid[choice], width, K)
-    return np.ascontiguousarray(points, dtype=np.float32), count
+    choices = []
+    for _ in range(sets):
+        if count >= num_points:
+            choice = rng.choice(count, size=num_points, replace=False)
+        else:
+            extra = rng.integers(0, count, size=num_points - count)
+            choice = np.concatenate((np.arange(count), extra))
+        # Raster order of the drawn pixels: neighbouring points then sit near each other in
+        # memory, which makes the network's neighbour gathers cache-friendly (measured: the
+        # 1028-point level-0 graph convolution 1.4x faster than on shuffled points). The set
+        # of points is the same; the network's pooling draw picks uniformly either way.
+        choices.append(np.sort(choice))
+    points = backproject_pixels(depth_m_flat, index_valid[np.concatenate(choices)], width, K)
+    return np.ascontiguousarray(points, dtype=np.float32).reshape(sets, num_points, 3), count
 
 
 def sample_object_points(

@@ -43,6 +43,7 @@ from torch import Tensor, nn
 from gpv_pose_core.model import hardware
 from gpv_pose_core.model.network import GPVNet, PoseOutput
 from gpv_pose_core.model.ops import gcn3d_kernels
+from gpv_pose_core.sampling import MAX_SAMPLES
 
 __all__ = [
     "BenchError",
@@ -133,6 +134,7 @@ class BenchReport:
     bf16_supported: bool
     native_kernels: str
     isa: str = ""
+    samples: int = 1
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -294,6 +296,7 @@ def run_bench(
     scene_seed: int = 0,
     log: Any = None,
     num_points: int | None = None,
+    samples: int = 1,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -312,6 +315,8 @@ def run_bench(
         log: a text stream for progress lines (None: quiet).
         num_points: points per object; None = the checkpoint's training point count (1028
             for random weights and the authors' models).
+        samples: point draws per object, their poses averaged (every variant, the reference
+            too, so the differences compare like with like); objects/s counts objects.
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -324,6 +329,8 @@ def run_bench(
         raise BenchError("iterations and reference iterations must be >= 1, warmup >= 0")
     if not objects or min(objects) < 1:
         raise BenchError(f"object counts must be >= 1, got {objects}")
+    if not 1 <= samples <= MAX_SAMPLES:
+        raise BenchError(f"samples must be 1..{MAX_SAMPLES}, got {samples}")
     if precision not in ("all", "fp32", "bf16", "int8", "auto"):
         raise BenchError(f"precision must be all, fp32, bf16, int8 or auto, got {precision!r}")
     try:
@@ -364,6 +371,7 @@ def run_bench(
         ),
         weights=weights,
         num_points=points_per_object,
+        samples=samples,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -387,6 +395,7 @@ def run_bench(
                 precision=prec,  # type: ignore[arg-type]  # one of fp32 / bf16 / int8
                 seed=seed,
                 num_points=points_per_object,
+                samples=samples,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
@@ -445,7 +454,9 @@ def format_report(report: BenchReport) -> str:
     lines = [
         f"CPU: {report.cpu}",
         f"device: {report.device}; weights: {report.weights}; "
-        f"{report.num_points} points per object; bf16 supported: {report.bf16_supported}; "
+        f"{report.num_points} points per object"
+        + (f" x {report.samples} draws averaged" if report.samples > 1 else "")
+        + f"; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
         f"instruction sets: {report.isa}",
         f"load average (1 min) at start / end: {report.load_average_start} / "
@@ -516,6 +527,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="points per object (default: the checkpoint's training point count; 1028 for "
         "random weights)",
     )
+    parser.add_argument(
+        "--samples", type=int, default=1, metavar="S",
+        help="point draws per object, their poses averaged (S times the network's work; "
+        "default 1)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -539,6 +555,7 @@ def run(args: argparse.Namespace) -> int:
             scene_seed=getattr(args, "scene_seed", 0),
             log=sys.stdout,
             num_points=getattr(args, "num_points", None),
+            samples=getattr(args, "samples", 1),
         )
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)

@@ -380,6 +380,7 @@ def evaluate_dataset(
     max_frames: int | None = None,
     progress: bool = True,
     return_evaluation: bool = False,
+    samples: int = 1,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -391,7 +392,8 @@ def evaluate_dataset(
         split, masks, max_frames, progress: see :func:`predict_dataset`.
         out: where to write the result pickle (None = not written).
         corrected_iou: see ``nocs_metrics``; False reproduces the published protocol.
-        device, precision, seed: passed to ``PoseEstimator.from_checkpoint``.
+        device, precision, seed, samples: passed to ``PoseEstimator.from_checkpoint``
+            (``samples``: point draws per object, their estimates averaged).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -402,7 +404,7 @@ def evaluate_dataset(
         from gpv_pose_core.estimator import PoseEstimator
 
         estimator = PoseEstimator.from_checkpoint(
-            checkpoint, device=device, precision=precision, seed=seed
+            checkpoint, device=device, precision=precision, seed=seed, samples=samples
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress
@@ -454,6 +456,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="with --data: point-sampling seed")
     parser.add_argument(
+        "--samples", type=int, default=1, metavar="S",
+        help="with --data: point draws per object, their poses averaged (S times the network's "
+        "work; default 1)",
+    )
+    parser.add_argument(
         "--max-frames", type=int, default=None, metavar="N", help="with --data: first N images"
     )
     parser.add_argument("--json", metavar="OUT.json", help="write the metrics (percent) as JSON")
@@ -472,6 +479,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.results is not None:
+            if args.samples != 1:
+                print("gpv-pose eval: --samples needs --data, not --results", file=sys.stderr)
+                return 2
             for flag in ("checkpoint", "out", "max_frames"):
                 if getattr(args, flag) is not None:
                     print(f"gpv-pose eval: --{flag.replace('_', '-')} needs --data, not --results",
@@ -494,6 +504,7 @@ def run(args: argparse.Namespace) -> int:
                 max_frames=args.max_frames,
                 progress=not args.no_progress,
                 return_evaluation=True,
+                samples=args.samples,
             )
             print(f"{len(results)} images of {args.data} ({args.split})")
             if args.out:

@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+from gpv_pose_core.sampling import MAX_SAMPLES
 from gpv_pose_ros.node.workers import MAX_WORKERS
 
 __all__ = [
@@ -41,6 +42,7 @@ class NodeParams:
     num_points: int = 0
     min_valid_points: int = 50
     max_objects: int = 0
+    samples: int = 1
     category_id_map: tuple[str, ...] = ()
     label_8bit_mode: str = "category"
     sync_slop_s: float = 0.02
@@ -100,6 +102,8 @@ class NodeParams:
             raise ParameterError(
                 f"num_points={self.num_points!r} must be 0 (as the checkpoint was trained) "
                 "or >= 128")
+        if not 1 <= self.samples <= MAX_SAMPLES:
+            raise ParameterError(f"samples={self.samples!r} must be 1 .. {MAX_SAMPLES}")
         if not 1 <= self.workers <= MAX_WORKERS:
             raise ParameterError(f"workers={self.workers!r} must be 1 .. {MAX_WORKERS}")
         for name, low in (("min_valid_points", 1), ("max_objects", 0),
@@ -125,6 +129,8 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
                   "(1028 for the authors' models); otherwise >= 128",
     "min_valid_points": "objects whose mask has fewer valid depth pixels are skipped (warning)",
     "max_objects": "largest number of objects per frame (largest masks first); 0 = no limit",
+    "samples": "point draws per object whose poses are averaged (1 .. 16): steadier poses for "
+               "samples times the network's work per object (1 = one draw, the fastest)",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
                        "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "

@@ -250,9 +250,12 @@ class _PoseServing(_NodeBase):
         self._sub_labels = sub(Image, "instances", self._on_labels, qos)
         self._serving_subscriptions = [self._sub_depth, self._sub_info, self._sub_labels]
         self._serving = True
+        samples = getattr(self.estimator, "samples", 1)
+        draws = f" ({samples} draws averaged)" if samples > 1 else ""
         self.get_logger().info(
             f"ready: model {self._model_description()}, {self.estimator.num_points} points per "
-            f"object, device {self.estimator.device}, precision {self.estimator.precision}, "
+            f"object{draws}, device {self.estimator.device}, "
+            f"precision {self.estimator.precision}, "
             f"{self.worker_plan.describe()}; listening on {self._sub_depth.topic_name}, "
             f"{self._sub_info.topic_name}, {self._sub_labels.topic_name}"
         )
@@ -288,6 +291,7 @@ class _PoseServing(_NodeBase):
             min_points=p.min_valid_points,
             max_objects=p.max_objects or None,
             seed=None if p.seed < 0 else p.seed,
+            samples=p.samples,
         )
 
     def _model_description(self) -> str:

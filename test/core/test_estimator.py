@@ -23,6 +23,11 @@ from gpv_pose_core.estimator import (  # noqa: E402
 )
 from gpv_pose_core.model.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
 from gpv_pose_core.model.network import GPVNet  # noqa: E402
+from gpv_pose_core.sampling import (  # noqa: E402
+    category_outlier_band_m,
+    label_pixel_groups,
+    sample_point_sets_from_pixels,
+)
 
 HEIGHT, WIDTH = 240, 320
 K = np.array([[295.5, 0.0, 161.3], [0.0, 295.1, 122.1], [0.0, 0.0, 1.0]])
@@ -232,6 +237,9 @@ def test_constructor_errors(fixed_net: GPVNet) -> None:
         PoseEstimator(torch.nn.Linear(2, 2))
     with pytest.raises(EstimatorInputError, match="seed"):
         PoseEstimator(fixed_net, seed=-1)
+    for bad in (0, 17, True, 2.5):
+        with pytest.raises(EstimatorInputError, match="samples must be an int in 1..16"):
+            PoseEstimator(fixed_net, samples=bad)  # type: ignore[arg-type]
 
 
 def test_batch_equals_one_by_one(random_net: GPVNet, scene) -> None:
@@ -432,3 +440,46 @@ def test_warm_up_runs_the_network_and_changes_no_result(random_net: GPVNet, scen
     state = torch.get_rng_state()
     unseeded.warm_up()
     assert torch.equal(torch.get_rng_state(), state)
+
+
+def test_samples_average_the_estimates_of_independent_draws(random_net: GPVNet, scene) -> None:
+    # The frame's poses with samples=3 against an independent computation: the same three
+    # draws per object (sampling module, the estimator's seeding), their nine poses from
+    # estimate_points in one batch (the same pooling draw), averaged with scipy (chordal mean;
+    # the can, symmetric about y, by its mean y axis) and numpy.
+    from scipy.spatial.transform import Rotation
+
+    est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, samples=3)
+    result = est.estimate_frame(scene.depth_m, scene.labels, K)
+    assert [p.instance_label for p in result.poses] == [3001, 4002, 5001]
+    groups = label_pixel_groups(scene.labels)
+    clouds, categories = [], []
+    for pose in result.poses:
+        sets, count = sample_point_sets_from_pixels(
+            scene.depth_m.reshape(-1), groups[pose.instance_label], WIDTH, K, num_points=128,
+            sets=3, rng=np.random.default_rng((7, pose.instance_label)),
+            outlier_min_band_m=category_outlier_band_m(pose.category_id))
+        assert count == pose.num_points
+        clouds.append(sets)
+        categories += [pose.category_id - 1] * 3
+    single = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128)
+    each = single.estimate_points(np.concatenate(clouds), np.array(categories))
+    for i, pose in enumerate(result.poses):
+        rotations = each.rotation[3 * i : 3 * i + 3]
+        if pose.category == "can":
+            y = rotations[:, :, 1].mean(axis=0)
+            y /= np.linalg.norm(y)
+            np.testing.assert_allclose(pose.rotation[:, 1], y, atol=1e-5)
+        else:
+            mean = Rotation.from_matrix(rotations).mean().as_matrix()
+            np.testing.assert_allclose(pose.rotation, mean, atol=1e-5)
+        np.testing.assert_allclose(np.linalg.det(pose.rotation), 1.0, atol=1e-6)
+        np.testing.assert_allclose(pose.translation, each.translation[3 * i : 3 * i + 3].mean(0),
+                                   atol=1e-6)
+        np.testing.assert_allclose(pose.size, each.size[3 * i : 3 * i + 3].mean(0), atol=1e-6)
+        assert pose.conf_y == pytest.approx(each.conf_y[3 * i : 3 * i + 3].mean(), abs=1e-6)
+    # one draw: the estimates of the draws differ, so the average is not just the first
+    first = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128)
+    alone = first.estimate_frame(scene.depth_m, scene.labels, K).poses
+    assert any(np.abs(a.translation - b.translation).max() > 1e-7
+               for a, b in zip(alone, result.poses, strict=True))

@@ -14,6 +14,7 @@ from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
 from gpv_pose_core.geometry import (
     GeometryError,
     RecoveredPose,
+    average_pose_samples,
     calibrate_axes,
     calibrate_rotation,
     recover_pose,
@@ -288,3 +289,58 @@ def test_calibration_reproduces_the_authors_rotation_code() -> None:
     assert 0 < int(y_only.sum()) < len(cases)
     got = calibrate_rotation(rot_y, rot_x, conf_y, conf_x, y_only)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-7)
+
+
+
+def _recovered(rotation: np.ndarray, t: np.ndarray, size: np.ndarray) -> RecoveredPose:
+    return RecoveredPose(torch.as_tensor(rotation), torch.as_tensor(t), torch.as_tensor(size))
+
+
+def test_averaged_rotations_are_the_chordal_mean() -> None:
+    # Three estimates per object around random rotations: the result is scipy's chordal mean
+    # of the three (computed independently); translations and sizes are the means.
+    rng = np.random.default_rng(3)
+    centre = Rotation.random(4, random_state=4)
+    estimates = np.stack([
+        (centre * Rotation.from_rotvec(rng.normal(size=(4, 3)) * 0.3)).as_matrix()
+        for _ in range(3)], axis=1)  # (4, 3, 3, 3)
+    t = rng.normal(size=(4, 3, 3))
+    size = rng.uniform(0.05, 0.3, size=(4, 3, 3))
+    out = average_pose_samples(
+        _recovered(estimates.reshape(12, 3, 3), t.reshape(12, 3), size.reshape(12, 3)),
+        samples=3, y_only=torch.zeros(4, dtype=torch.bool))
+    expected = np.stack([Rotation.from_matrix(e).mean().as_matrix() for e in estimates])
+    np.testing.assert_allclose(out.rotation.numpy(), expected, atol=1e-9)
+    _assert_proper(out.rotation)
+    np.testing.assert_allclose(out.translation.numpy(), t.mean(axis=1), atol=1e-12)
+    np.testing.assert_allclose(out.size.numpy(), size.mean(axis=1), atol=1e-12)
+
+
+def test_symmetric_objects_average_their_y_axes_only() -> None:
+    # Two estimates whose y axes lie +-10 degrees about the true y and whose (arbitrary) x
+    # axes differ by 90 degrees about y: the mean keeps the true y and the first estimate's x.
+    base = Rotation.random(1, random_state=5)
+    tilt = Rotation.from_rotvec([[0.0, 0.0, np.radians(10.0)]])
+    spin = Rotation.from_rotvec([[0.0, np.pi / 2, 0.0]])
+    first = (base * tilt).as_matrix()[0]
+    second = (base * tilt.inv() * spin).as_matrix()[0]
+    out = average_pose_samples(
+        _recovered(np.stack([first, second]), np.zeros((2, 3)), np.ones((2, 3))),
+        samples=2, y_only=torch.tensor([True]))
+    rotation = out.rotation.numpy()[0]
+    np.testing.assert_allclose(rotation[:, 1], base.as_matrix()[0][:, 1], atol=1e-9)
+    x_expected = first[:, 0] - (first[:, 0] @ rotation[:, 1]) * rotation[:, 1]
+    np.testing.assert_allclose(rotation[:, 0], x_expected / np.linalg.norm(x_expected),
+                               atol=1e-9)
+    _assert_proper(out.rotation)
+
+
+def test_averaging_one_sample_changes_nothing_and_checks_its_inputs() -> None:
+    R = Rotation.random(3, random_state=8).as_matrix()
+    pose = _recovered(R, np.zeros((3, 3)), np.ones((3, 3)))
+    assert average_pose_samples(pose, 1, torch.zeros(3, dtype=torch.bool)) is pose
+    for bad in (0, 2):
+        with pytest.raises(GeometryError, match="samples must be >= 1 and divide"):
+            average_pose_samples(pose, bad, torch.zeros(3, dtype=torch.bool))
+    with pytest.raises(GeometryError, match="y_only must be"):
+        average_pose_samples(pose, 3, torch.zeros(3, dtype=torch.bool))

@@ -12,6 +12,8 @@ from gpv_pose_core.sampling import (
     label_pixel_groups,
     remove_depth_outliers,
     sample_object_points,
+    sample_point_sets_from_pixels,
+    sample_points_from_pixels,
     validate_intrinsics,
 )
 
@@ -222,3 +224,41 @@ def test_category_outlier_bands() -> None:
     assert category_outlier_band_m(4, floor_m=0.5) == 0.5
     with pytest.raises(UnknownCategoryError):
         category_outlier_band_m(7)
+
+
+def test_point_sets_are_independent_draws_and_the_first_is_the_single_draw() -> None:
+    depth, mask, K = _plane_scene()
+    flat, index, width = depth.reshape(-1), np.flatnonzero(mask), depth.shape[1]
+    sets, count = sample_point_sets_from_pixels(
+        flat, index, width, K, num_points=256, sets=3, rng=np.random.default_rng(5))
+    single, single_count = sample_points_from_pixels(
+        flat, index, width, K, num_points=256, rng=np.random.default_rng(5))
+    assert sets.shape == (3, 256, 3) and sets.dtype == np.float32
+    assert count == single_count == mask.sum()
+    np.testing.assert_array_equal(sets[0], single)
+    all_points = backproject(depth, mask, K)
+    for draw in sets:
+        assert np.unique(draw, axis=0).shape[0] == 256  # each draw without replacement
+        assert np.all(np.isin(draw[:, 0], all_points[:, 0]))
+    # later draws are new draws, not copies of the first
+    assert not np.array_equal(sets[0], sets[1]) and not np.array_equal(sets[1], sets[2])
+
+
+def test_point_sets_of_a_small_mask_each_keep_every_point() -> None:
+    depth, _, K = _plane_scene()
+    mask = np.zeros(depth.shape, dtype=bool)
+    mask[50:60, 70:80] = True  # 100 pixels, fewer than the 256 drawn
+    sets, count = sample_point_sets_from_pixels(
+        depth.reshape(-1), np.flatnonzero(mask), depth.shape[1], K, num_points=256, sets=2,
+        rng=np.random.default_rng(2))
+    assert count == 100
+    every = np.sort(backproject(depth, mask, K), axis=0)
+    for draw in sets:
+        np.testing.assert_allclose(np.sort(np.unique(draw, axis=0), axis=0), every)
+
+
+def test_point_sets_need_at_least_one_set() -> None:
+    depth, mask, K = _plane_scene()
+    with pytest.raises(SamplingError, match="sets must be >= 1"):
+        sample_point_sets_from_pixels(
+            depth.reshape(-1), np.flatnonzero(mask), depth.shape[1], K, sets=0)

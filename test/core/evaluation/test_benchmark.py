@@ -92,6 +92,8 @@ def test_bench_rejects_bad_options() -> None:
         bench.run_bench(objects=[1], iterations=0)
     with pytest.raises(bench.BenchError):
         bench.run_bench(objects=[1], precision="fp8")
+    with pytest.raises(bench.BenchError, match="samples"):
+        bench.run_bench(objects=[1], samples=0)
 
 
 def test_hardware_flags_follow_proc_cpuinfo() -> None:
@@ -118,3 +120,10 @@ def test_bench_runs_a_checkpoint_at_its_training_point_count(tmp_path: Path) -> 
     report = bench.run_bench([1], iterations=1, warmup=0, precision="fp32", checkpoint=ckpt,
                              include_reference=False, num_points=512)
     assert report.num_points == 512
+    # samples: every object's draws averaged, objects/s counting objects; the report says so
+    report = bench.run_bench([2], iterations=1, warmup=0, precision="fp32", checkpoint=ckpt,
+                             samples=3)
+    assert report.samples == 3 and "x 3 draws averaged" in bench.format_report(report)
+    full, fast = report.scenes[0].variants
+    assert fast.within_tolerance  # the reference averages the same draws
+    assert fast.objects_per_s == pytest.approx(report.scenes[0].objects / (fast.ms_median / 1e3))

@@ -96,6 +96,8 @@ def test_cli_corrected_iou_and_bad_input(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert cli_main(["eval", "--results", str(pkl), "--checkpoint", "x.safetensors"]) == 2
     assert "needs --data" in capsys.readouterr().err
+    assert cli_main(["eval", "--results", str(pkl), "--samples", "3"]) == 2
+    assert "--samples needs --data" in capsys.readouterr().err
 
 
 def test_format_table_rows_and_missing_values():
@@ -308,6 +310,14 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     metrics = json.loads((tmp_path / "m.json").read_text())
     assert set(metrics["mean"]) == TABLE1_KEYS
     assert metrics["mean"] == pytest.approx(evaluate_results(results)["mean"])
+    # --samples 2: the same objects, each pose the average of two draws' (a different answer)
+    out2 = tmp_path / "pred2.pkl"
+    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out2),
+                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
+                     "--samples", "2"]) == 0
+    entry2 = load_results(out2)[0]
+    assert entry2["pred_class_ids"].tolist() == entry["pred_class_ids"].tolist()
+    assert not np.allclose(entry2["pred_RTs"][:, :3, 3], entry["pred_RTs"][:, :3, 3], atol=1e-7)
 
 
 def test_cli_reports_mugs_by_handle_visibility(tmp_path, capsys):

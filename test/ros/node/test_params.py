@@ -52,6 +52,8 @@ def test_category_id_map_parsing():
         ({"label_8bit_mode": "rgb"}, "label_8bit_mode"),
         ({"num_points": 64}, "num_points"),
         ({"max_objects": -1}, "max_objects"),
+        ({"samples": 0}, "samples"),
+        ({"samples": 17}, "samples"),
         ({"sync_slop_s": -0.1}, "sync_slop_s"),
         ({"diagnostics_period_s": 0.0}, "diagnostics_period_s"),
         ({"publish_overlay": 1}, "true or false"),
@@ -77,7 +79,7 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
     params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": {
         "checkpoint": str(checkpoint), "num_points": 128, "min_valid_points": 10,
         "precision": "fp32", "seed": 3, "category_id_map": ["7:1", "6:0"],
-        "sync_slop_s": 0.05, "qos_depth": 3, "diagnostics_period_s": 0.5,
+        "sync_slop_s": 0.05, "qos_depth": 3, "diagnostics_period_s": 0.5, "samples": 2,
     }}}))
     node = rh.NodeProcess(
         params_file=params_file, namespace="robot1",
@@ -91,12 +93,13 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         client.wait_for_node(90.0, node)
         got = client.get_parameters(
             ["checkpoint", "num_points", "category_id_map", "sync_slop_s", "qos_reliability",
-             "qos_depth", "publish_overlay"])
+             "qos_depth", "publish_overlay", "samples"])
         assert got == {
             "checkpoint": str(checkpoint), "num_points": 128, "category_id_map": ["7:1", "6:0"],
             "sync_slop_s": 0.05, "qos_reliability": "best_effort", "qos_depth": 3,
-            "publish_overlay": False,
+            "publish_overlay": False, "samples": 2,
         }
+        assert "128 points per object (2 draws averaged)" in node.log_text()
         # parameters are read once: changing one at run time is refused with a reason
         (result,) = client.set_parameters({"max_objects": 2})
         assert not result.successful and "read-only" in result.reason
