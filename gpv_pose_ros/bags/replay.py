@@ -284,6 +284,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="offline: torch device")
     parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "int8"),
                         help="offline: estimator precision (default auto)")
+    parser.add_argument("--samples", type=int, default=1, metavar="S",
+                        help="offline: point draws per object, their poses averaged (S times "
+                        "the network's work; default 1)")
     parser.add_argument("--slop", type=float, default=0.02,
                         help="offline: sync slop between depth and labels in seconds")
 
@@ -296,7 +299,9 @@ def _make_estimator(args: argparse.Namespace) -> Any:
         path = resolve_checkpoint(args.checkpoint)
     except CheckpointError as err:  # a packaged model this install lacks
         raise CheckpointError(f"{err} with --checkpoint FILE") from None
-    return PoseEstimator.from_checkpoint(path, device=args.device, precision=args.precision)
+    return PoseEstimator.from_checkpoint(
+        path, device=args.device, precision=args.precision, samples=args.samples
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -91,7 +91,7 @@ def _bag_frames(bag):
 def test_offline_replay_json_and_output_bag(small_bag, capsys):
     root, bag, checkpoint = small_bag
     out_json, out_bag = root / "poses.jsonl", root / "out_bag"
-    args = _parse([bag, "--checkpoint", checkpoint, "--precision", "fp32",
+    args = _parse([bag, "--checkpoint", checkpoint, "--precision", "fp32", "--samples", "2",
                    "--json", out_json, "--output", out_bag])
     assert replay.run(args) == 0
     printed = capsys.readouterr().out
