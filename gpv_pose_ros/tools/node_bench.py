@@ -594,13 +594,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the node benchmark (``gpv-pose bench --node``)."""
+    node_params: dict[str, int] = {}
+    if getattr(args, "node_workers", None) is not None:
+        node_params["workers"] = args.node_workers
+    if getattr(args, "samples", 1) != 1:  # bench's --samples: the node's samples parameter
+        node_params["samples"] = args.samples
     try:
         result = run_node_bench(
             duration_s=args.node_duration, rate_hz=args.node_rate, objects=args.node_objects,
             checkpoint=args.node_checkpoint, warmup_s=args.node_warmup,
             log_path=getattr(args, "node_log", None), progress=sys.stderr.isatty(),
-            node_params=(None if getattr(args, "node_workers", None) is None
-                         else {"workers": args.node_workers}),
+            node_params=node_params or None,
         )
     except (NodeProcessError, ValueError, RuntimeError) as err:
         print(f"gpv-pose bench --node: {err}", file=sys.stderr)
