@@ -48,7 +48,6 @@ from torch import Tensor
 
 from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
 from gpv_pose_core.geometry import (
-    PoseFields,
     average_pose_samples,
     recover_pose,
     symmetric_y_only,
@@ -64,6 +63,7 @@ from gpv_pose_core.model.hardware import (
     keep_freed_heap_memory,
 )
 from gpv_pose_core.model.ops import gcn3d_kernels
+from gpv_pose_core.model.outputs import PoseOutput
 from gpv_pose_core.sampling import (
     CATEGORY_BAND_FLOOR_M,
     DEFAULT_MAX_DEPTH_M,
@@ -382,7 +382,7 @@ class PoseEstimator:
         with self._network_context():
             output = self._forward_pose(points, category_index, **options)
         with torch.inference_mode():
-            pose = PoseFields(
+            pose = PoseOutput(
                 output.rot_y.float(),
                 output.rot_x.float(),
                 output.conf_y.float(),

@@ -41,7 +41,6 @@ from gpv_pose_core.categories import CATEGORIES
 
 __all__ = [
     "GeometryError",
-    "PoseFields",
     "RecoveredPose",
     "average_pose_samples",
     "calibrate_axes",
@@ -74,17 +73,6 @@ class _PoseFields(Protocol):
     def translation(self) -> Tensor: ...
     @property
     def size_residual(self) -> Tensor: ...
-
-
-class PoseFields(NamedTuple):
-    """The network's pose fields as plain tensors (shapes and units as ``PoseOutput``)."""
-
-    rot_y: Tensor
-    rot_x: Tensor
-    conf_y: Tensor
-    conf_x: Tensor
-    translation: Tensor
-    size_residual: Tensor
 
 
 class RecoveredPose(NamedTuple):
