@@ -413,8 +413,8 @@ class PoseEstimator:
         """Run one forward on synthetic points so the first real frame pays no start-up cost.
 
         Builds the native kernels (compiling them if no cached build fits), and lets torch and
-        the allocator set up the fast path's buffers, with ``objects`` clouds of ``num_points``
-        points (a mug and a bottle, ~0.6 m ahead, alternating). The caller's random state is
+        the allocator set up the fast path's buffers, with ``objects * samples`` clouds of
+        ``num_points`` points (a mug and a bottle, ~0.6 m ahead, alternating). The caller's random state is
         untouched (the draws happen inside ``torch.random.fork_rng``), so results after it are
         the same as without it.
 
@@ -424,7 +424,7 @@ class PoseEstimator:
         start = time.perf_counter()
         with torch.random.fork_rng(devices=[]):
             generator = torch.Generator().manual_seed(0)
-            count = max(1, int(objects))
+            count = max(1, int(objects)) * self.samples  # the batch a frame of them makes
             points = torch.randn(count, self.num_points, 3, generator=generator) * 0.04
             points[..., 2] += 0.6
             category = torch.tensor([5 if i % 2 == 0 else 0 for i in range(count)])
