@@ -414,9 +414,9 @@ class PoseEstimator:
 
         Builds the native kernels (compiling them if no cached build fits), and lets torch and
         the allocator set up the fast path's buffers, with ``objects * samples`` clouds of
-        ``num_points`` points (a mug and a bottle, ~0.6 m ahead, alternating). The caller's random state is
-        untouched (the draws happen inside ``torch.random.fork_rng``), so results after it are
-        the same as without it.
+        ``num_points`` points (a mug and a bottle, ~0.6 m ahead, alternating). The caller's
+        random state is untouched (the draws happen inside ``torch.random.fork_rng``), so
+        results after it are the same as without it.
 
         Returns:
             Seconds it took.
