@@ -55,7 +55,6 @@ __all__ = [
     "remove_depth_outliers",
     "sample_object_points",
     "sample_point_sets_from_pixels",
-    "sample_points_from_pixels",
 ]
 
 DEFAULT_NUM_POINTS = 1028
@@ -238,39 +237,6 @@ def _depth_inliers(z: np.ndarray, mad_factor: float | None, min_band_m: float) -
     return np.abs(z - median_m) <= band_m
 
 
-def sample_points_from_pixels(
-    depth_m_flat: np.ndarray,
-    pixel_index: np.ndarray,
-    width: int,
-    K: np.ndarray,
-    num_points: int = DEFAULT_NUM_POINTS,
-    min_points: int = DEFAULT_MIN_POINTS,
-    rng: np.random.Generator | None = None,
-    min_depth_m: float = DEFAULT_MIN_DEPTH_M,
-    max_depth_m: float = DEFAULT_MAX_DEPTH_M,
-    outlier_mad_factor: float | None = DEFAULT_OUTLIER_MAD_FACTOR,
-    outlier_min_band_m: float = DEFAULT_OUTLIER_MIN_BAND_M,
-) -> tuple[np.ndarray, int]:
-    """:func:`sample_object_points` for an object given as flat pixel indices (the fast path).
-
-    Args:
-        depth_m_flat: ``(H * W,)`` depth in metres.
-        pixel_index: ``(M,)`` flat indices ``v * width + u`` of the object's pixels.
-        width: image width in pixels.
-        The rest as :func:`sample_object_points`.
-
-    Returns:
-        ``(points, valid_count)``: ``(num_points, 3)`` float32 camera-frame points in metres and
-        how many distinct valid points (after outlier removal) they were drawn from.
-    """
-    sets, count = sample_point_sets_from_pixels(
-        depth_m_flat, pixel_index, width, K, num_points=num_points, sets=1,
-        min_points=min_points, rng=rng, min_depth_m=min_depth_m, max_depth_m=max_depth_m,
-        outlier_mad_factor=outlier_mad_factor, outlier_min_band_m=outlier_min_band_m,
-    )
-    return sets[0], count
-
-
 def sample_point_sets_from_pixels(
     depth_m_flat: np.ndarray,
     pixel_index: np.ndarray,
@@ -285,12 +251,20 @@ def sample_point_sets_from_pixels(
     outlier_mad_factor: float | None = DEFAULT_OUTLIER_MAD_FACTOR,
     outlier_min_band_m: float = DEFAULT_OUTLIER_MIN_BAND_M,
 ) -> tuple[np.ndarray, int]:
-    """``sets`` independent draws of :func:`sample_points_from_pixels` from one object's pixels.
+    """``sets`` independent draws of :func:`sample_object_points` for an object given as flat
+    pixel indices (the estimator's path).
 
     The valid pixels and the outlier rule are worked out once; each draw then takes
     ``num_points`` of the kept points as step 4 of the module docstring, one after another from
-    ``rng`` (so the first draw is the one ``sample_points_from_pixels`` makes with the same
+    ``rng`` (so the first draw is the one ``sample_object_points`` makes with the same
     generator).
+
+    Args:
+        depth_m_flat: ``(H * W,)`` depth in metres.
+        pixel_index: ``(M,)`` flat indices ``v * width + u`` of the object's pixels.
+        width: image width in pixels.
+        sets: independent draws, >= 1.
+        The rest as :func:`sample_object_points`.
 
     Returns:
         ``(points, valid_count)``: ``(sets, num_points, 3)`` float32 camera-frame points in
@@ -382,12 +356,13 @@ def sample_object_points(
         raise SamplingError(
             f"depth and mask must be 2-D images of one shape, got {depth_m.shape} and {mask.shape}"
         )
-    points, _ = sample_points_from_pixels(
+    points, _ = sample_point_sets_from_pixels(
         depth_m.reshape(-1),
         np.flatnonzero(mask),
         depth_m.shape[1],
         K,
         num_points=num_points,
+        sets=1,
         min_points=min_points,
         rng=rng,
         min_depth_m=min_depth_m,
@@ -395,7 +370,7 @@ def sample_object_points(
         outlier_mad_factor=outlier_mad_factor,
         outlier_min_band_m=outlier_min_band_m,
     )
-    return points
+    return points[0]
 
 
 def label_pixel_groups(labels: np.ndarray) -> dict[int, np.ndarray]:

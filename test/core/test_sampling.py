@@ -13,7 +13,6 @@ from gpv_pose_core.sampling import (
     remove_depth_outliers,
     sample_object_points,
     sample_point_sets_from_pixels,
-    sample_points_from_pixels,
     validate_intrinsics,
 )
 
@@ -226,15 +225,14 @@ def test_category_outlier_bands() -> None:
         category_outlier_band_m(7)
 
 
-def test_point_sets_are_independent_draws_and_the_first_is_the_single_draw() -> None:
+def test_point_sets_are_independent_draws_and_the_first_is_sample_object_points() -> None:
     depth, mask, K = _plane_scene()
     flat, index, width = depth.reshape(-1), np.flatnonzero(mask), depth.shape[1]
     sets, count = sample_point_sets_from_pixels(
         flat, index, width, K, num_points=256, sets=3, rng=np.random.default_rng(5))
-    single, single_count = sample_points_from_pixels(
-        flat, index, width, K, num_points=256, rng=np.random.default_rng(5))
+    single = sample_object_points(depth, mask, K, num_points=256, rng=np.random.default_rng(5))
     assert sets.shape == (3, 256, 3) and sets.dtype == np.float32
-    assert count == single_count == mask.sum()
+    assert count == mask.sum()
     np.testing.assert_array_equal(sets[0], single)
     all_points = backproject(depth, mask, K)
     for draw in sets:
