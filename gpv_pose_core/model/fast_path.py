@@ -78,6 +78,11 @@ __all__ = ["fast_pose"]
 # The torch CPU matmul has no bf16-in / fp32-out form, so its bf16 products stay rounded (the
 # graph convolutions use the native AMX products where available, see below).
 # The 256-wide tail layers, the heads' outputs and the rotation normalisation are fp32.
+# ``precision="int8"`` runs every large product on the native u8 x s8 kernels with exact int32
+# sums: the graph convolutions' ``X @ W`` (``_I8_CONVS``), the heads' level-1 and level-2
+# first-layer terms, and both per-point head layers with their max (``gcn3d_kernels.i8_heads``);
+# activations are quantised per row and frame (no calibration data), weights per column. kNN,
+# directions, the neighbour maxima and sums, and the tail layers stay fp32.
 
 _HEAD_WIDTH = 1024
 #: int8: reorder the heads' rows by their nearest pooled vertices (see ``fast_pose``).
@@ -100,6 +105,16 @@ _HEAD_ROWS_PER_CHUNK_BF16 = 2048
 #: final rotation bf16 vs fp32 (symmetric rule) on 300 training objects: largest 0.39 deg, mean
 #: 0.023 (conv_4-only torch bf16: 0.58 / 0.014); on another 150: 0.64 vs 3.79 deg largest.
 _BF16_CONVS = frozenset({3})
+#: Graph convolutions whose ``X @ W`` runs in int8 at ``precision="int8"`` (7-bit rows with a
+#: scale per row, int8 weights with a scale per column, exact int32 sums; the neighbour
+#: products, maxima and sums stay fp32), and whether the level-2 first-layer term ``f4 W4``
+#: does (``f4`` is signed: rows around an offset, ``gcn3d_kernels.i8_matmul_signed``).
+#: Measured on an AMD EPYC (Zen 3, AVX2 only, 2 threads, 5 objects, both packaged models):
+#: all four and the level-2 term took the frame from 44.4 to 39.5 ms at 256 points and from
+#: 138 to 125 ms at 1028 (medians, one process alternating), every NOCS mean of both test
+#: splits staying within 0.5 of fp32 (docs/performance.md).
+_I8_CONVS = frozenset({0, 1, 2, 3})
+_I8_LEVEL2_TERM = True
 _LOW_CONV = 6  # index of conv_1's weights in _FastWeights.low
 
 
@@ -137,9 +152,14 @@ class _FastWeights(NamedTuple):
     # int8: the heads' first layer on [f0 f1] and each head's second layer, per-column int8
     i8_w01: gcn3d_kernels.I8Weights | None = None
     i8_w2: gcn3d_kernels.I8Heads | None = None
-    # int8: the heads' level-1 term on [f2 f3] (post-ReLU, so 7-bit unsigned rows); the
-    # level-2 term's f4 has no ReLU (signed) and stays fp32
+    # int8: the heads' level-1 term on [f2 f3] (post-ReLU, so 7-bit unsigned rows)
     i8_w23: gcn3d_kernels.I8Weights | None = None
+    # int8: conv_1..4's X @ W for those in _I8_CONVS (None for the others; every graph
+    # convolution's input is post-ReLU, so 7-bit unsigned rows)
+    i8_conv: tuple[gcn3d_kernels.I8Weights | None, ...] | None = None
+    # int8: the level-2 term's W4 on f4 (signed rows around an offset) and its column offsets
+    i8_w4: gcn3d_kernels.I8Weights | None = None
+    i8_w4_offsets: Tensor | None = None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -198,6 +218,7 @@ def _build_fast_weights(
         w3, b3 = _fold(h.conv3, h.bn3)
         w4h, b4h = _fold(h.conv4, None)
         heads.append(_FoldedHead(w2, b2, w2.t().contiguous(), w3, b3, w4h, b4h))
+    i8_w4 = gcn3d_kernels.i8_quantize_weights(w4) if int8 and _I8_LEVEL2_TERM else None
     low_copies = None
     amx_conv = None
     amx_heads = None
@@ -250,6 +271,11 @@ def _build_fast_weights(
         i8_w2=gcn3d_kernels.i8_stack_heads(
             tuple(gcn3d_kernels.i8_quantize_weights(hd.w2) for hd in heads)) if int8 else None,
         i8_w23=gcn3d_kernels.i8_quantize_weights(w23) if int8 else None,
+        i8_conv=tuple(
+            gcn3d_kernels.i8_quantize_weights(c.weights) if i in _I8_CONVS else None
+            for i, c in enumerate(convs)) if int8 else None,
+        i8_w4=i8_w4,
+        i8_w4_offsets=None if i8_w4 is None else gcn3d_kernels.i8_column_offsets(i8_w4),
     )
 
 
@@ -277,7 +303,8 @@ def _graph_conv(
 
     The product ``X @ W`` runs in fp32, or at bf16 on AMX tiles (``fw.amx_conv``: bf16 inputs,
     fp32 sums and result); without those, bf16 weights (``fw.low``, conv_4 only) give a torch
-    bf16 product with a bf16 result. The neighbour products, maxima and sums stay fp32.
+    bf16 product with a bf16 result; at int8 (``fw.i8_conv``) 7-bit rows times int8 weights
+    with int32 sums. The neighbour products, maxima and sums stay fp32.
     """
     out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
     if fw.amx_conv is None and fw.low is not None and i in _BF16_CONVS:
@@ -293,8 +320,11 @@ def _graph_conv(
     # The product without its bias (addmm would first copy the broadcast bias into the whole
     # (R, (S + 1) * C) output); the support rows take their bias as they are read.
     bias = fw.conv_b[i]
+    i8_weights = None if fw.i8_conv is None else fw.i8_conv[i]
     if fw.amx_conv is not None:
         y = gcn3d_kernels.amx_mm(features, fw.amx_conv[i])
+    elif i8_weights is not None:
+        y = gcn3d_kernels.i8_matmul(*gcn3d_kernels.i8_quantize_rows(features), i8_weights)
     else:
         y = torch.mm(features, fw.conv_w[i])
     act = gcn3d_kernels.graph_rows(
@@ -498,7 +528,10 @@ def fast_pose(
         a1 = gcn3d_kernels.i8_matmul(*gcn3d_kernels.i8_quantize_rows(x23), fw.i8_w23)
     else:
         a1 = x23 @ w23  # (B * N1, 3072)
-    if w4.dtype == torch.bfloat16:
+    if int8 and fw.i8_w4 is not None and fw.i8_w4_offsets is not None:
+        a2 = gcn3d_kernels.i8_matmul_signed(
+            *gcn3d_kernels.i8_quantize_signed_rows(f4), fw.i8_w4, fw.i8_w4_offsets)
+    elif w4.dtype == torch.bfloat16:
         a2 = (f4.to(torch.bfloat16) @ w4).float()
     else:
         a2 = f4 @ w4

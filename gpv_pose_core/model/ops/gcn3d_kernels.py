@@ -50,6 +50,10 @@ __all__ = [
     "gather_add_relu_f32",
     "i8_heads",
     "i8_matmul",
+    "i8_matmul_signed",
+    "i8_column_offsets",
+    "i8_quantize_signed_rows",
+    "I8_SIGNED_OFFSET",
     "i8_quantize_rows",
     "i8_quantize_weights",
     "i8_stack_heads",
@@ -574,6 +578,41 @@ def i8_quantize_rows(x: Tensor) -> tuple[Tensor, Tensor]:
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
     q = torch.round(x / scale[:, None]).clamp_(0, _I8_ACT_MAX).to(torch.uint8)
     return q, scale
+
+
+#: Rows of either sign are stored as 7-bit unsigned values around this offset (1..127), so
+#: the unsigned-by-signed products of the native kernels take them too.
+I8_SIGNED_OFFSET = 64
+_I8_SIGNED_MAX = 63.0
+
+
+def i8_quantize_signed_rows(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Rows ``x (M, K)`` fp32 of either sign as 7-bit unsigned integers around
+    ``I8_SIGNED_OFFSET`` with one scale per row (its largest magnitude / 63; 1 for an all-zero
+    row): ``(q (M, K) uint8 = round(x / scale) + 64, in 1..127, scale (M,) fp32)``."""
+    if x.dim() != 2 or x.dtype != torch.float32:
+        raise ValueError(
+            f"i8_quantize_signed_rows: need (M, K) fp32, got {tuple(x.shape)} {x.dtype}")
+    scale = x.abs().amax(dim=1) / _I8_SIGNED_MAX
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    q = torch.round(x / scale[:, None]).clamp_(-_I8_SIGNED_MAX, _I8_SIGNED_MAX)
+    return q.add_(I8_SIGNED_OFFSET).to(torch.uint8), scale
+
+
+def i8_column_offsets(w: I8Weights) -> Tensor:
+    """``(N,)`` fp32: ``I8_SIGNED_OFFSET * sum_k q[k, n] * scale[n]``, the term the offset of
+    ``i8_quantize_signed_rows`` adds to each column of a product (times the row's scale);
+    computed once per weight matrix for ``i8_matmul_signed``."""
+    return (w.q.to(torch.int64).sum(dim=0).double() * I8_SIGNED_OFFSET * w.scale.double()).float()
+
+
+def i8_matmul_signed(xq: Tensor, sx: Tensor, w: I8Weights, offsets: Tensor) -> Tensor:
+    """``x @ W`` ``(M, N)`` fp32 for ``i8_quantize_signed_rows`` rows: ``i8_matmul`` of the
+    offset rows (exact integer sums) minus ``sx[:, None] * offsets`` (``i8_column_offsets``)."""
+    if offsets.shape != (w.q.shape[1],):
+        raise ValueError(f"i8_matmul_signed: offsets {tuple(offsets.shape)} for weights "
+                         f"{tuple(w.q.shape)}")
+    return i8_matmul(xq, sx, w).addr_(sx.float(), offsets, alpha=-1)
 
 
 def _i8_heads_reference(

@@ -38,6 +38,42 @@ def test_row_quantisation_is_seven_bit_and_round_half_even():
     np.testing.assert_array_equal(q[2].numpy(), [127, 0, 2, 0])  # 0.5 -> 0, 1.5 -> 2
 
 
+def test_signed_row_quantisation_is_seven_bit_around_the_offset():
+    x = torch.tensor([[0.0, -1.2, 2.0, 0.5], [0.0, 0.0, 0.0, 0.0], [-6.3, 0.05, -0.15, 6.3]])
+    q, s = k.i8_quantize_signed_rows(x)
+    assert q.dtype == torch.uint8 and k.I8_SIGNED_OFFSET == 64
+    assert int(q.min()) >= 1 and int(q.max()) <= 127
+    np.testing.assert_allclose(s.numpy(), [2.0 / 63, 1.0, 0.1], rtol=1e-6)
+    # 2 -> 63, -1.2 -> -37.8 -> -38, 0.5 -> 15.75 -> 16
+    np.testing.assert_array_equal(q[0].numpy(), [64, 26, 127, 80])
+    np.testing.assert_array_equal(q[1].numpy(), [64] * 4)
+    np.testing.assert_array_equal(q[2].numpy(), [1, 64, 62, 127])  # 0.5 -> 0, -1.5 -> -2
+    with pytest.raises(ValueError, match="fp32"):
+        k.i8_quantize_signed_rows(x.double())
+
+
+@pytest.mark.parametrize("m", [81, 4])
+def test_signed_matmul_equals_integer_arithmetic(m):
+    """The offset rows' product minus the offset's column sums is the signed product: against
+    int64 sums of the signed integers themselves (independent of the offset)."""
+    gen = torch.Generator().manual_seed(m)
+    x = torch.randn(m, 512, generator=gen) * torch.rand(m, 1, generator=gen)
+    xq, sx = k.i8_quantize_signed_rows(x)
+    w = k.i8_quantize_weights(torch.randn(512, 96, generator=gen) * 0.05)
+    offsets = k.i8_column_offsets(w)
+    got = k.i8_matmul_signed(xq, sx, w, offsets)
+    signed = xq.numpy().astype(np.int64) - 64
+    exact = signed @ w.q.numpy().astype(np.int64)
+    want = exact * sx.double().numpy()[:, None] * w.scale.double().numpy()
+    assert got.shape == (m, 96)
+    # the offset term cancels in fp32: a few ulps of the offset rows' sums
+    np.testing.assert_allclose(got.double().numpy(), want, rtol=0,
+                               atol=float(np.abs(want).max()) * 1e-4)
+    torch.testing.assert_close(got, x @ (w.q.float() * w.scale), rtol=0.05, atol=0.05)
+    with pytest.raises(ValueError, match="offsets"):
+        k.i8_matmul_signed(xq, sx, w, offsets[:-1])
+
+
 @pytest.fixture(params=["multiply-add", "vnni"])
 def int8_dot(request):
     """Run a test with each way the native int8 tile sums (``vpmaddubsw`` / ``vpmaddwd``, or
@@ -204,3 +240,68 @@ def test_int8_fast_path_close_to_fp32():
     assert (fp32.translation - int8.translation).abs().max() < 3e-3
     assert (fp32.size_residual - int8.size_residual).abs().max() < 3e-3
     torch.testing.assert_close(int8.conf_y, fp32.conf_y, atol=0.02, rtol=0)
+
+
+def _trained_like_net() -> GPVNet:
+    torch.manual_seed(0)
+    net = GPVNet().eval()
+    with torch.no_grad():
+        for module in net.modules():
+            if isinstance(module, torch.nn.BatchNorm1d):
+                module.running_var.uniform_(0.5, 2.0)
+                module.running_mean.uniform_(-0.2, 0.2)
+    return net
+
+
+@pytest.mark.parametrize("conv", [0, 1, 2, 3])
+def test_int8_graph_convolution_is_the_fp32_one_on_dequantised_operands(conv):
+    """At int8 a graph convolution's ``X @ W`` is the product of the 7-bit rows and int8
+    weights: the same convolution in fp32 on the dequantised features and weights agrees to
+    float rounding (the neighbour maxima, sums and BatchNorm are shared fp32 code)."""
+    from gpv_pose_core.model import fast_path
+    from gpv_pose_core.model.ops import gcn3d, reference
+
+    assert conv in fast_path._I8_CONVS
+    net = _trained_like_net()
+    fw8 = fast_path._build_fast_weights(net, ("test",), low=False, int8=True)
+    assert fw8.i8_conv is not None and fw8.i8_w4 is not None
+    wq = fw8.i8_conv[conv]
+    assert wq is not None
+    gen = torch.Generator().manual_seed(conv)
+    vertices = torch.randn(2, 64, 3, generator=gen) * 0.05
+    idx = gcn3d.neighbor_indices(vertices, 8)
+    dirs = gcn3d.neighbor_directions(vertices, idx).reshape(2 * 64, 8, 3)
+    rows = reference.flat_neighbor_index(idx)
+    cin = fw8.conv_w[conv].shape[0]
+    features = torch.rand(2 * 64, cin, generator=gen) * torch.rand(2 * 64, 1, generator=gen)
+    bn = conv if conv < 3 else None
+    got = fast_path._graph_conv(fw8, conv, dirs, rows, features, bn=bn)
+    xq, sx = k.i8_quantize_rows(features)
+    dequantised = fw8._replace(
+        conv_w=tuple((wq.q.float() * wq.scale) if i == conv else w
+                     for i, w in enumerate(fw8.conv_w)),
+        i8_conv=None,
+    )
+    want = fast_path._graph_conv(dequantised, conv, dirs, rows, xq.float() * sx[:, None], bn=bn)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    # and near the fp32 convolution it stands for
+    fp32 = fast_path._graph_conv(fw8._replace(i8_conv=None), conv, dirs, rows, features, bn=bn)
+    assert (got - fp32).abs().max() < 0.05 * fp32.abs().max()
+
+
+def test_int8_level2_term_is_the_signed_product():
+    """The level-2 first-layer term ``f4 W4`` with the fast path's int8 weights (signed rows
+    around the offset) equals the fp32 product of the dequantised operands to float rounding,
+    and stays near the fp32 term."""
+    from gpv_pose_core.model import fast_path
+
+    net = _trained_like_net()
+    fw8 = fast_path._build_fast_weights(net, ("test",), low=False, int8=True)
+    assert fw8.i8_w4 is not None and fw8.i8_w4_offsets is not None
+    f4 = torch.randn(80, 512, generator=torch.Generator().manual_seed(4))
+    q, s = k.i8_quantize_signed_rows(f4)
+    got = k.i8_matmul_signed(q, s, fw8.i8_w4, fw8.i8_w4_offsets)
+    w4 = fw8.i8_w4.q.float() * fw8.i8_w4.scale
+    want = ((q.float() - k.I8_SIGNED_OFFSET) * s[:, None]) @ w4
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    assert (got - f4 @ fw8.w4).abs().max() < 0.05 * (f4 @ fw8.w4).abs().max()
