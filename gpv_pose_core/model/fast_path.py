@@ -108,7 +108,7 @@ _BF16_CONVS = frozenset({3})
 #: Graph convolutions whose ``X @ W`` runs in int8 at ``precision="int8"`` (7-bit rows with a
 #: scale per row, int8 weights with a scale per column, exact int32 sums; the neighbour
 #: products, maxima and sums stay fp32), and whether the level-2 first-layer term ``f4 W4``
-#: does (``f4`` is signed: rows around an offset, ``gcn3d_kernels.i8_matmul_signed``).
+#: does (``f4`` is signed: rows over their own range, ``gcn3d_kernels.i8_matmul_affine``).
 #: Measured on an AMD EPYC (Zen 3, AVX2 only, 2 threads, 5 objects, both packaged models):
 #: all four and the level-2 term took the frame from 44.4 to 39.5 ms at 256 points and from
 #: 138 to 125 ms at 1028 (medians, one process alternating), every NOCS mean of both test
@@ -157,9 +157,9 @@ class _FastWeights(NamedTuple):
     # int8: conv_1..4's X @ W for those in _I8_CONVS (None for the others; every graph
     # convolution's input is post-ReLU, so 7-bit unsigned rows)
     i8_conv: tuple[gcn3d_kernels.I8Weights | None, ...] | None = None
-    # int8: the level-2 term's W4 on f4 (signed rows around an offset) and its column offsets
+    # int8: the level-2 term's W4 on f4 (signed: rows over their own range) and its column sums
     i8_w4: gcn3d_kernels.I8Weights | None = None
-    i8_w4_offsets: Tensor | None = None
+    i8_w4_sums: Tensor | None = None
 
 
 def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
@@ -275,7 +275,7 @@ def _build_fast_weights(
             gcn3d_kernels.i8_quantize_weights(c.weights) if i in _I8_CONVS else None
             for i, c in enumerate(convs)) if int8 else None,
         i8_w4=i8_w4,
-        i8_w4_offsets=None if i8_w4 is None else gcn3d_kernels.i8_column_offsets(i8_w4),
+        i8_w4_sums=None if i8_w4 is None else gcn3d_kernels.i8_column_sums(i8_w4),
     )
 
 
@@ -528,9 +528,9 @@ def fast_pose(
         a1 = gcn3d_kernels.i8_matmul(*gcn3d_kernels.i8_quantize_rows(x23), fw.i8_w23)
     else:
         a1 = x23 @ w23  # (B * N1, 3072)
-    if int8 and fw.i8_w4 is not None and fw.i8_w4_offsets is not None:
-        a2 = gcn3d_kernels.i8_matmul_signed(
-            *gcn3d_kernels.i8_quantize_signed_rows(f4), fw.i8_w4, fw.i8_w4_offsets)
+    if int8 and fw.i8_w4 is not None and fw.i8_w4_sums is not None:
+        q4, s4, low4 = gcn3d_kernels.i8_quantize_affine_rows(f4)
+        a2 = gcn3d_kernels.i8_matmul_affine(q4, s4, low4, fw.i8_w4, fw.i8_w4_sums)
     elif w4.dtype == torch.bfloat16:
         a2 = (f4.to(torch.bfloat16) @ w4).float()
     else:

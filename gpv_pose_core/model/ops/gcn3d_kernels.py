@@ -50,10 +50,9 @@ __all__ = [
     "gather_add_relu_f32",
     "i8_heads",
     "i8_matmul",
-    "i8_matmul_signed",
-    "i8_column_offsets",
-    "i8_quantize_signed_rows",
-    "I8_SIGNED_OFFSET",
+    "i8_matmul_affine",
+    "i8_column_sums",
+    "i8_quantize_affine_rows",
     "i8_quantize_rows",
     "i8_quantize_weights",
     "i8_stack_heads",
@@ -580,39 +579,37 @@ def i8_quantize_rows(x: Tensor) -> tuple[Tensor, Tensor]:
     return q, scale
 
 
-#: Rows of either sign are stored as 7-bit unsigned values around this offset (1..127), so
-#: the unsigned-by-signed products of the native kernels take them too.
-I8_SIGNED_OFFSET = 64
-_I8_SIGNED_MAX = 63.0
-
-
-def i8_quantize_signed_rows(x: Tensor) -> tuple[Tensor, Tensor]:
-    """Rows ``x (M, K)`` fp32 of either sign as 7-bit unsigned integers around
-    ``I8_SIGNED_OFFSET`` with one scale per row (its largest magnitude / 63; 1 for an all-zero
-    row): ``(q (M, K) uint8 = round(x / scale) + 64, in 1..127, scale (M,) fp32)``."""
+def i8_quantize_affine_rows(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Rows ``x (M, K)`` fp32 of either sign as 7-bit unsigned integers over each row's range:
+    ``x ~= q * scale + low`` with ``low`` the row's minimum and ``scale`` its range / 127 (1 for
+    a constant row): ``(q (M, K) uint8 in 0..127, scale (M,), low (M,) fp32)``."""
     if x.dim() != 2 or x.dtype != torch.float32:
         raise ValueError(
-            f"i8_quantize_signed_rows: need (M, K) fp32, got {tuple(x.shape)} {x.dtype}")
-    scale = x.abs().amax(dim=1) / _I8_SIGNED_MAX
+            f"i8_quantize_affine_rows: need (M, K) fp32, got {tuple(x.shape)} {x.dtype}")
+    low = x.amin(dim=1)
+    scale = (x.amax(dim=1) - low) / _I8_ACT_MAX
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    q = torch.round(x / scale[:, None]).clamp_(-_I8_SIGNED_MAX, _I8_SIGNED_MAX)
-    return q.add_(I8_SIGNED_OFFSET).to(torch.uint8), scale
+    q = torch.round((x - low[:, None]) / scale[:, None]).clamp_(0, _I8_ACT_MAX)
+    return q.to(torch.uint8), scale, low
 
 
-def i8_column_offsets(w: I8Weights) -> Tensor:
-    """``(N,)`` fp32: ``I8_SIGNED_OFFSET * sum_k q[k, n] * scale[n]``, the term the offset of
-    ``i8_quantize_signed_rows`` adds to each column of a product (times the row's scale);
-    computed once per weight matrix for ``i8_matmul_signed``."""
-    return (w.q.to(torch.int64).sum(dim=0).double() * I8_SIGNED_OFFSET * w.scale.double()).float()
+def i8_column_sums(w: I8Weights) -> Tensor:
+    """``(N,)`` fp32: the column sums of the dequantised weights, ``sum_k q[k, n] * scale[n]``
+    (exact integer sums, one rounding): the term a row's ``low`` multiplies in
+    ``i8_matmul_affine``; computed once per weight matrix."""
+    return (w.q.to(torch.int64).sum(dim=0).double() * w.scale.double()).float()
 
 
-def i8_matmul_signed(xq: Tensor, sx: Tensor, w: I8Weights, offsets: Tensor) -> Tensor:
-    """``x @ W`` ``(M, N)`` fp32 for ``i8_quantize_signed_rows`` rows: ``i8_matmul`` of the
-    offset rows (exact integer sums) minus ``sx[:, None] * offsets`` (``i8_column_offsets``)."""
-    if offsets.shape != (w.q.shape[1],):
-        raise ValueError(f"i8_matmul_signed: offsets {tuple(offsets.shape)} for weights "
-                         f"{tuple(w.q.shape)}")
-    return i8_matmul(xq, sx, w).addr_(sx.float(), offsets, alpha=-1)
+def i8_matmul_affine(
+    xq: Tensor, sx: Tensor, low: Tensor, w: I8Weights, column_sums: Tensor
+) -> Tensor:
+    """``x @ W`` ``(M, N)`` fp32 for ``i8_quantize_affine_rows`` rows: ``i8_matmul`` of the
+    integers (exact int32 sums) plus ``low[:, None] * column_sums`` (``i8_column_sums``)."""
+    if column_sums.shape != (w.q.shape[1],) or low.shape != sx.shape:
+        raise ValueError(f"i8_matmul_affine: column sums {tuple(column_sums.shape)}, low "
+                         f"{tuple(low.shape)} for weights {tuple(w.q.shape)}, scales "
+                         f"{tuple(sx.shape)}")
+    return i8_matmul(xq, sx, w).addr_(low.float(), column_sums)
 
 
 def _i8_heads_reference(

@@ -38,40 +38,43 @@ def test_row_quantisation_is_seven_bit_and_round_half_even():
     np.testing.assert_array_equal(q[2].numpy(), [127, 0, 2, 0])  # 0.5 -> 0, 1.5 -> 2
 
 
-def test_signed_row_quantisation_is_seven_bit_around_the_offset():
-    x = torch.tensor([[0.0, -1.2, 2.0, 0.5], [0.0, 0.0, 0.0, 0.0], [-6.3, 0.05, -0.15, 6.3]])
-    q, s = k.i8_quantize_signed_rows(x)
-    assert q.dtype == torch.uint8 and k.I8_SIGNED_OFFSET == 64
-    assert int(q.min()) >= 1 and int(q.max()) <= 127
-    np.testing.assert_allclose(s.numpy(), [2.0 / 63, 1.0, 0.1], rtol=1e-6)
-    # 2 -> 63, -1.2 -> -37.8 -> -38, 0.5 -> 15.75 -> 16
-    np.testing.assert_array_equal(q[0].numpy(), [64, 26, 127, 80])
-    np.testing.assert_array_equal(q[1].numpy(), [64] * 4)
-    np.testing.assert_array_equal(q[2].numpy(), [1, 64, 62, 127])  # 0.5 -> 0, -1.5 -> -2
+def test_affine_row_quantisation_spans_each_rows_range():
+    x = torch.tensor([[0.0, -1.2, 2.0, 0.5], [3.0, 3.0, 3.0, 3.0], [-6.35, 0.0, -0.05, 6.35]])
+    q, s, low = k.i8_quantize_affine_rows(x)
+    assert q.dtype == torch.uint8 and int(q.max()) <= 127
+    np.testing.assert_allclose(low.numpy(), [-1.2, 3.0, -6.35], rtol=1e-6)
+    np.testing.assert_allclose(s.numpy(), [3.2 / 127, 1.0, 0.1], rtol=1e-5)
+    # (x - low) / scale: 1.2 / (3.2/127) = 47.625 -> 48, 1.7 -> 67.47 -> 67, 63.5 -> 64 (even)
+    np.testing.assert_array_equal(q[0].numpy(), [48, 0, 127, 67])
+    np.testing.assert_array_equal(q[1].numpy(), [0] * 4)  # a constant row is its low
+    np.testing.assert_array_equal(q[2].numpy(), [0, 64, 63, 127])
+    np.testing.assert_allclose((q.float() * s[:, None] + low[:, None]).numpy(), x.numpy(),
+                               atol=float(s.max()) / 2 + 1e-6)
     with pytest.raises(ValueError, match="fp32"):
-        k.i8_quantize_signed_rows(x.double())
+        k.i8_quantize_affine_rows(x.double())
 
 
 @pytest.mark.parametrize("m", [81, 4])
-def test_signed_matmul_equals_integer_arithmetic(m):
-    """The offset rows' product minus the offset's column sums is the signed product: against
-    int64 sums of the signed integers themselves (independent of the offset)."""
+def test_affine_matmul_equals_integer_arithmetic(m):
+    """The integers' product plus each row's low times the weights' column sums is the
+    product of the dequantised rows: against int64 sums and float64 arithmetic."""
     gen = torch.Generator().manual_seed(m)
     x = torch.randn(m, 512, generator=gen) * torch.rand(m, 1, generator=gen)
-    xq, sx = k.i8_quantize_signed_rows(x)
+    xq, sx, low = k.i8_quantize_affine_rows(x)
     w = k.i8_quantize_weights(torch.randn(512, 96, generator=gen) * 0.05)
-    offsets = k.i8_column_offsets(w)
-    got = k.i8_matmul_signed(xq, sx, w, offsets)
-    signed = xq.numpy().astype(np.int64) - 64
-    exact = signed @ w.q.numpy().astype(np.int64)
-    want = exact * sx.double().numpy()[:, None] * w.scale.double().numpy()
+    sums = k.i8_column_sums(w)
+    got = k.i8_matmul_affine(xq, sx, low, w, sums)
+    wq = w.q.numpy().astype(np.int64)
+    exact = xq.numpy().astype(np.int64) @ wq
+    want = (exact * sx.double().numpy()[:, None] + low.double().numpy()[:, None] * wq.sum(0)) \
+        * w.scale.double().numpy()
     assert got.shape == (m, 96)
-    # the offset term cancels in fp32: a few ulps of the offset rows' sums
     np.testing.assert_allclose(got.double().numpy(), want, rtol=0,
-                               atol=float(np.abs(want).max()) * 1e-4)
-    torch.testing.assert_close(got, x @ (w.q.float() * w.scale), rtol=0.05, atol=0.05)
-    with pytest.raises(ValueError, match="offsets"):
-        k.i8_matmul_signed(xq, sx, w, offsets[:-1])
+                               atol=float(np.abs(want).max()) * 1e-5)
+    near = x @ (w.q.float() * w.scale)  # the fp32 product it stands for, up to 7-bit rows
+    assert (got - near).abs().max() < 0.02 * near.abs().max()
+    with pytest.raises(ValueError, match="column sums"):
+        k.i8_matmul_affine(xq, sx, low, w, sums[:-1])
 
 
 @pytest.fixture(params=["multiply-add", "vnni"])
@@ -289,19 +292,19 @@ def test_int8_graph_convolution_is_the_fp32_one_on_dequantised_operands(conv):
     assert (got - fp32).abs().max() < 0.05 * fp32.abs().max()
 
 
-def test_int8_level2_term_is_the_signed_product():
-    """The level-2 first-layer term ``f4 W4`` with the fast path's int8 weights (signed rows
-    around the offset) equals the fp32 product of the dequantised operands to float rounding,
-    and stays near the fp32 term."""
+def test_int8_level2_term_is_the_affine_product():
+    """The level-2 first-layer term ``f4 W4`` with the fast path's int8 weights (signed rows,
+    quantised over their own range) equals the fp32 product of the dequantised operands to
+    float rounding, and stays near the fp32 term."""
     from gpv_pose_core.model import fast_path
 
     net = _trained_like_net()
     fw8 = fast_path._build_fast_weights(net, ("test",), low=False, int8=True)
-    assert fw8.i8_w4 is not None and fw8.i8_w4_offsets is not None
+    assert fw8.i8_w4 is not None and fw8.i8_w4_sums is not None
     f4 = torch.randn(80, 512, generator=torch.Generator().manual_seed(4))
-    q, s = k.i8_quantize_signed_rows(f4)
-    got = k.i8_matmul_signed(q, s, fw8.i8_w4, fw8.i8_w4_offsets)
+    q, s, low = k.i8_quantize_affine_rows(f4)
+    got = k.i8_matmul_affine(q, s, low, fw8.i8_w4, fw8.i8_w4_sums)
     w4 = fw8.i8_w4.q.float() * fw8.i8_w4.scale
-    want = ((q.float() - k.I8_SIGNED_OFFSET) * s[:, None]) @ w4
+    want = (q.float() * s[:, None] + low[:, None]) @ w4
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
     assert (got - f4 @ fw8.w4).abs().max() < 0.05 * (f4 @ fw8.w4).abs().max()
