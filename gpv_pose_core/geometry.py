@@ -307,7 +307,6 @@ def recover_pose(
     return RecoveredPose(rotation=rotation, translation=translation, size=size)
 
 
-
 def average_pose_samples(pose: RecoveredPose, samples: int, y_only: Tensor) -> RecoveredPose:
     """One pose per object from ``samples`` recovered estimates of each (independent draws).
 
