@@ -58,8 +58,9 @@ class TrainConfig:
         use_cache: sample every object once and train from the cache (else re-read frames).
         cache_path: the cache ``.npz`` (None: ``<out>/cache/<split>_<cache_points>.npz``).
         max_frames: use only the first frames of the list (None: all).
-        init_checkpoint: start from the weights of this model file (ours or the authors'),
-            with a fresh optimiser and schedule (fine-tuning); ignored on ``--resume``.
+        init_checkpoint: start from the weights of this model file (ours or the authors') or
+            packaged model (``"default"``, ``"fast"``), with a fresh optimiser and schedule
+            (fine-tuning); ignored on ``--resume``.
         lr: base learning rate.
         anneal_point: fraction of the steps after which the cosine anneal starts.
         warmup_steps, warmup_factor: linear warm-up from ``warmup_factor * lr``.

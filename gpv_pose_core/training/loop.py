@@ -97,7 +97,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", choices=("fp32", "bf16"), help="compute precision")
     parser.add_argument("--max-frames", type=int, help="use only the first frames of the list")
     parser.add_argument("--init", dest="init_checkpoint", metavar="CKPT",
-                        help="start from these weights (fresh optimiser and schedule)")
+                        help="start from these weights, a packaged model's name (default, fast) "
+                        "or a model file (fresh optimiser and schedule)")
     parser.add_argument("--cache-path", help="sample cache .npz (default: OUT/cache/...)")
     parser.add_argument("--no-cache", action="store_true",
                         help="re-read and re-sample frames for every batch")
@@ -354,7 +355,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
         TrainError: missing data, incompatible or missing resume state, bad device.
         NocsDataError / TrainDataError: unreadable dataset.
     """
-    from gpv_pose_core.model.checkpoints import load_network, save_checkpoint
+    from gpv_pose_core.model.checkpoints import load_network, resolve_checkpoint, save_checkpoint
     from gpv_pose_core.model.network import GPVNet
     from gpv_pose_core.training.data import (
         FrameObjectSource,
@@ -425,7 +426,8 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
     torch.manual_seed(config.seed)
     net = network if network is not None else GPVNet()
     if config.init_checkpoint and saved_state is None and network is None:
-        net.load_state_dict(load_network(config.init_checkpoint).state_dict())
+        # a packaged model's name (``default``, ``fast``) as in the other tools, or a file
+        net.load_state_dict(load_network(resolve_checkpoint(config.init_checkpoint)).state_dict())
     net = net.to(device).train()
     model: torch.nn.Module = net
     if dist_info.world_size > 1:

@@ -410,6 +410,25 @@ def test_init_checkpoint_starts_from_given_weights(tmp_path):
         torch.testing.assert_close(got[key], value, msg=key)
 
 
+def test_init_by_packaged_name(tmp_path, monkeypatch):
+    """``--init fast`` (a packaged model's name, as ``--checkpoint`` takes elsewhere) starts
+    from that model's weights; a working-folder file of that name does not shadow it."""
+    from gpv_pose_core.model.checkpoints import load_network, resolve_checkpoint
+    from gpv_pose_core.training.loop import train
+
+    packaged = resolve_checkpoint("fast")  # skips nothing: the packaged models are in the repo
+    _dataset(tmp_path / "data")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fast").write_text("not a model")
+    config = _tiny_config(tmp_path / "data", tmp_path / "ft", 1, lr=1e-12,
+                          init_checkpoint="fast", save_half="false")
+    train(config, progress=False)
+    got = load_network(tmp_path / "ft" / "latest.safetensors").state_dict()
+    want = load_network(packaged).state_dict()
+    for key in ("posenet.rot_green.conv1.weight", "posenet.face_recon.conv_1.weights"):
+        torch.testing.assert_close(got[key], want[key], msg=key)
+
+
 def test_ddp_under_torchrun_on_cpu(tmp_path):
     """Two ranks (gloo, CPU) under torchrun: both finish, rank 0 alone writes the run folder."""
     import socket
