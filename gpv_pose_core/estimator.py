@@ -21,6 +21,12 @@ for steadier poses (the NOCS metrics per S: README). Per-object problems (empty 
 no valid depth, unknown category) skip that object with a reason (``FrameResult.skipped``);
 frame-level problems raise :class:`EstimatorInputError`.
 
+Box refinement (``refine_box``, on by default): after the network, :meth:`estimate_frame` moves
+each object's box centre and size toward the extent of the object's own sampled points, where
+those points fit the predicted box (:mod:`gpv_pose_core.box_refinement`; the rotation is never
+changed). It is not part of GPV-Pose; ``refine_box=False`` gives the network's regression
+alone, as :meth:`estimate_points` always does.
+
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
 without AMX it still works, only slower); ``"int8"`` (the heads' per-point layers in int8 on
@@ -46,7 +52,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gpv_pose_core.categories import CATEGORIES, mean_sizes_m
+from gpv_pose_core.box_refinement import BoxRefinement, refine_box
+from gpv_pose_core.categories import CATEGORIES, is_rotationally_symmetric, mean_sizes_m
 from gpv_pose_core.geometry import (
     average_pose_samples,
     recover_pose,
@@ -243,6 +250,9 @@ class PoseEstimator:
         samples: point draws per object in :meth:`estimate_frame`, 1..``MAX_SAMPLES``; above 1
             the draws' estimates are averaged (module docstring), at ``samples`` times the
             network's work.
+        refine_box: True (default): :meth:`estimate_frame` refines each box from the object's
+            points with the default :class:`~gpv_pose_core.box_refinement.BoxRefinement`; a
+            ``BoxRefinement``: with those settings; False: the network's boxes unchanged.
     """
 
     def __init__(
@@ -260,6 +270,7 @@ class PoseEstimator:
         outlier_min_band_m: float = CATEGORY_BAND_FLOOR_M,
         num_threads: int | None = None,
         samples: int = 1,
+        refine_box: bool | BoxRefinement = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -309,6 +320,13 @@ class PoseEstimator:
         self.min_points = int(min_points)
         self.max_objects = max_objects
         self.samples = samples
+        if isinstance(refine_box, BoxRefinement):
+            self.box_refinement: BoxRefinement | None = refine_box
+        elif isinstance(refine_box, bool):
+            self.box_refinement = BoxRefinement() if refine_box else None
+        else:
+            raise EstimatorInputError(
+                f"refine_box must be a bool or a BoxRefinement, got {refine_box!r}")
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -434,7 +452,8 @@ class PoseEstimator:
     def estimate_points(
         self, points: np.ndarray | Tensor, category_index: np.ndarray | Tensor
     ) -> PoseBatch:
-        """Poses of point sets the caller already has.
+        """Poses of point sets the caller already has: the network's regression alone (no box
+        refinement; :func:`gpv_pose_core.box_refinement.refine_box` applies it to one object).
 
         Args:
             points: ``(B, N, 3)`` metres, camera frame (N = ``num_points`` as trained).
@@ -504,6 +523,31 @@ class PoseEstimator:
             return self._rng
         return np.random.default_rng((self.seed, label))
 
+    def _refined_box(
+        self,
+        points_cam_m: np.ndarray,
+        rotation: np.ndarray,
+        translation_m: np.ndarray,
+        size_m: np.ndarray,
+        category_id: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(translation, size) after the box refinement, or unchanged when it is off or the
+        network's box is unusable (non-finite or not positive)."""
+        if self.box_refinement is None:
+            return translation_m, size_m
+        if not (np.isfinite(size_m).all() and (size_m > 0).all()
+                and np.isfinite(translation_m).all() and np.isfinite(rotation).all()):
+            return translation_m, size_m
+        refined = refine_box(
+            points_cam_m.reshape(-1, 3),
+            rotation,
+            translation_m,
+            size_m,
+            is_rotationally_symmetric(category_id),
+            self.box_refinement,
+        )
+        return refined.translation_m, refined.size_m
+
     def estimate_frame(
         self,
         depth: np.ndarray,
@@ -512,6 +556,9 @@ class PoseEstimator:
         depth_scale: float = 0.001,
     ) -> FrameResult:
         """Poses of all labelled objects of one frame, plus the skipped ones and timings.
+
+        Each box is refined from the object's sampled points unless ``refine_box`` was False
+        (module docstring).
 
         Args:
             depth: ``(H, W)`` integer depth in ``depth_scale`` metres, or float metres.
@@ -591,14 +638,18 @@ class PoseEstimator:
             index_t = torch.tensor([c - 1 for _, c, _ in accepted], device=self.device)
             batch = self._run(points_t, index_t.repeat_interleave(self.samples), self.samples)
             for i, (label, category_id, count) in enumerate(accepted):
+                translation, size = self._refined_box(
+                    points_list[i], batch.rotation[i], batch.translation[i], batch.size[i],
+                    category_id,
+                )
                 poses.append(
                     ObjectPose(
                         category=_CATEGORY_BY_ID[category_id].name,
                         category_id=category_id,
                         instance_label=label,
                         rotation=batch.rotation[i],
-                        translation=batch.translation[i],
-                        size=batch.size[i],
+                        translation=translation,
+                        size=size,
                         conf_y=float(batch.conf_y[i]),
                         conf_x=float(batch.conf_x[i]),
                         num_points=count,

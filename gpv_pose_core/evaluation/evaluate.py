@@ -381,6 +381,7 @@ def evaluate_dataset(
     progress: bool = True,
     return_evaluation: bool = False,
     samples: int = 1,
+    refine_box: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -394,6 +395,8 @@ def evaluate_dataset(
         corrected_iou: see ``nocs_metrics``; False reproduces the published protocol.
         device, precision, seed, samples: passed to ``PoseEstimator.from_checkpoint``
             (``samples``: point draws per object, their estimates averaged).
+        refine_box: passed to ``PoseEstimator.from_checkpoint``: False scores the network's
+            boxes without the box refinement (``gpv_pose_core.box_refinement``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -404,7 +407,8 @@ def evaluate_dataset(
         from gpv_pose_core.estimator import PoseEstimator
 
         estimator = PoseEstimator.from_checkpoint(
-            checkpoint, device=device, precision=precision, seed=seed, samples=samples
+            checkpoint, device=device, precision=precision, seed=seed, samples=samples,
+            refine_box=refine_box,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress
@@ -461,6 +465,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "work; default 1)",
     )
     parser.add_argument(
+        "--no-refine-box", dest="refine_box", action="store_false",
+        help="with --data: score the network's boxes as regressed, without refining their centre "
+        "and size from the object's points (gpv_pose_core.box_refinement)",
+    )
+    parser.add_argument(
         "--max-frames", type=int, default=None, metavar="N", help="with --data: first N images"
     )
     parser.add_argument("--json", metavar="OUT.json", help="write the metrics (percent) as JSON")
@@ -479,8 +488,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.results is not None:
-            if args.samples != 1:
-                print("gpv-pose eval: --samples needs --data, not --results", file=sys.stderr)
+            if args.samples != 1 or not args.refine_box:
+                flag = "--samples" if args.samples != 1 else "--no-refine-box"
+                print(f"gpv-pose eval: {flag} needs --data, not --results", file=sys.stderr)
                 return 2
             for flag in ("checkpoint", "out", "max_frames"):
                 if getattr(args, flag) is not None:
@@ -505,6 +515,7 @@ def run(args: argparse.Namespace) -> int:
                 progress=not args.no_progress,
                 return_evaluation=True,
                 samples=args.samples,
+                refine_box=args.refine_box,
             )
             print(f"{len(results)} images of {args.data} ({args.split})")
             if args.out:

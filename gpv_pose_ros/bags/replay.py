@@ -287,6 +287,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=1, metavar="S",
                         help="offline: point draws per object, their poses averaged (S times "
                         "the network's work; default 1)")
+    parser.add_argument("--no-refine-box", dest="refine_box", action="store_false",
+                        help="offline: the network's boxes as regressed, without refining their "
+                        "centre and size from the object's points")
     parser.add_argument("--slop", type=float, default=0.02,
                         help="offline: sync slop between depth and labels in seconds")
 
@@ -300,7 +303,8 @@ def _make_estimator(args: argparse.Namespace) -> Any:
     except CheckpointError as err:  # a packaged model this install lacks
         raise CheckpointError(f"{err} with --checkpoint FILE") from None
     return PoseEstimator.from_checkpoint(
-        path, device=args.device, precision=args.precision, samples=args.samples
+        path, device=args.device, precision=args.precision, samples=args.samples,
+        refine_box=getattr(args, "refine_box", True),
     )
 
 

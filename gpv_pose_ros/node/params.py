@@ -43,6 +43,7 @@ class NodeParams:
     min_valid_points: int = 50
     max_objects: int = 0
     samples: int = 1
+    refine_box: bool = True
     category_id_map: tuple[str, ...] = ()
     label_8bit_mode: str = "category"
     sync_slop_s: float = 0.02
@@ -131,6 +132,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "max_objects": "largest number of objects per frame (largest masks first); 0 = no limit",
     "samples": "point draws per object whose poses are averaged (1 .. 16): steadier poses for "
                "samples times the network's work per object (1 = one draw, the fastest)",
+    "refine_box": "refine each box's centre and size from the object's own depth points where "
+                  "they fit the network's box (the rotation is kept); false = the network's "
+                  "boxes as regressed",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
                        "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "

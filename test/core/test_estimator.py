@@ -13,7 +13,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analytic_scene import AnalyticObject, render_scene, rotation_about  # noqa: E402
 
-from gpv_pose_core.categories import category_by_id  # noqa: E402
+from gpv_pose_core.box_refinement import BoxRefinement, refine_box  # noqa: E402
+from gpv_pose_core.categories import category_by_id, is_rotationally_symmetric  # noqa: E402
 from gpv_pose_core.estimator import (  # noqa: E402
     EstimatorInputError,
     FrameResult,
@@ -38,7 +39,12 @@ T_BIAS = np.array([0.01, -0.02, 0.03])
 S_RESIDUAL = np.array([0.004, -0.006, 0.008])
 
 
-def _fixed_network(rot_y: np.ndarray, rot_x: np.ndarray) -> GPVNet:
+def _fixed_network(
+    rot_y: np.ndarray,
+    rot_x: np.ndarray,
+    t_bias: np.ndarray = T_BIAS,
+    s_residual: np.ndarray = S_RESIDUAL,
+) -> GPVNet:
     """A GPVNet whose last layers ignore their input: the pose heads output their biases."""
     torch.manual_seed(0)
     net = GPVNet()
@@ -48,7 +54,7 @@ def _fixed_network(rot_y: np.ndarray, rot_x: np.ndarray) -> GPVNet:
             head.conv4.weight.zero_()
         heads.rot_green.conv4.bias.copy_(torch.tensor([CONF_LOGITS[0], *rot_y]))
         heads.rot_red.conv4.bias.copy_(torch.tensor([CONF_LOGITS[1], *rot_x]))
-        heads.ts.conv4.bias.copy_(torch.tensor([*T_BIAS, *S_RESIDUAL]))
+        heads.ts.conv4.bias.copy_(torch.tensor([*t_bias, *s_residual]))
     return net.eval()
 
 
@@ -104,7 +110,9 @@ def _visible_points(depth_m: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def test_end_to_end_recovers_the_fixed_pose(
     fixed_net: GPVNet, scene, depth_kind: str, num_points: int
 ) -> None:
-    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=num_points)
+    # the network's regression alone: the box refinement has its own tests below
+    est = PoseEstimator(
+        fixed_net, precision="fp32", seed=0, num_points=num_points, refine_box=False)
     depth = scene.depth_m if depth_kind == "metres" else scene.depth_mm
     result = est.estimate_frame(depth, scene.labels, K)
     assert isinstance(result, FrameResult)
@@ -483,3 +491,59 @@ def test_samples_average_the_estimates_of_independent_draws(random_net: GPVNet, 
     alone = first.estimate_frame(scene.depth_m, scene.labels, K).poses
     assert any(np.abs(a.translation - b.translation).max() > 1e-7
                for a, b in zip(alone, result.poses, strict=True))
+
+
+def test_box_refinement_moves_the_box_toward_the_truth() -> None:
+    # One camera (a box) whose rotation the fixed network gets right; its centre 7 mm and its
+    # size 6-10 % per axis off. The refined box is nearer the truth on every count.
+    truth_size = np.asarray(category_by_id(3).mean_size_m) * np.array([1.1, 0.92, 1.06])
+    truth_t = np.array([0.03, -0.02, 0.7])
+    one = render_scene([AnalyticObject("box", 3001, R_FIXED, truth_t, truth_size)], K,
+                       HEIGHT, WIDTH)
+    visible = _visible_points(one.depth_m, one.labels == 3001)
+    t_bias = truth_t - visible.mean(axis=0) + np.array([0.004, -0.003, 0.005])
+    net = _fixed_network(R_FIXED[:, 1], R_FIXED[:, 0], t_bias, np.zeros(3))
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
+    on = PoseEstimator(net, precision="fp32", seed=0)
+    [raw] = off.estimate(one.depth_m, one.labels, K)
+    [refined] = on.estimate(one.depth_m, one.labels, K)
+    np.testing.assert_array_equal(refined.rotation, raw.rotation)
+    size_error_raw = np.abs(raw.size - truth_size)
+    size_error = np.abs(refined.size - truth_size)
+    assert np.all(size_error < 0.7 * size_error_raw), (size_error, size_error_raw)
+    t_error_raw = np.linalg.norm(raw.translation - truth_t)
+    assert np.linalg.norm(refined.translation - truth_t) < 0.7 * t_error_raw
+
+
+def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
+    random_net: GPVNet, scene
+) -> None:
+    # A gate that always opens, so every object is refined; the expectation recomputed from
+    # the network's boxes (refine_box=False) and the same draws (sampling module).
+    settings = BoxRefinement(gate_margin=1e6, max_outside_fraction=1.0)
+    on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
+                       refine_box=settings)
+    off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False)
+    assert off.box_refinement is None and on.box_refinement == settings
+    groups = label_pixel_groups(scene.labels)
+    raw = off.estimate(scene.depth_m, scene.labels, K)
+    refined = on.estimate(scene.depth_m, scene.labels, K)
+    for a, b in zip(raw, refined, strict=True):
+        points, _ = sample_point_sets_from_pixels(
+            scene.depth_m.reshape(-1), groups[a.instance_label], WIDTH, K, num_points=128,
+            rng=np.random.default_rng((7, a.instance_label)),
+            outlier_min_band_m=category_outlier_band_m(a.category_id))
+        expected = refine_box(points[0], a.rotation, a.translation, a.size,
+                              is_rotationally_symmetric(a.category_id), settings)
+        assert expected.applied
+        np.testing.assert_allclose(b.translation, expected.translation_m, atol=1e-12)
+        np.testing.assert_allclose(b.size, expected.size_m, atol=1e-12)
+        np.testing.assert_array_equal(b.rotation, a.rotation)
+        assert np.abs(b.size - a.size).max() > 1e-6  # it did move
+    # estimate_points is the network alone, whatever refine_box says
+    cloud = np.random.default_rng(0).normal(size=(1, 128, 3)) * 0.03 + [0.0, 0.0, 0.6]
+    for field in ("translation", "size"):
+        np.testing.assert_array_equal(getattr(on.estimate_points(cloud, np.array([2])), field),
+                                      getattr(off.estimate_points(cloud, np.array([2])), field))
+    with pytest.raises(EstimatorInputError, match="refine_box"):
+        PoseEstimator(random_net, refine_box="yes")  # type: ignore[arg-type]

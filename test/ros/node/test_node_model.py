@@ -62,7 +62,7 @@ def test_packaged_model_in_live_node_against_ground_truth(tmp_path, name, param)
         client.wait_for_node(120.0, node)
         assert (f"model {name} (packaged, {path.name}), {points} points per object"
                 in node.log_text()), node.log_text()[-2000:]
-        assert "precision fp32" in node.log_text()
+        assert "precision fp32, box refinement on" in node.log_text()
         client.request(scenes[0].depth_mm, scenes[0].instances.astype(np.uint16),
                        scenes[0].K, timeout_s=60.0)  # the first may miss its camera info
         for scene in scenes:

@@ -1,0 +1,149 @@
+"""Refine a predicted box's centre and size from the object's own depth points.
+
+The network regresses the size as a residual to its category's mean and the centre from the
+sampled points; both are typically a few per cent off (on the synthetic standard split the
+median size error was ~10 % per axis). A box seen from a generic viewpoint shows at least one
+face along every axis, so the extent of a clean point cloud along each of the predicted box's
+axes is close to the box's own extent. This module moves the box toward what the points show,
+but only where the points can be trusted:
+
+1. **Gate.** The points are expressed in the predicted object frame. When more than
+   ``max_outside_fraction`` of them lie outside the predicted box grown by ``gate_margin`` (a
+   fraction of each extent), the cloud holds something other than the object (a mask that
+   leaked onto the table or a neighbour, flying pixels, a wrong pose) and the box is returned
+   unchanged.
+2. **Extents.** Per axis, the points' ``quantile`` and ``1 - quantile`` coordinates give an
+   observed extent and mid-point. For bodies of revolution about y (bottle, bowl, can: their
+   rotation about y is arbitrary) x and z both take the larger of the two observed extents.
+3. **Limits.** Each observed extent is clipped to ``1 +- max_change`` times the predicted one
+   and each mid-point to ``+- max_change / 2`` of it, so one odd cloud can move the box only
+   so far.
+4. **Blend.** The new size is ``(1 - weight) * predicted + weight * observed``; the centre
+   moves by ``weight`` times the mid-point (rotated back to the camera frame).
+
+The rotation is never changed. This step is not part of GPV-Pose (the paper reports the
+network's regression alone); it is on by default in :class:`~gpv_pose_core.PoseEstimator`
+(``refine_box=False`` turns it off) and measured in the model card, on the synthetic standard
+and hard splits, both ways.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["BoxRefinement", "RefinedBox", "refine_box"]
+
+
+@dataclass(frozen=True)
+class BoxRefinement:
+    """Settings of :func:`refine_box` (module docstring, steps 1-4)."""
+
+    gate_margin: float = 0.2
+    max_outside_fraction: float = 0.01
+    quantile: float = 0.005
+    max_change: float = 0.2
+    weight: float = 0.5
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("gate_margin", self.gate_margin, 0.0, None),
+            ("max_outside_fraction", self.max_outside_fraction, 0.0, 1.0),
+            ("quantile", self.quantile, 0.0, 0.5),
+            ("max_change", self.max_change, 0.0, 1.0),
+            ("weight", self.weight, 0.0, 1.0),
+        )
+        for name, value, low, high in checks:
+            if not np.isfinite(value) or value < low or (high is not None and value > high):
+                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
+                raise ValueError(f"BoxRefinement.{name} must be in {bound}, got {value!r}")
+        if self.quantile >= 0.5:
+            raise ValueError(f"BoxRefinement.quantile must be below 0.5, got {self.quantile!r}")
+
+
+@dataclass(frozen=True)
+class RefinedBox:
+    """Result of :func:`refine_box`: metres, camera frame; ``applied`` False = gate closed."""
+
+    translation_m: np.ndarray
+    size_m: np.ndarray
+    applied: bool
+    outside_fraction: float
+
+
+def _low_high_quantiles(values: np.ndarray, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of ``values (N, C)``, its ``q`` and ``1 - q`` quantiles, as ``np.quantile``'s
+    default (linear) method, from one sort (``np.quantile`` itself costs ~10x more here)."""
+    ordered = np.sort(values, axis=0)
+    position = q * (len(values) - 1)
+    below = int(np.floor(position))
+    above = min(below + 1, len(values) - 1)
+    frac = position - below
+    low = ordered[below] + frac * (ordered[above] - ordered[below])
+    # 1 - q mirrors q: the same fraction counted from the top
+    high = ordered[-1 - below] - frac * (ordered[-1 - below] - ordered[-1 - above])
+    return low, high
+
+
+def refine_box(
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+    symmetric_about_y: bool,
+    settings: BoxRefinement = BoxRefinement(),
+) -> RefinedBox:
+    """The box of one object moved toward the extent of its points (module docstring).
+
+    Args:
+        points_cam_m: ``(N, 3)`` the object's depth points, camera frame, metres (N >= 1).
+        rotation: ``(3, 3)`` object-to-camera rotation of the prediction.
+        translation_m: ``(3,)`` box centre in the camera frame, metres.
+        size_m: ``(3,)`` full box extents along the object's x, y, z, metres (all > 0).
+        symmetric_about_y: True for bodies of revolution (bottle, bowl, can): x and z get one
+            common observed extent.
+        settings: :class:`BoxRefinement`.
+
+    Returns:
+        :class:`RefinedBox` (new arrays; the inputs are not modified).
+
+    Raises:
+        ValueError: wrong shapes, no points, non-finite values or a non-positive size.
+    """
+    points = np.asarray(points_cam_m, dtype=np.float64)
+    rot = np.asarray(rotation, dtype=np.float64)
+    centre = np.asarray(translation_m, dtype=np.float64).reshape(-1)
+    size = np.asarray(size_m, dtype=np.float64).reshape(-1)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"points_cam_m must be (N >= 1, 3), got {points.shape}")
+    if rot.shape != (3, 3) or centre.shape != (3,) or size.shape != (3,):
+        raise ValueError(
+            f"rotation (3, 3), translation_m (3,), size_m (3,) expected, got {rot.shape}, "
+            f"{centre.shape}, {size.shape}"
+        )
+    if not (np.isfinite(points).all() and np.isfinite(rot).all() and np.isfinite(centre).all()):
+        raise ValueError("points, rotation and translation must be finite")
+    if not (np.isfinite(size).all() and (size > 0).all()):
+        raise ValueError(f"size_m must be finite and positive, got {size}")
+
+    local = (points - centre) @ rot  # (N, 3) object frame: rot.T @ (p - t) per row
+    half = 0.5 * size
+    outside = np.any(np.abs(local) > (1.0 + settings.gate_margin) * half, axis=1)
+    outside_fraction = float(outside.mean())
+    if outside_fraction > settings.max_outside_fraction:
+        return RefinedBox(centre.copy(), size.copy(), False, outside_fraction)
+
+    low, high = _low_high_quantiles(local, settings.quantile)
+    observed = high - low
+    middle = 0.5 * (low + high)
+    if symmetric_about_y:
+        across = max(observed[0], observed[2])
+        observed = np.array([across, observed[1], across])
+    change = settings.max_change
+    observed = np.clip(observed, (1.0 - change) * size, (1.0 + change) * size)
+    middle = np.clip(middle, -change * half, change * half)
+    weight = settings.weight
+    new_size = (1.0 - weight) * size + weight * observed
+    new_centre = centre + rot @ (weight * middle)
+    return RefinedBox(new_centre, new_size, True, outside_fraction)
