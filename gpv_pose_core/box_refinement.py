@@ -7,12 +7,13 @@ face along every axis, so the extent of a clean point cloud along each of the pr
 axes is close to the box's own extent. This module moves the box toward what the points show,
 but only where the points can be trusted:
 
-1. **Gate.** The points are expressed in the predicted object frame. When more than
-   ``max_outside_fraction`` of them lie outside the predicted box grown by ``gate_margin`` (a
-   fraction of each extent), the cloud holds something other than the object (a mask that
-   leaked onto the table or a neighbour, flying pixels, a wrong pose) and the box is returned
-   unchanged.
-2. **Extents.** Per axis, the points' ``quantile`` and ``1 - quantile`` coordinates give an
+1. **Outliers.** The points are expressed in the predicted object frame. Points outside the
+   predicted box grown by ``outlier_margin`` (a fraction of each extent) are taken as not the
+   object's (a mask that leaked onto the table or a neighbour, flying pixels) and left out.
+   When more than ``max_outlier_fraction`` of the cloud is left out, or fewer than
+   ``min_points`` remain, the cloud and the box disagree too much to tell which is wrong (a
+   wrong rotation looks like this) and the box is returned unchanged.
+2. **Extents.** Per axis, the kept points' ``quantile`` and ``1 - quantile`` coordinates give an
    observed extent and mid-point. For bodies of revolution about y (bottle, bowl, can: their
    rotation about y is arbitrary) x and z both take the larger of the two observed extents.
 3. **Limits.** Each observed extent is clipped to ``1 +- max_change`` times the predicted one
@@ -40,16 +41,18 @@ __all__ = ["BoxRefinement", "RefinedBox", "refine_box"]
 class BoxRefinement:
     """Settings of :func:`refine_box` (module docstring, steps 1-4)."""
 
-    gate_margin: float = 0.2
-    max_outside_fraction: float = 0.01
+    outlier_margin: float = 0.3
+    max_outlier_fraction: float = 0.3
+    min_points: int = 16
     quantile: float = 0.005
     max_change: float = 0.2
     weight: float = 0.5
 
     def __post_init__(self) -> None:
         checks = (
-            ("gate_margin", self.gate_margin, 0.0, None),
-            ("max_outside_fraction", self.max_outside_fraction, 0.0, 1.0),
+            ("outlier_margin", self.outlier_margin, 0.0, None),
+            ("max_outlier_fraction", self.max_outlier_fraction, 0.0, 1.0),
+            ("min_points", self.min_points, 1, None),
             ("quantile", self.quantile, 0.0, 0.5),
             ("max_change", self.max_change, 0.0, 1.0),
             ("weight", self.weight, 0.0, 1.0),
@@ -64,12 +67,13 @@ class BoxRefinement:
 
 @dataclass(frozen=True)
 class RefinedBox:
-    """Result of :func:`refine_box`: metres, camera frame; ``applied`` False = gate closed."""
+    """Result of :func:`refine_box`: metres, camera frame; ``applied`` False = the box unchanged
+    (too many outliers); ``outlier_fraction`` of the points were left out (step 1)."""
 
     translation_m: np.ndarray
     size_m: np.ndarray
     applied: bool
-    outside_fraction: float
+    outlier_fraction: float
 
 
 def _low_high_quantiles(values: np.ndarray, q: float) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +101,8 @@ def refine_box(
     """The box of one object moved toward the extent of its points (module docstring).
 
     Args:
-        points_cam_m: ``(N, 3)`` the object's depth points, camera frame, metres (N >= 1).
+        points_cam_m: ``(N, 3)`` the object's depth points, camera frame, metres (N >= 1;
+            with fewer than ``settings.min_points`` inside the grown box nothing changes).
         rotation: ``(3, 3)`` object-to-camera rotation of the prediction.
         translation_m: ``(3,)`` box centre in the camera frame, metres.
         size_m: ``(3,)`` full box extents along the object's x, y, z, metres (all > 0).
@@ -129,10 +134,12 @@ def refine_box(
 
     local = (points - centre) @ rot  # (N, 3) object frame: rot.T @ (p - t) per row
     half = 0.5 * size
-    outside = np.any(np.abs(local) > (1.0 + settings.gate_margin) * half, axis=1)
-    outside_fraction = float(outside.mean())
-    if outside_fraction > settings.max_outside_fraction:
-        return RefinedBox(centre.copy(), size.copy(), False, outside_fraction)
+    inside = np.all(np.abs(local) <= (1.0 + settings.outlier_margin) * half, axis=1)
+    outlier_fraction = 1.0 - float(inside.mean())
+    kept = int(np.count_nonzero(inside))
+    if outlier_fraction > settings.max_outlier_fraction or kept < settings.min_points:
+        return RefinedBox(centre.copy(), size.copy(), False, outlier_fraction)
+    local = local[inside]
 
     low, high = _low_high_quantiles(local, settings.quantile)
     observed = high - low
@@ -146,4 +153,4 @@ def refine_box(
     weight = settings.weight
     new_size = (1.0 - weight) * size + weight * observed
     new_centre = centre + rot @ (weight * middle)
-    return RefinedBox(new_centre, new_size, True, outside_fraction)
+    return RefinedBox(new_centre, new_size, True, outlier_fraction)

@@ -2,7 +2,8 @@
 
 For each object count it generates a 640 x 480 synthetic scene (``gpv_pose_core.data.synth``) and
 times ``PoseEstimator.estimate_frame`` (sampling, network, pose recovery) for these variants of
-the same weights:
+the same weights (with the box refinement of ``gpv_pose_core.box_refinement``, as users run it,
+unless ``--no-refine-box``):
 
 - ``full_forward``: the authors' full forward (``GPVNet.forward``, all heads) in fp32;
 - ``fast_fp32``: the fast inference path ``GPVNet.forward_pose`` in fp32;
@@ -11,7 +12,8 @@ the same weights:
 
 All variants use the same estimator seed, so they see the same sampled points and pooling
 draws; the accuracy figures are the largest differences of each variant's poses against
-``full_forward`` (rotation angle in degrees, translation and size in millimetres), judged
+``full_forward`` (rotation angle in degrees, translation and size in millimetres; on the
+network's boxes, before the refinement), judged
 against the project's tolerances: fp32 within ``FP32_TOLERANCE`` (float rounding), bf16 within
 ``BF16_TOLERANCE`` (0.5 degrees, 2 mm). A bf16 run outside it is reported as such, not hidden.
 
@@ -135,6 +137,7 @@ class BenchReport:
     native_kernels: str
     isa: str = ""
     samples: int = 1
+    box_refinement: bool = True
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -277,6 +280,15 @@ def _time_variant(
         wall.append((time.perf_counter() - start) * 1e3)
         parts.append(result.timings_ms)
         poses = result.poses
+    settings = getattr(estimator, "box_refinement", None)
+    if settings is not None:
+        # The accuracy columns compare the network paths: on the network's boxes, since the
+        # refinement's outlier test is a threshold that can turn rounding into a jump.
+        estimator.box_refinement = None
+        try:
+            poses = estimator.estimate_frame(scene.depth_mm, scene.instances, scene.K).poses
+        finally:
+            estimator.box_refinement = settings
     return wall, parts, poses
 
 
@@ -297,6 +309,7 @@ def run_bench(
     log: Any = None,
     num_points: int | None = None,
     samples: int = 1,
+    refine_box: bool = True,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -317,6 +330,8 @@ def run_bench(
             for random weights and the authors' models).
         samples: point draws per object, their poses averaged (every variant, the reference
             too, so the differences compare like with like); objects/s counts objects.
+        refine_box: time the box refinement too (as the estimator's default); the accuracy
+            columns are on the network's boxes either way.
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -372,6 +387,7 @@ def run_bench(
         weights=weights,
         num_points=points_per_object,
         samples=samples,
+        box_refinement=refine_box,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -396,6 +412,7 @@ def run_bench(
                 seed=seed,
                 num_points=points_per_object,
                 samples=samples,
+                refine_box=refine_box,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
@@ -456,6 +473,7 @@ def format_report(report: BenchReport) -> str:
         f"device: {report.device}; weights: {report.weights}; "
         f"{report.num_points} points per object"
         + (f" x {report.samples} draws averaged" if report.samples > 1 else "")
+        + f"; box refinement: {'on' if report.box_refinement else 'off'}"
         + f"; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
         f"instruction sets: {report.isa}",
@@ -532,6 +550,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="point draws per object, their poses averaged (S times the network's work; "
         "default 1)",
     )
+    parser.add_argument(
+        "--no-refine-box", dest="refine_box", action="store_false",
+        help="time the network's boxes without the box refinement (default: with it, as the "
+        "estimator runs)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -556,6 +579,7 @@ def run(args: argparse.Namespace) -> int:
             log=sys.stdout,
             num_points=getattr(args, "num_points", None),
             samples=getattr(args, "samples", 1),
+            refine_box=getattr(args, "refine_box", True),
         )
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)

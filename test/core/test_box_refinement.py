@@ -48,7 +48,7 @@ def test_moves_size_and_centre_half_way_to_the_points() -> None:
     size_pred = S_TRUE * np.array([1.1, 0.9, 1.05])
     t_pred = T_TRUE + R_TRUE @ offset_local
     out = refine_box(points, R_TRUE, t_pred, size_pred, False, EXACT)
-    assert out.applied and out.outside_fraction == 0.0
+    assert out.applied and out.outlier_fraction == 0.0
     # Independent expectation: the points span exactly the true box, seen from the predicted
     # centre its mid-point is -offset_local; weight 0.5 moves half way, nothing is clipped.
     np.testing.assert_allclose(out.size_m, 0.5 * size_pred + 0.5 * S_TRUE, atol=1e-12)
@@ -83,28 +83,43 @@ def test_changes_are_clipped_to_max_change() -> None:
     np.testing.assert_allclose(moved_local[0], 0.5 * 0.1 * S_TRUE[0], atol=1e-12)
 
 
-def test_points_outside_the_grown_box_close_the_gate() -> None:
+def test_points_outside_the_grown_box_are_left_out() -> None:
     local = _box_surface(S_TRUE, 500)
-    # 2 % of the cloud is table under a leaking mask, 40 % beyond the box along y
+    # 2 % of the cloud is table under a leaking mask, 40 % of the size beyond the box along y
     table = np.random.default_rng(3).uniform(-0.5, 0.5, size=(10, 3)) * S_TRUE
     table[:, 1] = 0.9 * S_TRUE[1]
     points = _to_camera(np.concatenate([local, table]))
     t_pred, s_pred = T_TRUE + 0.003, S_TRUE * 0.95
     out = refine_box(points, R_TRUE, t_pred, s_pred, False)
-    assert not out.applied
-    assert out.outside_fraction == pytest.approx(10 / len(points))
+    clean = refine_box(_to_camera(local), R_TRUE, t_pred, s_pred, False)
+    assert out.applied and out.outlier_fraction == pytest.approx(10 / len(points))
+    np.testing.assert_array_equal(out.translation_m, clean.translation_m)
+    np.testing.assert_array_equal(out.size_m, clean.size_m)
+
+
+def test_too_many_outliers_or_too_few_points_keep_the_box() -> None:
+    local = _box_surface(S_TRUE, 300)
+    far = np.random.default_rng(4).uniform(-0.5, 0.5, size=(150, 3)) * S_TRUE
+    far[:, 0] += 1.5 * S_TRUE[0]  # a neighbour beside the object: a third of the cloud
+    points = _to_camera(np.concatenate([local, far]))
+    t_pred, s_pred = T_TRUE + 0.003, S_TRUE * 0.95
+    out = refine_box(points, R_TRUE, t_pred, s_pred, False)
+    assert not out.applied and out.outlier_fraction == pytest.approx(150 / len(points))
     np.testing.assert_array_equal(out.translation_m, t_pred)
     np.testing.assert_array_equal(out.size_m, s_pred)
-    # allowing 3 % outside opens it again
+    # allowing 40 % opens it again
     assert refine_box(points, R_TRUE, t_pred, s_pred, False,
-                      BoxRefinement(max_outside_fraction=0.03)).applied
+                      BoxRefinement(max_outlier_fraction=0.4)).applied
+    few = refine_box(_to_camera(local[:15]), R_TRUE, t_pred, s_pred, False)
+    assert not few.applied and few.outlier_fraction == 0.0
+    np.testing.assert_array_equal(few.size_m, s_pred)
 
 
-def test_a_wrong_rotation_closes_the_gate() -> None:
+def test_a_wrong_rotation_keeps_the_box() -> None:
     points = _to_camera(_box_surface(np.array([0.3, 0.05, 0.05]), 500))  # a long bar
     turned = R_TRUE @ _rotation([0, 1, 0], np.pi / 2)  # its long axis predicted along z
     out = refine_box(points, turned, T_TRUE, np.array([0.3, 0.05, 0.05]), False)
-    assert not out.applied and out.outside_fraction > 0.3
+    assert not out.applied and out.outlier_fraction > 0.3
 
 
 def test_symmetric_bodies_take_one_extent_across() -> None:
@@ -161,8 +176,8 @@ def test_bad_inputs_are_named(points: np.ndarray, size: np.ndarray, match: str) 
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(weight=1.5), dict(quantile=0.5), dict(quantile=-0.1), dict(gate_margin=-1.0),
-     dict(max_change=float("nan")), dict(max_outside_fraction=2.0)],
+    [dict(weight=1.5), dict(quantile=0.5), dict(quantile=-0.1), dict(outlier_margin=-1.0),
+     dict(max_change=float("nan")), dict(max_outlier_fraction=2.0), dict(min_points=0)],
 )
 def test_bad_settings_are_named(kwargs: dict[str, float]) -> None:
     name = next(iter(kwargs))

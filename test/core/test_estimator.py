@@ -518,9 +518,9 @@ def test_box_refinement_moves_the_box_toward_the_truth() -> None:
 def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
     random_net: GPVNet, scene
 ) -> None:
-    # A gate that always opens, so every object is refined; the expectation recomputed from
+    # Settings that take every point, so every object is refined; the expectation recomputed from
     # the network's boxes (refine_box=False) and the same draws (sampling module).
-    settings = BoxRefinement(gate_margin=1e6, max_outside_fraction=1.0)
+    settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0)
     on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
                        refine_box=settings)
     off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False)

@@ -83,6 +83,7 @@ def test_bench_one_iteration_writes_consistent_json(tmp_path: Path, capsys) -> N
     assert full["within_tolerance"] is None
     assert data["torch_threads"] >= 1 and data["torch_interop_threads"] >= 1
     assert data["omp_wait_policy"] in printed
+    assert data["box_refinement"] is True and "box refinement: on" in printed
 
 
 def test_bench_rejects_bad_options() -> None:
