@@ -98,6 +98,8 @@ def test_cli_corrected_iou_and_bad_input(tmp_path, capsys):
     assert "needs --data" in capsys.readouterr().err
     assert cli_main(["eval", "--results", str(pkl), "--samples", "3"]) == 2
     assert "--samples needs --data" in capsys.readouterr().err
+    assert cli_main(["eval", "--results", str(pkl), "--no-refine-box"]) == 2
+    assert "--no-refine-box needs --data" in capsys.readouterr().err
 
 
 def test_format_table_rows_and_missing_values():
@@ -318,6 +320,18 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     entry2 = load_results(out2)[0]
     assert entry2["pred_class_ids"].tolist() == entry["pred_class_ids"].tolist()
     assert not np.allclose(entry2["pred_RTs"][:, :3, 3], entry["pred_RTs"][:, :3, 3], atol=1e-7)
+    # --no-refine-box: the network's boxes; the refinement never touches the rotation
+    out3 = tmp_path / "pred3.pkl"
+    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out3),
+                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
+                     "--no-refine-box"]) == 0
+    entry3 = load_results(out3)[0]
+    np.testing.assert_array_equal(entry3["pred_RTs"][:, :3, :3], entry["pred_RTs"][:, :3, :3])
+    from gpv_pose_core.estimator import PoseEstimator
+    from gpv_pose_core.evaluation.evaluate import predict_dataset
+    plain = predict_dataset(root, PoseEstimator.from_checkpoint(
+        ckpt, precision="fp32", seed=0, refine_box=False), max_frames=1, progress=False)[0]
+    np.testing.assert_array_equal(entry3["pred_scales"], plain["pred_scales"])
 
 
 def test_cli_reports_mugs_by_handle_visibility(tmp_path, capsys):
