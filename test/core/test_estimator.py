@@ -457,7 +457,9 @@ def test_samples_average_the_estimates_of_independent_draws(random_net: GPVNet, 
     # the can, symmetric about y, by its mean y axis) and numpy.
     from scipy.spatial.transform import Rotation
 
-    est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, samples=3)
+    # the network's boxes (refine_box=False): the comparison is with estimate_points
+    est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, samples=3,
+                        refine_box=False)
     result = est.estimate_frame(scene.depth_m, scene.labels, K)
     assert [p.instance_label for p in result.poses] == [3001, 4002, 5001]
     groups = label_pixel_groups(scene.labels)
