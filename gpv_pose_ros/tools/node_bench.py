@@ -594,11 +594,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the node benchmark (``gpv-pose bench --node``)."""
-    node_params: dict[str, int] = {}
+    node_params: dict[str, int | bool] = {}
     if getattr(args, "node_workers", None) is not None:
         node_params["workers"] = args.node_workers
     if getattr(args, "samples", 1) != 1:  # bench's --samples: the node's samples parameter
         node_params["samples"] = args.samples
+    if not getattr(args, "refine_box", True):  # bench's --no-refine-box: the node's refine_box
+        node_params["refine_box"] = False
     try:
         result = run_node_bench(
             duration_s=args.node_duration, rate_hz=args.node_rate, objects=args.node_objects,
