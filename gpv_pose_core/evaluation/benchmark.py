@@ -553,7 +553,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-refine-box", dest="refine_box", action="store_false",
         help="time the network's boxes without the box refinement (default: with it, as the "
-        "estimator runs)",
+        "estimator runs; with --node: the node's refine_box parameter)",
     )
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
