@@ -183,3 +183,25 @@ def test_bad_settings_are_named(kwargs: dict[str, float]) -> None:
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=name):
         BoxRefinement(**kwargs)
+
+
+def test_any_cloud_moves_the_box_at_most_weight_times_max_change() -> None:
+    # Random clouds, rotations and boxes: sizes stay within 1 +- weight * max_change of the
+    # prediction, the centre within weight * max_change / 2 of it per box axis, all finite.
+    rng = np.random.default_rng(11)
+    settings = BoxRefinement()
+    bound = settings.weight * settings.max_change
+    for trial in range(200):
+        rot = _rotation(rng.normal(size=3), rng.uniform(0, np.pi))
+        size = rng.uniform(0.02, 0.4, size=3)
+        centre = rng.uniform(-0.3, 0.3, size=3) + [0, 0, 0.8]
+        count = int(rng.integers(1, 400))
+        scale = rng.choice([0.3, 0.6, 1.0, 2.0])
+        local = rng.uniform(-0.5, 0.5, size=(count, 3)) * size * scale
+        out = refine_box(local @ rot.T + centre, rot, centre, size, bool(trial % 2))
+        assert np.isfinite(out.size_m).all() and np.isfinite(out.translation_m).all()
+        assert np.all(out.size_m >= (1 - bound) * size - 1e-12)
+        assert np.all(out.size_m <= (1 + bound) * size + 1e-12)
+        moved = rot.T @ (out.translation_m - centre)
+        assert np.all(np.abs(moved) <= 0.5 * bound * size + 1e-12)
+        assert 0.0 <= out.outlier_fraction <= 1.0
