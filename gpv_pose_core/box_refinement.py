@@ -53,7 +53,6 @@ class BoxRefinement:
             ("outlier_margin", self.outlier_margin, 0.0, None),
             ("max_outlier_fraction", self.max_outlier_fraction, 0.0, 1.0),
             ("min_points", self.min_points, 1, None),
-            ("quantile", self.quantile, 0.0, 0.5),
             ("max_change", self.max_change, 0.0, 1.0),
             ("weight", self.weight, 0.0, 1.0),
         )
@@ -61,8 +60,8 @@ class BoxRefinement:
             if not np.isfinite(value) or value < low or (high is not None and value > high):
                 bound = f"[{low}, {high}]" if high is not None else f">= {low}"
                 raise ValueError(f"BoxRefinement.{name} must be in {bound}, got {value!r}")
-        if self.quantile >= 0.5:
-            raise ValueError(f"BoxRefinement.quantile must be below 0.5, got {self.quantile!r}")
+        if not 0.0 <= self.quantile < 0.5:  # also False for NaN
+            raise ValueError(f"BoxRefinement.quantile must be in [0, 0.5), got {self.quantile!r}")
 
 
 @dataclass(frozen=True)

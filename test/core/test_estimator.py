@@ -549,3 +549,14 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
                                       getattr(off.estimate_points(cloud, np.array([2])), field))
     with pytest.raises(EstimatorInputError, match="refine_box"):
         PoseEstimator(random_net, refine_box="yes")  # type: ignore[arg-type]
+
+
+def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPVNet) -> None:
+    # NaN or non-positive network boxes (a diverged model) pass through; refine_box would raise.
+    est = PoseEstimator(random_net, precision="fp32", seed=0)
+    points = np.random.default_rng(0).normal(size=(1, 64, 3)) * 0.02 + [0.0, 0.0, 0.6]
+    for t, s in ((np.array([0.0, 0.0, np.nan]), np.full(3, 0.1)),
+                 (np.array([0.0, 0.0, 0.6]), np.array([0.1, np.nan, 0.1])),
+                 (np.array([0.0, 0.0, 0.6]), np.array([0.1, 0.0, 0.1]))):
+        out_t, out_s = est._refined_box(points, np.eye(3), t, s, 3)
+        assert out_t is t and out_s is s
