@@ -22,7 +22,10 @@ but only where the points can be trusted:
 4. **Blend.** The new size is ``(1 - weight) * predicted + weight * observed``; the centre
    moves by ``weight`` times the mid-point (rotated back to the camera frame).
 
-The rotation is never changed. This step is not part of GPV-Pose (the paper reports the
+The rotation is never changed. :meth:`~gpv_pose_core.PoseEstimator.estimate_frame` refines from at
+least ``cloud_points`` of the object's points: where the network's draws hold fewer (the
+256-point model), it draws more from the same mask for the refinement alone, after the network's
+draws (which stay as they were). This step is not part of GPV-Pose (the paper reports the
 network's regression alone); it is on by default in :class:`~gpv_pose_core.PoseEstimator`
 (``refine_box=False`` turns it off) and measured in the model card, on the synthetic standard
 and hard splits, both ways.
@@ -39,7 +42,8 @@ __all__ = ["BoxRefinement", "RefinedBox", "refine_box"]
 
 @dataclass(frozen=True)
 class BoxRefinement:
-    """Settings of :func:`refine_box` (module docstring, steps 1-4)."""
+    """Settings of :func:`refine_box` (module docstring, steps 1-4), and ``cloud_points``: the
+    least number of points of an object the estimator refines from (module docstring)."""
 
     outlier_margin: float = 0.3
     max_outlier_fraction: float = 0.3
@@ -47,6 +51,7 @@ class BoxRefinement:
     quantile: float = 0.005
     max_change: float = 0.2
     weight: float = 0.5
+    cloud_points: int = 1024
 
     def __post_init__(self) -> None:
         checks = (
@@ -55,11 +60,16 @@ class BoxRefinement:
             ("min_points", self.min_points, 1, None),
             ("max_change", self.max_change, 0.0, 1.0),
             ("weight", self.weight, 0.0, 1.0),
+            ("cloud_points", self.cloud_points, 1, None),
         )
         for name, value, low, high in checks:
             if not np.isfinite(value) or value < low or (high is not None and value > high):
                 bound = f"[{low}, {high}]" if high is not None else f">= {low}"
                 raise ValueError(f"BoxRefinement.{name} must be in {bound}, got {value!r}")
+        for name in ("min_points", "cloud_points"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"BoxRefinement.{name} must be an int, got {value!r}")
         if not 0.0 <= self.quantile < 0.5:  # also False for NaN
             raise ValueError(f"BoxRefinement.quantile must be in [0, 0.5), got {self.quantile!r}")
 
@@ -75,17 +85,22 @@ class RefinedBox:
     outlier_fraction: float
 
 
-def _low_high_quantiles(values: np.ndarray, q: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per column of ``values (N, C)``, its ``q`` and ``1 - q`` quantiles, as ``np.quantile``'s
-    default (linear) method, from one sort (``np.quantile`` itself costs ~10x more here)."""
-    ordered = np.sort(values, axis=0)
-    position = q * (len(values) - 1)
+def _low_high_quantiles(rows: np.ndarray, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``rows (C, N)``, its ``q`` and ``1 - q`` quantiles, as ``np.quantile``'s
+    default (linear) method, from one partial sort of each row (``np.quantile`` itself costs
+    ~10x more here)."""
+    count = rows.shape[1]
+    position = q * (count - 1)
     below = int(np.floor(position))
-    above = min(below + 1, len(values) - 1)
+    above = min(below + 1, count - 1)
     frac = position - below
-    low = ordered[below] + frac * (ordered[above] - ordered[below])
+    # the four order statistics the interpolation needs, each row partitioned once
+    ordered = np.partition(rows, sorted({below, above, count - 1 - above, count - 1 - below}),
+                           axis=1)
+    low = ordered[:, below] + frac * (ordered[:, above] - ordered[:, below])
     # 1 - q mirrors q: the same fraction counted from the top
-    high = ordered[-1 - below] - frac * (ordered[-1 - below] - ordered[-1 - above])
+    top, next_top = ordered[:, count - 1 - below], ordered[:, count - 1 - above]
+    high = top - frac * (top - next_top)
     return low, high
 
 
@@ -131,14 +146,19 @@ def refine_box(
     if not (np.isfinite(size).all() and (size > 0).all()):
         raise ValueError(f"size_m must be finite and positive, got {size}")
 
-    local = (points - centre) @ rot  # (N, 3) object frame: rot.T @ (p - t) per row
+    # (3, N) object-frame coordinates, one contiguous row per box axis: rot.T @ (p - t)
+    local = rot.T @ (points - centre).T
     half = 0.5 * size
-    inside = np.all(np.abs(local) <= (1.0 + settings.outlier_margin) * half, axis=1)
-    outlier_fraction = 1.0 - float(inside.mean())
+    bound = (1.0 + settings.outlier_margin) * half
+    inside = np.abs(local[0]) <= bound[0]
+    inside &= np.abs(local[1]) <= bound[1]
+    inside &= np.abs(local[2]) <= bound[2]
     kept = int(np.count_nonzero(inside))
+    outlier_fraction = 1.0 - kept / len(points)
     if outlier_fraction > settings.max_outlier_fraction or kept < settings.min_points:
         return RefinedBox(centre.copy(), size.copy(), False, outlier_fraction)
-    local = local[inside]
+    if kept < len(points):
+        local = local[:, inside]
 
     low, high = _low_high_quantiles(local, settings.quantile)
     observed = high - low

@@ -24,8 +24,10 @@ frame-level problems raise :class:`EstimatorInputError`.
 Box refinement (``refine_box``, on by default): after the network, :meth:`estimate_frame` moves
 each object's box centre and size toward the extent of the object's own sampled points, where
 those points fit the predicted box (:mod:`gpv_pose_core.box_refinement`; the rotation is never
-changed). It is not part of GPV-Pose; ``refine_box=False`` gives the network's regression
-alone, as :meth:`estimate_points` always does.
+changed). It looks at ``BoxRefinement.cloud_points`` (1024) points at least: with fewer per
+network draw (the 256-point model) more are drawn from the same mask after the network's draws,
+for the refinement alone. It is not part of GPV-Pose; ``refine_box=False`` gives the network's
+regression alone, as :meth:`estimate_points` always does.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -327,6 +329,11 @@ class PoseEstimator:
         else:
             raise EstimatorInputError(
                 f"refine_box must be a bool or a BoxRefinement, got {refine_box!r}")
+        # Draws for the refinement alone, after the network's (box_refinement.cloud_points).
+        self._refine_sets = 0
+        if self.box_refinement is not None:
+            wanted = -(-self.box_refinement.cloud_points // self.num_points)
+            self._refine_sets = max(0, wanted - samples)
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -616,7 +623,7 @@ class PoseEstimator:
                     width,
                     K_arr,
                     num_points=self.num_points,
-                    sets=self.samples,
+                    sets=self.samples + self._refine_sets,
                     min_points=self.min_points,
                     rng=self._object_rng(label),
                     min_depth_m=self.min_depth_m,
@@ -627,14 +634,15 @@ class PoseEstimator:
             except SamplingError as err:
                 skipped.append(SkippedObject(label, category_id, str(err)))
                 continue
-            points_list.append(points)
+            points_list.append(points)  # (samples + refinement draws, N, 3)
             accepted.append((label, category_id, count))
         sampled = time.perf_counter()
 
         poses: list[ObjectPose] = []
         if accepted:
             # (objects * samples, N, 3): each object's draws one after another
-            points_t = torch.from_numpy(np.concatenate(points_list)).to(self.device)
+            network_points = [p[: self.samples] for p in points_list]
+            points_t = torch.from_numpy(np.concatenate(network_points)).to(self.device)
             index_t = torch.tensor([c - 1 for _, c, _ in accepted], device=self.device)
             batch = self._run(points_t, index_t.repeat_interleave(self.samples), self.samples)
             for i, (label, category_id, count) in enumerate(accepted):

@@ -154,7 +154,7 @@ def test_the_result_follows_a_rigid_motion_of_the_scene() -> None:
 @pytest.mark.parametrize("q", [0.0, 0.005, 0.05, 0.49])
 def test_quantiles_equal_numpy(count: int, q: float) -> None:
     values = np.random.default_rng(count).normal(size=(count, 3))
-    low, high = _low_high_quantiles(values, q)
+    low, high = _low_high_quantiles(np.ascontiguousarray(values.T), q)
     np.testing.assert_allclose(low, np.quantile(values, q, axis=0), atol=1e-12)
     np.testing.assert_allclose(high, np.quantile(values, 1 - q, axis=0), atol=1e-12)
 
@@ -177,7 +177,9 @@ def test_bad_inputs_are_named(points: np.ndarray, size: np.ndarray, match: str) 
 @pytest.mark.parametrize(
     "kwargs",
     [dict(weight=1.5), dict(quantile=0.5), dict(quantile=-0.1), dict(outlier_margin=-1.0),
-     dict(max_change=float("nan")), dict(max_outlier_fraction=2.0), dict(min_points=0)],
+     dict(max_change=float("nan")), dict(max_outlier_fraction=2.0), dict(min_points=0),
+     dict(min_points=16.5), dict(cloud_points=0), dict(cloud_points=1024.0),
+     dict(cloud_points=True)],
 )
 def test_bad_settings_are_named(kwargs: dict[str, float]) -> None:
     name = next(iter(kwargs))

@@ -517,12 +517,16 @@ def test_box_refinement_moves_the_box_toward_the_truth() -> None:
     assert np.linalg.norm(refined.translation - truth_t) < 0.7 * t_error_raw
 
 
+@pytest.mark.parametrize(("cloud_points", "draws"), [(1, 1), (128, 1), (129, 2), (1024, 8)])
 def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
-    random_net: GPVNet, scene
+    random_net: GPVNet, scene, cloud_points: int, draws: int
 ) -> None:
-    # Settings that take every point, so every object is refined; the expectation recomputed from
-    # the network's boxes (refine_box=False) and the same draws (sampling module).
-    settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0)
+    # Settings that take every point and barely clip, so every object is refined and the result
+    # depends on every point; the expectation recomputed from the network's boxes
+    # (refine_box=False) and the same draws (sampling module): the network's one draw of 128
+    # points, then more from the same generator up to cloud_points.
+    settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0, max_change=1.0,
+                             cloud_points=cloud_points)
     on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
                        refine_box=settings)
     off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False)
@@ -533,15 +537,19 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
     for a, b in zip(raw, refined, strict=True):
         points, _ = sample_point_sets_from_pixels(
             scene.depth_m.reshape(-1), groups[a.instance_label], WIDTH, K, num_points=128,
-            rng=np.random.default_rng((7, a.instance_label)),
+            sets=draws, rng=np.random.default_rng((7, a.instance_label)),
             outlier_min_band_m=category_outlier_band_m(a.category_id))
-        expected = refine_box(points[0], a.rotation, a.translation, a.size,
+        expected = refine_box(points.reshape(-1, 3), a.rotation, a.translation, a.size,
                               is_rotationally_symmetric(a.category_id), settings)
         assert expected.applied
         np.testing.assert_allclose(b.translation, expected.translation_m, atol=1e-12)
         np.testing.assert_allclose(b.size, expected.size_m, atol=1e-12)
         np.testing.assert_array_equal(b.rotation, a.rotation)
         assert np.abs(b.size - a.size).max() > 1e-6  # it did move
+        if draws > 1:  # the extra draws changed the result
+            one = refine_box(points[0], a.rotation, a.translation, a.size,
+                             is_rotationally_symmetric(a.category_id), settings)
+            assert np.abs(one.size_m - b.size).max() > 1e-6
     # estimate_points is the network alone, whatever refine_box says
     cloud = np.random.default_rng(0).normal(size=(1, 128, 3)) * 0.03 + [0.0, 0.0, 0.6]
     for field in ("translation", "size"):
@@ -549,6 +557,27 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
                                       getattr(off.estimate_points(cloud, np.array([2])), field))
     with pytest.raises(EstimatorInputError, match="refine_box"):
         PoseEstimator(random_net, refine_box="yes")  # type: ignore[arg-type]
+
+
+def test_the_refinement_draws_leave_the_network_draws_alone(random_net: GPVNet, scene) -> None:
+    # The network sees the same points with or without the refinement's extra draws, so the
+    # rotations (never refined) are bit-identical, with one draw or three.
+    for samples in (1, 3):
+        more = PoseEstimator(random_net, precision="fp32", seed=3, num_points=128,
+                             samples=samples, refine_box=BoxRefinement(cloud_points=2048))
+        off = PoseEstimator(random_net, precision="fp32", seed=3, num_points=128,
+                            samples=samples, refine_box=False)
+        assert more._refine_sets == 16 - samples and off._refine_sets == 0
+        a = off.estimate(scene.depth_m, scene.labels, K)
+        b = more.estimate(scene.depth_m, scene.labels, K)
+        assert len(a) == len(b) > 0
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x.rotation, y.rotation)
+            assert x.num_points == y.num_points
+    # a 1028-point model already holds more than the default 1024 points: no extra draws
+    assert PoseEstimator(random_net, num_points=1028)._refine_sets == 0
+    assert PoseEstimator(random_net, num_points=256)._refine_sets == 3
+    assert PoseEstimator(random_net, num_points=256, samples=3)._refine_sets == 1
 
 
 def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPVNet) -> None:
