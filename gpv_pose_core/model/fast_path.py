@@ -106,7 +106,7 @@ _HEAD_ROWS_PER_CHUNK_BF16 = 2048
 #: 0.023 (conv_4-only torch bf16: 0.58 / 0.014); on another 150: 0.64 vs 3.79 deg largest.
 _BF16_CONVS = frozenset({3})
 #: Graph convolutions whose ``X @ W`` runs in int8 at ``precision="int8"`` (7-bit rows with a
-#: scale per row, int8 weights with a scale per column, exact int32 sums; the neighbour
+#: scale per row, 7-bit weights with a scale per column, exact int32 sums; the neighbour
 #: products, maxima and sums stay fp32), and whether the level-2 first-layer term ``f4 W4``
 #: does (``f4`` is signed: rows over their own range, ``gcn3d_kernels.i8_matmul_affine``).
 #: Measured on an AMD EPYC (Zen 3, AVX2 only, 2 threads, 5 objects, both packaged models):
@@ -303,7 +303,7 @@ def _graph_conv(
 
     The product ``X @ W`` runs in fp32, or at bf16 on AMX tiles (``fw.amx_conv``: bf16 inputs,
     fp32 sums and result); without those, bf16 weights (``fw.low``, conv_4 only) give a torch
-    bf16 product with a bf16 result; at int8 (``fw.i8_conv``) 7-bit rows times int8 weights
+    bf16 product with a bf16 result; at int8 (``fw.i8_conv``) 7-bit rows times 7-bit weights
     with int32 sums. The neighbour products, maxima and sums stay fp32.
     """
     out_c = fw.units[i + 1].shape[1] // SUPPORT_NUM
@@ -539,7 +539,7 @@ def fast_pose(
     a2 = a2.view(batch * count2, -1)
 
     if int8 and fw.i8_w01 is not None and fw.i8_w2 is not None:
-        # Both per-point layers in int8 (7-bit activations with a scale per row, int8 weights
+        # Both per-point layers in int8 (7-bit activations with a scale per row, 7-bit weights
         # with a scale per column, exact int32 sums), the point term and the level-1/2 terms
         # in fp32, and the max over points, in one pass (gcn3d_kernels.i8_heads).
         xq, sx = gcn3d_kernels.i8_quantize_rows(torch.cat([f0, f1], dim=1))

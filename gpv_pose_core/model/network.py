@@ -459,7 +459,7 @@ class GPVNet(nn.Module):
                 network's dtype, and each head's max over points is recomputed in fp32 at the
                 candidate points the bf16 products nominate; see the module's notes) or
                 ``"int8"`` (the heads' per-point layers in int8: 7-bit activations with a scale
-                per row, int8 weights with a scale per column, exact int32 sums; everything
+                per row, 7-bit weights with a scale per column, exact int32 sums; everything
                 else fp32; ``gcn3d_kernels.i8_heads``).
             generator: the CPU generator of the two pooling draws (``torch.randperm``);
                 None: torch's default CPU generator, as ``forward``. A generator of its own

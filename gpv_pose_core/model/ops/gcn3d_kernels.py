@@ -523,15 +523,18 @@ def amx_heads(
     return pooled.amax(dim=0)
 
 
-#: 7-bit activations: u8 values 0..127, so AVX2's pairwise u8 x s8 sums (vpmaddubsw) never
-#: saturate their int16 lanes (2 x 127 x 127 < 2^15).
+#: 7-bit activations: u8 values 0..127, and 7-bit symmetric weights: s8 values -63..63, so
+#: AVX2's pairwise u8 x s8 sums (vpmaddubsw, at most 2 x 127 x 63 = 16002) can be added two at
+#: a time in int16 lanes without saturating (32004 < 2^15): the native tile's three multiply
+#: instructions per 64 products instead of four (1.2x the heads kernel on AVX2; every NOCS mean
+#: within 0.8 of fp32, docs/performance.md).
 _I8_ACT_MAX = 127.0
-#: Symmetric int8 weights, -127..127.
-_I8_WEIGHT_MAX = 127.0
+_I8_WEIGHT_MAX = 63.0
 
 
 class I8Weights(NamedTuple):
-    """A weight matrix ``W (K, N)`` in int8 with one scale per output column:
+    """A weight matrix ``W (K, N)`` as 7-bit integers (-63..63, in int8) with one scale per
+    output column (the native tile relies on that range, see ``_I8_WEIGHT_MAX``):
     ``W ~= q * scale``; ``packed`` is ``q`` in the layout of the native kernel (for each block
     of 8 columns, for each quad of 4 rows, 8 x 4 bytes)."""
 
@@ -556,7 +559,8 @@ def i8_stack_heads(heads: tuple[I8Weights, ...]) -> I8Heads:
 
 
 def i8_quantize_weights(weights: Tensor) -> I8Weights:
-    """``weights (K, N)`` fp32 (K a multiple of 4, N of 16) as per-column symmetric int8."""
+    """``weights (K, N)`` fp32 (K a multiple of 4, N of 16) as per-column symmetric 7-bit
+    integers: ``q = round(w / scale)`` in -63..63 with ``scale = max |w| / 63`` per column."""
     k, n = weights.shape
     if k % 4 or n % 16:
         raise ValueError(f"i8_quantize_weights: need K % 4 == 0 and N % 16 == 0, got {(k, n)}")

@@ -16,11 +16,11 @@ def test_weight_quantisation_per_column_and_packing():
     w = torch.randn(8, 32, generator=gen)
     w[:, 3] = 0.0  # an all-zero column keeps scale 1
     q = k.i8_quantize_weights(w)
-    want_scale = np.abs(w.numpy()).max(axis=0) / 127.0
+    want_scale = np.abs(w.numpy()).max(axis=0) / 63.0  # 7-bit weights
     want_scale[3] = 1.0
     np.testing.assert_allclose(q.scale.numpy(), want_scale, rtol=1e-6)
     np.testing.assert_array_equal(q.q.numpy(), np.rint(w.numpy() / want_scale).astype(np.int8))
-    assert q.q.abs().max() <= 127
+    assert q.q.abs().max() == 63
     # packed[nb, kq, l, i] = q[4 kq + i, 8 nb + l]
     for nb, kq, lane, i in [(0, 0, 0, 0), (3, 1, 7, 3), (2, 0, 5, 2)]:
         assert q.packed[nb, kq, lane, i] == q.q[4 * kq + i, 8 * nb + lane]
@@ -134,7 +134,13 @@ def test_reference_heads_against_float_arithmetic():
         hq = torch.round(hj / scale[:, None])
         want = ((hq @ head.q.double()) * scale[:, None] * head.scale.double())
         want = want.view(-1, count, want.shape[1]).amax(dim=1)
-        torch.testing.assert_close(got[j].double(), want, rtol=1e-4, atol=1e-5)
+        # fp32 and float64 hidden values may round to neighbouring 7-bit levels where one lies
+        # at a half step (the ATen level changes the fp32 sums' order): such a flip moves an
+        # output by at most one level times its largest weight. Anything else must match.
+        one_level = float(scale.max() * (head.q.abs().amax(dim=0) * head.scale).max())
+        diff = (got[j].double() - want).abs()
+        assert float(diff.max()) <= one_level, (float(diff.max()), one_level)
+        assert float((diff > 1e-5 + 1e-4 * want.abs()).double().mean()) <= 0.05
 
 
 def test_heads_refuse_mismatched_operands():
@@ -167,9 +173,10 @@ def test_matmul_native_equals_integer_arithmetic(m, int8_dot):
 
 
 def test_dot_product_tile_equals_multiply_add_at_the_extremes():
-    """vpdpbusd sums four products per lane without saturating; vpmaddubsw pairs saturate only
-    above 32767, which 7-bit activations never reach: the two tiles give the same int32 sums,
-    here with every activation at 127 and weights at +-127 (the largest pair sums)."""
+    """vpdpbusd sums four products per lane without saturating; vpmaddubsw pair sums, added two
+    at a time in int16, saturate only above 32767, which 7-bit activations times 7-bit weights
+    never reach: the two tiles give the same int32 sums, here with every activation at 127 and
+    weights at +-63 (the largest sums)."""
     if k.native_kernels() is None:
         pytest.skip(f"native kernels: {k.native_kernels_status()}")
     before = k.native_kernels_info().get("int8_dot", "multiply-add").startswith("vnni")
@@ -183,7 +190,7 @@ def test_dot_product_tile_equals_multiply_add_at_the_extremes():
         signs = torch.where(torch.rand(256, 32, generator=gen) < 0.5, -1.0, 1.0)
         signs[:, :16] = 1.0  # all-positive columns: the largest sums
         w = k.i8_quantize_weights(signs)
-        assert int(w.q.abs().min()) == 127
+        assert int(w.q.abs().min()) == 63
         vnni = k.i8_matmul(xq, sx, w)
         k.set_int8_vnni(False)
         madd = k.i8_matmul(xq, sx, w)
@@ -192,6 +199,26 @@ def test_dot_product_tile_equals_multiply_add_at_the_extremes():
         assert torch.equal(vnni, madd) and torch.equal(madd, want)
     finally:
         k.set_int8_vnni(before)
+
+
+@pytest.mark.parametrize("k_in", [256, 260])  # an even and an odd number of 4-byte quads
+def test_multiply_add_tile_is_exact_at_the_extremes(k_in: int) -> None:
+    """The AVX2 tile adds two vpmaddubsw pair sums in int16 before widening: exact as long as
+    activations stay in 0..127 and weights in -63..63 (i8_quantize_weights). Every activation
+    at 127 against all-positive and all-negative weight columns (the largest sums), and random
+    rows, against exact int64 products."""
+    gen = torch.Generator().manual_seed(9)
+    xq = torch.full((8, k_in), 127, dtype=torch.uint8)
+    xq[4:] = torch.randint(0, 128, (4, k_in), generator=gen, dtype=torch.uint8)
+    signs = torch.where(torch.rand(k_in, 48, generator=gen) < 0.5, -1.0, 1.0)
+    signs[:, :16] = 1.0
+    signs[:, 16:32] = -1.0
+    w = k.i8_quantize_weights(signs)
+    assert int(w.q.abs().min()) == 63 and int(w.q.abs().max()) == 63
+    got = k.i8_matmul(xq, torch.ones(8), w)
+    exact = xq.numpy().astype(np.int64) @ w.q.numpy().astype(np.int64)
+    assert np.abs(exact).max() == 127 * 63 * k_in
+    assert torch.equal(got, torch.from_numpy(exact).float() * w.scale)
 
 
 @pytest.mark.parametrize(
@@ -241,7 +268,9 @@ def test_int8_fast_path_close_to_fp32():
         cos = (getattr(fp32, name) * getattr(int8, name)).sum(dim=1).clamp(-1, 1)
         assert torch.rad2deg(torch.acos(cos)).max() < 2.0, name
     assert (fp32.translation - int8.translation).abs().max() < 3e-3
-    assert (fp32.size_residual - int8.size_residual).abs().max() < 3e-3
+    # 7-bit weights: 3.2 mm here at most (2.4 mm with 8-bit ones); trained models' NOCS means
+    # stay within 0.8 of fp32 (docs/performance.md)
+    assert (fp32.size_residual - int8.size_residual).abs().max() < 4e-3
     torch.testing.assert_close(int8.conf_y, fp32.conf_y, atol=0.02, rtol=0)
 
 

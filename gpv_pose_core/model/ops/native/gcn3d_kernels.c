@@ -1362,7 +1362,11 @@ void gpv_i8_pack(const int8_t *w, int64_t k, int64_t n, int8_t *out) {
                     out[((nb * (k / 4) + kq) * 8 + l) * 4 + i] = w[(kq * 4 + i) * n + nb * 8 + l];
 }
 
-/* acc (4 x 16 int32, row-major) = a (4 rows, lda bytes apart) x packed columns [16 nb, +16) */
+/* acc (4 x 16 int32, row-major) = a (4 rows, lda bytes apart) x packed columns [16 nb, +16).
+   Weights are 7-bit (|w| <= 63, i8_quantize_weights) and activations 7-bit (0..127), so each
+   vpmaddubsw pair sum is at most 2 x 127 x 63 = 16002 and two of them (quads q and q + 1) add
+   in int16 without saturating (32004 < 2^15) before one vpmaddwd widens them: three multiply
+   instructions per 64 products instead of four (the multiply ports bound this loop on AVX2). */
 static inline void i8_tile_4x16(const uint8_t *a, int64_t lda, const int8_t *packed, int64_t k,
                                 int64_t nb16, int32_t *acc) {
     const int64_t kq = k / 4;
@@ -1371,7 +1375,28 @@ static inline void i8_tile_4x16(const uint8_t *a, int64_t lda, const int8_t *pac
     const __m256i ones = _mm256_set1_epi16(1);
     __m256i c00 = _mm256_setzero_si256(), c01 = c00, c10 = c00, c11 = c00;
     __m256i c20 = c00, c21 = c00, c30 = c00, c31 = c00;
-    for (int64_t q = 0; q < kq; ++q) {
+    int64_t q = 0;
+    for (; q + 1 < kq; q += 2) {
+        const __m256i v0 = _mm256_loadu_si256((const __m256i *)(b0 + q * 32));
+        const __m256i v1 = _mm256_loadu_si256((const __m256i *)(b1 + q * 32));
+        const __m256i u0 = _mm256_loadu_si256((const __m256i *)(b0 + q * 32 + 32));
+        const __m256i u1 = _mm256_loadu_si256((const __m256i *)(b1 + q * 32 + 32));
+        int32_t w, x;
+#define GPV_I8_ROW2(i, lo, hi)                                                                 \
+        memcpy(&w, a + (i) * lda + q * 4, 4);                                                  \
+        memcpy(&x, a + (i) * lda + q * 4 + 4, 4);                                              \
+        {                                                                                      \
+            const __m256i av = _mm256_set1_epi32(w), ax = _mm256_set1_epi32(x);                \
+            lo = _mm256_add_epi32(lo, _mm256_madd_epi16(_mm256_add_epi16(                      \
+                _mm256_maddubs_epi16(av, v0), _mm256_maddubs_epi16(ax, u0)), ones));           \
+            hi = _mm256_add_epi32(hi, _mm256_madd_epi16(_mm256_add_epi16(                      \
+                _mm256_maddubs_epi16(av, v1), _mm256_maddubs_epi16(ax, u1)), ones));           \
+        }
+        GPV_I8_ROW2(0, c00, c01) GPV_I8_ROW2(1, c10, c11) GPV_I8_ROW2(2, c20, c21)
+        GPV_I8_ROW2(3, c30, c31)
+#undef GPV_I8_ROW2
+    }
+    for (; q < kq; ++q) {  /* an odd last quad */
         const __m256i v0 = _mm256_loadu_si256((const __m256i *)(b0 + q * 32));
         const __m256i v1 = _mm256_loadu_si256((const __m256i *)(b1 + q * 32));
         int32_t w;
