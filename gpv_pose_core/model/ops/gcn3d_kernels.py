@@ -217,6 +217,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.gpv_i8_heads.restype = c_int
     lib.gpv_i8_gemm.argtypes = [ptr, ptr, i64, i64, ptr, ptr, i64, ptr, c_int]
     lib.gpv_i8_gemm.restype = None
+    lib.gpv_i8_quantize_rows.argtypes = [ptr, i64, i64, ptr, ptr, c_int]
+    lib.gpv_i8_quantize_rows.restype = None
     for name in ("gpv_gather_add_relu_f32", "gpv_gather_add_relu_bf16"):
         fn = getattr(lib, name)
         fn.argtypes = [ptr, ptr, ptr, ptr, ptr, ptr, i64, i64, c_int]
@@ -574,9 +576,24 @@ def i8_quantize_weights(weights: Tensor) -> I8Weights:
 
 def i8_quantize_rows(x: Tensor) -> tuple[Tensor, Tensor]:
     """Non-negative rows ``x (M, K)`` fp32 as 7-bit unsigned integers with one scale per row
-    (its maximum / 127; 1 for an all-zero row): ``(q (M, K) uint8, scale (M,) fp32)``."""
+    (its maximum / 127; 1 for an all-zero row): ``(q (M, K) uint8, scale (M,) fp32)``; on the
+    native kernel where it is built, equal bit for bit to the torch reference
+    (``_i8_quantize_rows_reference``: true division, rounding half to even)."""
     if x.dim() != 2 or x.dtype != torch.float32:
         raise ValueError(f"i8_quantize_rows: need (M, K) fp32, got {tuple(x.shape)} {x.dtype}")
+    lib = native_kernels() if x.device.type == "cpu" else None
+    if lib is None or x.numel() == 0:
+        return _i8_quantize_rows_reference(x)
+    x = x.contiguous()
+    q = torch.empty(x.shape, dtype=torch.uint8)
+    scale = torch.empty(x.shape[0])
+    lib.gpv_i8_quantize_rows(x.data_ptr(), x.shape[0], x.shape[1], q.data_ptr(),
+                             scale.data_ptr(), torch.get_num_threads())
+    return q, scale
+
+
+def _i8_quantize_rows_reference(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Torch version of ``i8_quantize_rows`` (any device)."""
     scale = x.amax(dim=1) / _I8_ACT_MAX
     scale = torch.where(scale > 0, scale, torch.ones_like(scale))
     q = torch.round(x / scale[:, None]).clamp_(0, _I8_ACT_MAX).to(torch.uint8)

@@ -28,6 +28,29 @@ def test_weight_quantisation_per_column_and_packing():
         k.i8_quantize_weights(torch.randn(6, 32))
 
 
+@pytest.mark.parametrize("width", [1, 7, 8, 37, 256])
+def test_native_row_quantisation_equals_the_torch_reference(width: int) -> None:
+    """Bit for bit, on the native kernel of whichever level runs (the ISA tests run this file
+    under each): random non-negative rows, an all-zero row, exact half steps (which round to
+    even) and negative entries (clamped to 0)."""
+    gen = torch.Generator().manual_seed(width)
+    x = torch.rand(67, width, generator=gen) * torch.logspace(-4, 2, 67).unsqueeze(1)
+    x[3] = 0.0
+    x[5, :] = torch.arange(width, dtype=torch.float32) * 0.5  # max (width-1)/2: half steps
+    x[6, 0] = -0.25
+    got = k.i8_quantize_rows(x)
+    want = k._i8_quantize_rows_reference(x)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    lib = k.native_kernels()
+    if lib is not None:  # the kernel itself, as i8_quantize_rows calls it
+        q, scale = torch.empty(x.shape, dtype=torch.uint8), torch.empty(x.shape[0])
+        lib.gpv_i8_quantize_rows(x.data_ptr(), x.shape[0], width, q.data_ptr(),
+                                 scale.data_ptr(), 2)
+        assert torch.equal(q, want[0]) and torch.equal(scale, want[1])
+    # a strided input is made contiguous first
+    assert torch.equal(k.i8_quantize_rows(torch.cat([x, x], dim=1)[:, :width])[0], want[0])
+
+
 def test_row_quantisation_is_seven_bit_and_round_half_even():
     x = torch.tensor([[0.0, 1.0, 2.0, 0.5], [0.0, 0.0, 0.0, 0.0], [1.27, 0.005, 0.015, 0.0]])
     q, s = k.i8_quantize_rows(x)

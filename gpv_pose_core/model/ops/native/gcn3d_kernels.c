@@ -1592,6 +1592,51 @@ static inline void i8_second_max(const int32_t *acc, float s, const float *sw, f
 #endif
 }
 
+/* The activation quantisation of i8_quantize_rows for a whole matrix: per row r of x (m x k,
+   non-negative fp32), scale[r] = max(x[r]) / 127 (1 for an all-zero row) and
+   q[r, :] = round_half_even(x[r, :] / scale[r]) clamped to 0..127, with a true division as
+   torch's, so the result equals the torch reference bit for bit. Rows are split over threads. */
+void gpv_i8_quantize_rows(const float *x, int64_t m, int64_t k, uint8_t *q, float *scale,
+                          int threads) {
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (int64_t r = 0; r < m; ++r) {
+        const float *xr = x + r * k;
+        uint8_t *qr = q + r * k;
+        float top = 0.0f;
+        int64_t t = 0;
+#if defined(__AVX2__)
+        __m256 vmax = _mm256_setzero_ps();
+        for (; t + 8 <= k; t += 8) vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(xr + t));
+        float lanes[8];
+        _mm256_storeu_ps(lanes, vmax);
+        for (int l = 0; l < 8; ++l) top = lanes[l] > top ? lanes[l] : top;
+#endif
+        for (; t < k; ++t) top = xr[t] > top ? xr[t] : top;
+        float s = top / 127.0f;
+        if (!(s > 0.0f)) s = 1.0f;
+        scale[r] = s;
+        t = 0;
+#if defined(__AVX2__)
+        const __m256 vs = _mm256_set1_ps(s), lo = _mm256_setzero_ps();
+        const __m256 hi = _mm256_set1_ps(127.0f);
+        for (; t + 8 <= k; t += 8) {
+            __m256 v = _mm256_div_ps(_mm256_loadu_ps(xr + t), vs);
+            v = _mm256_round_ps(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+            v = _mm256_min_ps(_mm256_max_ps(v, lo), hi);
+            const __m256i i32 = _mm256_cvtps_epi32(v);
+            const __m128i i16 = _mm_packs_epi32(_mm256_castsi256_si128(i32),
+                                                _mm256_extracti128_si256(i32, 1));
+            _mm_storel_epi64((__m128i *)(qr + t), _mm_packus_epi16(i16, i16));
+        }
+#endif
+        for (; t < k; ++t) {
+            float v = nearbyintf(xr[t] / s);
+            v = v < 0.0f ? 0.0f : (v > 127.0f ? 127.0f : v);
+            qr[t] = (uint8_t)v;
+        }
+    }
+}
+
 /* A plain int8 product for the pose heads' level-1 / level-2 terms: out (M x N fp32) =
    (x @ W) * sx[r] * sw[n] for u8 rows x (M x K, 7-bit, M a multiple of 4) and s8 weights W in
    gpv_i8_pack's layout (N a multiple of 16), exact int32 sums. Threads take column blocks of
