@@ -1345,8 +1345,8 @@ int gpv_amx_heads(const uint16_t *x, int64_t m, int64_t k1, const uint16_t *w1, 
 #endif
 
 /* ---- int8 heads: both per-point layers of the pose heads and their max over each cloud -----
-   u8 activations (7-bit: 0..127, so vpmaddubsw's pairwise sums cannot saturate) times s8
-   weights with exact int32 sums, in the layout gpv_i8_pack makes: for each block of 8 output
+   u8 activations (7-bit: 0..127) times 7-bit s8 weights (-63..63; see i8_tile_4x16 for why)
+   with exact int32 sums, in the layout gpv_i8_pack makes: for each block of 8 output
    columns, for each quad of 4 inputs, 8 columns x 4 bytes. Per row r of x (K1 inputs):
      z[n]   = acc1[r, n] * sx[r] * sw1[n] + p[r] . pw[:, n] + a1[i1[r], n] + a2[i2[r], n]
      h      = ReLU(z), quantised per row and head to 7 bits with scale sh = max(h) / 127
@@ -1638,8 +1638,8 @@ void gpv_i8_quantize_rows(const float *x, int64_t m, int64_t k, uint8_t *q, floa
 }
 
 /* A plain int8 product for the pose heads' level-1 / level-2 terms: out (M x N fp32) =
-   (x @ W) * sx[r] * sw[n] for u8 rows x (M x K, 7-bit, M a multiple of 4) and s8 weights W in
-   gpv_i8_pack's layout (N a multiple of 16), exact int32 sums. Threads take column blocks of
+   (x @ W) * sx[r] * sw[n] for u8 rows x (M x K, 7-bit, M a multiple of 4) and 7-bit s8
+   weights W (-63..63) in gpv_i8_pack's layout (N a multiple of 16), exact int32 sums. Threads take column blocks of
    16 (so each block's packed weights stay in L1 while every row block passes over them). */
 void gpv_i8_gemm(const uint8_t *x, const float *sx, int64_t m, int64_t k, const int8_t *w,
                  const float *sw, int64_t n, float *out, int threads) {
