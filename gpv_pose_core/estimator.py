@@ -329,11 +329,6 @@ class PoseEstimator:
         else:
             raise EstimatorInputError(
                 f"refine_box must be a bool or a BoxRefinement, got {refine_box!r}")
-        # Draws for the refinement alone, after the network's (box_refinement.cloud_points).
-        self._refine_sets = 0
-        if self.box_refinement is not None:
-            wanted = -(-self.box_refinement.cloud_points // self.num_points)
-            self._refine_sets = max(0, wanted - samples)
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -529,6 +524,15 @@ class PoseEstimator:
         if self.seed is None:
             return self._rng
         return np.random.default_rng((self.seed, label))
+
+    @property
+    def _refine_sets(self) -> int:
+        """Draws per object for the box refinement alone, after the network's ``samples``, so
+        that it sees ``box_refinement.cloud_points`` points at least (0 when it is off)."""
+        if self.box_refinement is None:
+            return 0
+        wanted = -(-self.box_refinement.cloud_points // self.num_points)
+        return max(0, wanted - self.samples)
 
     def _refined_box(
         self,

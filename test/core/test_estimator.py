@@ -578,6 +578,12 @@ def test_the_refinement_draws_leave_the_network_draws_alone(random_net: GPVNet, 
     assert PoseEstimator(random_net, num_points=1028)._refine_sets == 0
     assert PoseEstimator(random_net, num_points=256)._refine_sets == 3
     assert PoseEstimator(random_net, num_points=256, samples=3)._refine_sets == 1
+    # follows the settings when they are changed on the estimator (as gpv-pose bench does)
+    est = PoseEstimator(random_net, num_points=128)
+    est.box_refinement = None
+    assert est._refine_sets == 0
+    est.box_refinement = BoxRefinement(cloud_points=512)
+    assert est._refine_sets == 3
 
 
 def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPVNet) -> None:

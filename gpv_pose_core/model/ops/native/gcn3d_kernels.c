@@ -1639,8 +1639,9 @@ void gpv_i8_quantize_rows(const float *x, int64_t m, int64_t k, uint8_t *q, floa
 
 /* A plain int8 product for the pose heads' level-1 / level-2 terms: out (M x N fp32) =
    (x @ W) * sx[r] * sw[n] for u8 rows x (M x K, 7-bit, M a multiple of 4) and 7-bit s8
-   weights W (-63..63) in gpv_i8_pack's layout (N a multiple of 16), exact int32 sums. Threads take column blocks of
-   16 (so each block's packed weights stay in L1 while every row block passes over them). */
+   weights W (-63..63) in gpv_i8_pack's layout (N a multiple of 16), exact int32 sums. Threads
+   take column blocks of 16 (so each block's packed weights stay in L1 while every row block
+   passes over them). */
 void gpv_i8_gemm(const uint8_t *x, const float *sx, int64_t m, int64_t k, const int8_t *w,
                  const float *sw, int64_t n, float *out, int threads) {
     #pragma omp parallel for num_threads(threads) schedule(static)
