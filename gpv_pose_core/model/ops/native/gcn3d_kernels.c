@@ -1546,7 +1546,7 @@ static inline void i8_first_epilogue(const int32_t *acc, float s, const float *s
    scale. h >= 0; n a multiple of 32. Rounds half to even, as torch.round. The heads' hidden
    rows, in the kernel's inner loop: it multiplies by 1 / scale where gpv_i8_quantize_rows (and
    the torch reference) divide, which can move a value lying at a half step by one level; a
-   division here would cost ~3 ms of a 1028-point frame. */
+   division here made this kernel 1-4 % slower (AMD EPYC, 5 x 1028 and 5 x 256 rows). */
 static inline float i8_quantize_row(const float *h, int64_t n, uint8_t *q) {
     float top = 0.0f;
 #if defined(__AVX2__)
