@@ -29,6 +29,11 @@ network draw (the 256-point model) more are drawn from the same mask after the n
 for the refinement alone. It is not part of GPV-Pose; ``refine_box=False`` gives the network's
 regression alone, as :meth:`estimate_points` always does.
 
+Mug handle (``refine_handle``, on by default): before the box refinement, a mug whose handle its
+points show is turned about its up axis toward the handle and its centre put on its body's axis
+(:mod:`gpv_pose_core.handle_refinement`), from the same points (``HandleRefinement.cloud_points``
+at least, drawn the same way). Not part of GPV-Pose either; ``refine_handle=False`` turns it off.
+
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
 without AMX it still works, only slower); ``"int8"`` (the heads' per-point layers in int8 on
@@ -61,6 +66,7 @@ from gpv_pose_core.geometry import (
     recover_pose,
     symmetric_y_only,
 )
+from gpv_pose_core.handle_refinement import HandleRefinement, refine_handle
 from gpv_pose_core.model.checkpoints import (
     load_network,
     read_metadata,
@@ -109,6 +115,7 @@ Precision = Literal["fp32", "bf16", "int8", "auto"]
 #: Instruction-set levels on which ``precision="auto"`` takes int8 (no AMX there).
 INT8_LEVELS = frozenset({"avx2", "avx512"})
 _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
+_MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
 
 
 class EstimatorInputError(ValueError):
@@ -255,6 +262,10 @@ class PoseEstimator:
         refine_box: True (default): :meth:`estimate_frame` refines each box from the object's
             points with the default :class:`~gpv_pose_core.box_refinement.BoxRefinement`; a
             ``BoxRefinement``: with those settings; False: the network's boxes unchanged.
+        refine_handle: True (default): :meth:`estimate_frame` turns each mug toward the handle
+            its points show (module docstring) with the default
+            :class:`~gpv_pose_core.handle_refinement.HandleRefinement`; a ``HandleRefinement``:
+            with those settings; False: the network's mug rotations unchanged.
     """
 
     def __init__(
@@ -273,6 +284,7 @@ class PoseEstimator:
         num_threads: int | None = None,
         samples: int = 1,
         refine_box: bool | BoxRefinement = True,
+        refine_handle: bool | HandleRefinement = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -329,6 +341,13 @@ class PoseEstimator:
         else:
             raise EstimatorInputError(
                 f"refine_box must be a bool or a BoxRefinement, got {refine_box!r}")
+        if isinstance(refine_handle, HandleRefinement):
+            self.handle_refinement: HandleRefinement | None = refine_handle
+        elif isinstance(refine_handle, bool):
+            self.handle_refinement = HandleRefinement() if refine_handle else None
+        else:
+            raise EstimatorInputError(
+                f"refine_handle must be a bool or a HandleRefinement, got {refine_handle!r}")
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -529,10 +548,35 @@ class PoseEstimator:
     def _refine_sets(self) -> int:
         """Draws per object for the box refinement alone, after the network's ``samples``, so
         that it sees ``box_refinement.cloud_points`` points at least (0 when it is off)."""
-        if self.box_refinement is None:
-            return 0
-        wanted = -(-self.box_refinement.cloud_points // self.num_points)
-        return max(0, wanted - self.samples)
+        return self._extra_sets(0)
+
+    def _extra_sets(self, category_id: int) -> int:
+        """Draws of an object for the refinements alone, after the network's ``samples``: enough
+        for the box refinement's ``cloud_points`` and, for a mug, the handle refinement's."""
+        wanted = 0
+        if self.box_refinement is not None:
+            wanted = self.box_refinement.cloud_points
+        if self.handle_refinement is not None and category_id == _MUG_ID:
+            wanted = max(wanted, self.handle_refinement.cloud_points)
+        return max(0, -(-wanted // self.num_points) - self.samples)
+
+    def _refined_handle(
+        self,
+        points_cam_m: np.ndarray,
+        rotation: np.ndarray,
+        translation_m: np.ndarray,
+        size_m: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A mug's (rotation, translation) after the handle refinement, or unchanged when it is
+        off or the network's pose is unusable (non-finite, or a size not positive)."""
+        if self.handle_refinement is None:
+            return rotation, translation_m
+        if not (np.isfinite(size_m).all() and (size_m > 0).all()
+                and np.isfinite(translation_m).all() and np.isfinite(rotation).all()):
+            return rotation, translation_m
+        refined = refine_handle(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
+                                self.handle_refinement)
+        return refined.rotation, refined.translation_m
 
     def _refined_box(
         self,
@@ -627,7 +671,7 @@ class PoseEstimator:
                     width,
                     K_arr,
                     num_points=self.num_points,
-                    sets=self.samples + self._refine_sets,
+                    sets=self.samples + self._extra_sets(category_id),
                     min_points=self.min_points,
                     rng=self._object_rng(label),
                     min_depth_m=self.min_depth_m,
@@ -650,16 +694,18 @@ class PoseEstimator:
             index_t = torch.tensor([c - 1 for _, c, _ in accepted], device=self.device)
             batch = self._run(points_t, index_t.repeat_interleave(self.samples), self.samples)
             for i, (label, category_id, count) in enumerate(accepted):
+                rotation, translation = batch.rotation[i], batch.translation[i]
+                if category_id == _MUG_ID:
+                    rotation, translation = self._refined_handle(
+                        points_list[i], rotation, translation, batch.size[i])
                 translation, size = self._refined_box(
-                    points_list[i], batch.rotation[i], batch.translation[i], batch.size[i],
-                    category_id,
-                )
+                    points_list[i], rotation, translation, batch.size[i], category_id)
                 poses.append(
                     ObjectPose(
                         category=_CATEGORY_BY_ID[category_id].name,
                         category_id=category_id,
                         instance_label=label,
-                        rotation=batch.rotation[i],
+                        rotation=rotation,
                         translation=translation,
                         size=size,
                         conf_y=float(batch.conf_y[i]),

@@ -2,8 +2,9 @@
 
 For each object count it generates a 640 x 480 synthetic scene (``gpv_pose_core.data.synth``) and
 times ``PoseEstimator.estimate_frame`` (sampling, network, pose recovery) for these variants of
-the same weights (with the box refinement of ``gpv_pose_core.box_refinement``, as users run it,
-unless ``--no-refine-box``):
+the same weights (with the box refinement of ``gpv_pose_core.box_refinement`` and the mug handle
+refinement of ``gpv_pose_core.handle_refinement``, as users run them, unless ``--no-refine-box`` /
+``--no-refine-handle``):
 
 - ``full_forward``: the authors' full forward (``GPVNet.forward``, all heads) in fp32;
 - ``fast_fp32``: the fast inference path ``GPVNet.forward_pose`` in fp32;
@@ -13,7 +14,7 @@ unless ``--no-refine-box``):
 All variants use the same estimator seed, so they see the same sampled points and pooling
 draws; the accuracy figures are the largest differences of each variant's poses against
 ``full_forward`` (rotation angle in degrees, translation and size in millimetres; on the
-network's boxes, before the refinement), judged
+network's poses, before the refinements), judged
 against the project's tolerances: fp32 within ``FP32_TOLERANCE`` (float rounding), bf16 within
 ``BF16_TOLERANCE`` (0.5 degrees, 2 mm). A bf16 run outside it is reported as such, not hidden.
 
@@ -138,6 +139,7 @@ class BenchReport:
     isa: str = ""
     samples: int = 1
     box_refinement: bool = True
+    handle_refinement: bool = True
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -280,15 +282,18 @@ def _time_variant(
         wall.append((time.perf_counter() - start) * 1e3)
         parts.append(result.timings_ms)
         poses = result.poses
-    settings = getattr(estimator, "box_refinement", None)
-    if settings is not None:
-        # The accuracy columns compare the network paths: on the network's boxes, since the
-        # refinement's outlier test is a threshold that can turn rounding into a jump.
-        estimator.box_refinement = None
+    settings = {name: getattr(estimator, name, None)
+                for name in ("box_refinement", "handle_refinement")}
+    if any(value is not None for value in settings.values()):
+        # The accuracy columns compare the network paths: on the network's poses, since the
+        # refinements' tests are thresholds that can turn rounding into a jump.
+        for name in settings:
+            setattr(estimator, name, None)
         try:
             poses = estimator.estimate_frame(scene.depth_mm, scene.instances, scene.K).poses
         finally:
-            estimator.box_refinement = settings
+            for name, value in settings.items():
+                setattr(estimator, name, value)
     return wall, parts, poses
 
 
@@ -310,6 +315,7 @@ def run_bench(
     num_points: int | None = None,
     samples: int = 1,
     refine_box: bool = True,
+    refine_handle: bool = True,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -330,8 +336,8 @@ def run_bench(
             for random weights and the authors' models).
         samples: point draws per object, their poses averaged (every variant, the reference
             too, so the differences compare like with like); objects/s counts objects.
-        refine_box: time the box refinement too (as the estimator's default); the accuracy
-            columns are on the network's boxes either way.
+        refine_box, refine_handle: time the box / mug handle refinement too (as the
+            estimator's default); the accuracy columns are on the network's poses either way.
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -388,6 +394,7 @@ def run_bench(
         num_points=points_per_object,
         samples=samples,
         box_refinement=refine_box,
+        handle_refinement=refine_handle,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -413,6 +420,7 @@ def run_bench(
                 num_points=points_per_object,
                 samples=samples,
                 refine_box=refine_box,
+                refine_handle=refine_handle,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
@@ -474,6 +482,7 @@ def format_report(report: BenchReport) -> str:
         f"{report.num_points} points per object"
         + (f" x {report.samples} draws averaged" if report.samples > 1 else "")
         + f"; box refinement: {'on' if report.box_refinement else 'off'}"
+        + f"; handle refinement: {'on' if report.handle_refinement else 'off'}"
         + f"; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
         f"instruction sets: {report.isa}",
@@ -555,6 +564,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="time the network's boxes without the box refinement (default: with it, as the "
         "estimator runs; with --node: the node's refine_box parameter)",
     )
+    parser.add_argument(
+        "--no-refine-handle", dest="refine_handle", action="store_false",
+        help="time the network's mug rotations without the handle refinement (default: with "
+        "it; with --node: the node's refine_handle parameter)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -580,6 +594,7 @@ def run(args: argparse.Namespace) -> int:
             num_points=getattr(args, "num_points", None),
             samples=getattr(args, "samples", 1),
             refine_box=getattr(args, "refine_box", True),
+            refine_handle=getattr(args, "refine_handle", True),
         )
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)

@@ -382,6 +382,7 @@ def evaluate_dataset(
     return_evaluation: bool = False,
     samples: int = 1,
     refine_box: bool = True,
+    refine_handle: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -397,6 +398,8 @@ def evaluate_dataset(
             (``samples``: point draws per object, their estimates averaged).
         refine_box: passed to ``PoseEstimator.from_checkpoint``: False scores the network's
             boxes without the box refinement (``gpv_pose_core.box_refinement``).
+        refine_handle: passed to ``PoseEstimator.from_checkpoint``: False scores the network's
+            mug rotations without the handle refinement (``gpv_pose_core.handle_refinement``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -408,7 +411,7 @@ def evaluate_dataset(
 
         estimator = PoseEstimator.from_checkpoint(
             checkpoint, device=device, precision=precision, seed=seed, samples=samples,
-            refine_box=refine_box,
+            refine_box=refine_box, refine_handle=refine_handle,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress
@@ -470,6 +473,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "and size from the object's points (gpv_pose_core.box_refinement)",
     )
     parser.add_argument(
+        "--no-refine-handle", dest="refine_handle", action="store_false",
+        help="with --data: score the network's mug rotations as regressed, without turning them "
+        "toward the handle the points show (gpv_pose_core.handle_refinement)",
+    )
+    parser.add_argument(
         "--max-frames", type=int, default=None, metavar="N", help="with --data: first N images"
     )
     parser.add_argument("--json", metavar="OUT.json", help="write the metrics (percent) as JSON")
@@ -488,8 +496,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.results is not None:
-            if args.samples != 1 or not args.refine_box:
-                flag = "--samples" if args.samples != 1 else "--no-refine-box"
+            if args.samples != 1 or not args.refine_box or not args.refine_handle:
+                flag = ("--samples" if args.samples != 1 else
+                        "--no-refine-box" if not args.refine_box else "--no-refine-handle")
                 print(f"gpv-pose eval: {flag} needs --data, not --results", file=sys.stderr)
                 return 2
             for flag in ("checkpoint", "out", "max_frames"):
@@ -516,6 +525,7 @@ def run(args: argparse.Namespace) -> int:
                 return_evaluation=True,
                 samples=args.samples,
                 refine_box=args.refine_box,
+                refine_handle=args.refine_handle,
             )
             print(f"{len(results)} images of {args.data} ({args.split})")
             if args.out:

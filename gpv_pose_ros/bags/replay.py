@@ -290,6 +290,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-refine-box", dest="refine_box", action="store_false",
                         help="offline: the network's boxes as regressed, without refining their "
                         "centre and size from the object's points")
+    parser.add_argument("--no-refine-handle", dest="refine_handle", action="store_false",
+                        help="offline: the network's mug rotations as regressed, without "
+                        "turning them toward the handle the points show")
     parser.add_argument("--slop", type=float, default=0.02,
                         help="offline: sync slop between depth and labels in seconds")
 
@@ -305,6 +308,7 @@ def _make_estimator(args: argparse.Namespace) -> Any:
     return PoseEstimator.from_checkpoint(
         path, device=args.device, precision=args.precision, samples=args.samples,
         refine_box=getattr(args, "refine_box", True),
+        refine_handle=getattr(args, "refine_handle", True),
     )
 
 

@@ -601,6 +601,8 @@ def run(args: argparse.Namespace) -> int:
         node_params["samples"] = args.samples
     if not getattr(args, "refine_box", True):  # bench's --no-refine-box: the node's refine_box
         node_params["refine_box"] = False
+    if not getattr(args, "refine_handle", True):  # bench's --no-refine-handle
+        node_params["refine_handle"] = False
     try:
         result = run_node_bench(
             duration_s=args.node_duration, rate_hz=args.node_rate, objects=args.node_objects,

@@ -22,6 +22,7 @@ from gpv_pose_core.estimator import (  # noqa: E402
     PoseEstimator,
     resolve_precision,
 )
+from gpv_pose_core.handle_refinement import HandleRefinement  # noqa: E402
 from gpv_pose_core.model.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
 from gpv_pose_core.model.network import GPVNet  # noqa: E402
 from gpv_pose_core.sampling import (  # noqa: E402
@@ -584,6 +585,65 @@ def test_the_refinement_draws_leave_the_network_draws_alone(random_net: GPVNet, 
     assert est._refine_sets == 0
     est.box_refinement = BoxRefinement(cloud_points=512)
     assert est._refine_sets == 3
+
+
+def _analytic_mug(rotation: np.ndarray, centre: np.ndarray) -> list[AnalyticObject]:
+    """A mug of the canonical frame (y up, handle toward +x): a cylinder of radius 5 cm, 9 cm
+    high, and a box handle 6 mm thick reaching 2.2 cm beyond it, both labelled 6001."""
+    radius, height, reach = 0.05, 0.09, 0.022
+    handle_centre = centre + rotation @ np.array([radius + reach / 2 - 0.002, 0.0, 0.0])
+    return [
+        AnalyticObject("cylinder", 6001, rotation, centre, np.array([0.1, height, 0.1])),
+        AnalyticObject("box", 6001, rotation, handle_centre,
+                       np.array([reach + 0.004, 0.05, 0.006])),
+    ]
+
+
+def test_a_mug_is_turned_to_its_handle_and_the_rest_left_alone() -> None:
+    # The fixed network gets the mug's up axis right and its handle 25° off; the handle
+    # refinement turns it back. The other categories, and refine_handle=False, keep the
+    # network's rotation.
+    truth_r = rotation_about([1, 0, 0], -0.5) @ np.diag([1.0, -1.0, -1.0]) @ rotation_about(
+        [0, 1, 0], 0.6)
+    truth_t = np.array([0.02, 0.03, 0.55])
+    mug = render_scene(_analytic_mug(truth_r, truth_t), K, HEIGHT, WIDTH)
+    predicted = truth_r @ rotation_about([0, 1, 0], np.radians(25.0))
+    visible = _visible_points(mug.depth_m, mug.labels == 6001)
+    t_bias = truth_t - visible.mean(axis=0) + predicted @ np.array([0.004, 0.0, -0.003])
+    size_residual = np.array([0.144, 0.09, 0.1]) - np.asarray(category_by_id(6).mean_size_m)
+    net = _fixed_network(predicted[:, 1], predicted[:, 0], t_bias, size_residual)
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_handle=False)
+    assert off.handle_refinement is None and on.handle_refinement == HandleRefinement()
+    [raw] = off.estimate(mug.depth_m, mug.labels, K)
+    [turned] = on.estimate(mug.depth_m, mug.labels, K)
+
+    def angle(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+    assert angle(raw.rotation, truth_r) == pytest.approx(25.0, abs=0.5)
+    # (not to 0: only the side of the handle facing the camera is seen, 3 mm off its middle)
+    assert angle(turned.rotation, truth_r) < 4.0
+    # the centre is put on the body's axis (the box centre of a canonical mug), its height kept
+    off_axis = lambda t: np.linalg.norm((truth_r.T @ (t - truth_t))[[0, 2]])  # noqa: E731
+    assert off_axis(raw.translation) > 0.004 and off_axis(turned.translation) < 0.0015
+    # the same network's outputs for a camera (no handle refinement): rotation unchanged
+    labels = np.where(mug.labels == 6001, 3001, 0).astype(np.int32)
+    [camera] = on.estimate(mug.depth_m, labels, K)
+    np.testing.assert_array_equal(camera.rotation, raw.rotation)
+    with pytest.raises(EstimatorInputError, match="refine_handle"):
+        PoseEstimator(net, refine_handle=1)  # type: ignore[arg-type]
+
+
+def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
+    est = PoseEstimator(random_net, num_points=256, refine_box=False)
+    assert est._extra_sets(6) == 3 and est._extra_sets(3) == 0
+    est.handle_refinement = HandleRefinement(cloud_points=2048)
+    assert est._extra_sets(6) == 7 and est._extra_sets(1) == 0
+    est.handle_refinement = None
+    assert est._extra_sets(6) == 0
+    both = PoseEstimator(random_net, num_points=256)
+    assert both._extra_sets(6) == both._extra_sets(2) == both._refine_sets == 3
 
 
 def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPVNet) -> None:

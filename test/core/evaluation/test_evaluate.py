@@ -100,6 +100,8 @@ def test_cli_corrected_iou_and_bad_input(tmp_path, capsys):
     assert "--samples needs --data" in capsys.readouterr().err
     assert cli_main(["eval", "--results", str(pkl), "--no-refine-box"]) == 2
     assert "--no-refine-box needs --data" in capsys.readouterr().err
+    assert cli_main(["eval", "--results", str(pkl), "--no-refine-handle"]) == 2
+    assert "--no-refine-handle needs --data" in capsys.readouterr().err
 
 
 def test_format_table_rows_and_missing_values():
@@ -332,6 +334,14 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     plain = predict_dataset(root, PoseEstimator.from_checkpoint(
         ckpt, precision="fp32", seed=0, refine_box=False), max_frames=1, progress=False)[0]
     np.testing.assert_array_equal(entry3["pred_scales"], plain["pred_scales"])
+    # --no-refine-handle: the network's mug rotations (the estimator's refine_handle=False)
+    out4 = tmp_path / "pred4.pkl"
+    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out4),
+                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
+                     "--no-refine-handle"]) == 0
+    no_handle = predict_dataset(root, PoseEstimator.from_checkpoint(
+        ckpt, precision="fp32", seed=0, refine_handle=False), max_frames=1, progress=False)[0]
+    np.testing.assert_array_equal(load_results(out4)[0]["pred_RTs"], no_handle["pred_RTs"])
 
 
 def test_cli_reports_mugs_by_handle_visibility(tmp_path, capsys):

@@ -91,9 +91,11 @@ def _bag_frames(bag):
 def test_offline_replay_json_and_output_bag(small_bag, capsys):
     root, bag, checkpoint = small_bag
     out_json, out_bag = root / "poses.jsonl", root / "out_bag"
-    # the known network's boxes exactly: --no-refine-box (the refinement has its own tests)
+    # the known network's poses exactly: --no-refine-box / --no-refine-handle (the
+    # refinements have their own tests)
     args = _parse([bag, "--checkpoint", checkpoint, "--precision", "fp32", "--samples", "2",
-                   "--no-refine-box", "--json", out_json, "--output", out_bag])
+                   "--no-refine-box", "--no-refine-handle", "--json", out_json,
+                   "--output", out_bag])
     assert replay.run(args) == 0
     printed = capsys.readouterr().out
     assert "2 synchronised frames" in printed
@@ -228,7 +230,8 @@ def live_node(small_bag):
     from gpv_pose_ros.tools.node_bench import NodeProcess
 
     root, _, checkpoint = small_bag
-    node = NodeProcess({"checkpoint": str(checkpoint), "precision": "fp32", "refine_box": False},
+    node = NodeProcess({"checkpoint": str(checkpoint), "precision": "fp32", "refine_box": False,
+                        "refine_handle": False},
                        log_path=root / "node.log").start()
     yield node
     code = node.stop()

@@ -51,8 +51,9 @@ def node(checkpoint, tmp_path_factory):
             "checkpoint": str(checkpoint), "num_points": NUM_POINTS, "min_valid_points": 20,
             "precision": "fp32", "seed": 0, "warning_throttle_s": 0.0,
             "diagnostics_period_s": 0.25, "workers": 2, "threads_per_worker": 1,
-            # the known network's boxes exactly (the refinement has its own tests)
+            # the known network's poses exactly (the refinements have their own tests)
             "refine_box": False,
+            "refine_handle": False,
             **rh.RELIABLE_PARAMS,
         },
         log_path=tmp_path_factory.mktemp("log") / "node.log",

@@ -1,0 +1,199 @@
+"""Turn a mug's predicted pose about its axis toward the handle its points show, and put the box
+centre on the body's axis.
+
+A mug's up axis is an easy output (it is a body of revolution about y), but where the handle
+points is the network's weakest one: the handle is 1-6 % of the points (docs/synthetic_data.md).
+In the canonical mug frame (REFERENCE §1) the body is a cylinder about the y axis through the
+box centre and the handle points to +x, so once the up axis is known the handle's direction can
+be read off the points themselves:
+
+1. **Object frame.** The points go into the predicted frame, ``L = R^T (p - t)``, and only those
+   with ``|y| < band_fraction * height`` are used: that drops the rim, the bottom and the table
+   that a dilated mask picks up.
+2. **Body circle.** An algebraic (Kåsa) circle fit of the band's ``(x, z)``, repeated
+   ``fit_iterations`` times, each time keeping the points within ``max(min_inlier_m, 3 sigma)``
+   of the circle (sigma = 1.4826 x the median residual), so the handle and strays drop out. A
+   radius outside ``1 +- max_radius_change`` times the predicted one (size z / 2) leaves the
+   pose unchanged.
+3. **Handle.** The handle's points are those between ``handle_gap_m`` and ``max_reach_m``
+   beyond the body circle. With at least ``min_handle_points`` of them, whose azimuths about the
+   circle's centre have a mean resultant length of at least ``min_concentration`` (one compact
+   handle, not noise all round), the rotation turns about the object's y axis by their circular
+   mean azimuth: the object's x axis then points at the handle. Otherwise (the handle hidden or
+   unclear) the rotation is unchanged.
+4. **Centre.** With an accepted circle and ``move_centre``, the centre moves onto the circle's
+   centre in the object's xz plane (the box of a mug is centred on its body's axis).
+
+Chosen on the validation splits (``--seed 93000``) with the ``default`` model and measured on
+the test splits in the model card. It is not part of GPV-Pose; it is on by default in
+:class:`~gpv_pose_core.PoseEstimator` (``refine_handle=False`` turns it off), which runs it on
+the same points as the box refinement (at least 1,024 per object), before it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["HandleRefinement", "RefinedHandle", "refine_handle", "fit_circle"]
+
+
+@dataclass(frozen=True)
+class HandleRefinement:
+    """Settings of :func:`refine_handle` (module docstring, steps 1-4; lengths in metres), and
+    ``cloud_points``: the least number of a mug's points the estimator refines from (drawn as
+    for :class:`~gpv_pose_core.box_refinement.BoxRefinement`)."""
+
+    band_fraction: float = 0.45
+    fit_iterations: int = 4
+    min_inlier_m: float = 0.0025
+    max_radius_change: float = 0.4
+    min_fit_points: int = 10
+    handle_gap_m: float = 0.008
+    max_reach_m: float = 0.05
+    min_handle_points: int = 5
+    min_concentration: float = 0.85
+    move_centre: bool = True
+    cloud_points: int = 1024
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("band_fraction", self.band_fraction, 0.0, 0.5),
+            ("min_inlier_m", self.min_inlier_m, 0.0, None),
+            ("max_radius_change", self.max_radius_change, 0.0, 1.0),
+            ("handle_gap_m", self.handle_gap_m, 0.0, None),
+            ("max_reach_m", self.max_reach_m, 0.0, None),
+            ("min_concentration", self.min_concentration, 0.0, 1.0),
+        )
+        for name, value, low, high in checks:
+            if not np.isfinite(value) or value < low or (high is not None and value > high):
+                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
+                raise ValueError(f"HandleRefinement.{name} must be in {bound}, got {value!r}")
+        if self.max_reach_m <= self.handle_gap_m:
+            raise ValueError(
+                f"HandleRefinement.max_reach_m ({self.max_reach_m}) must exceed handle_gap_m "
+                f"({self.handle_gap_m})")
+        for name in ("fit_iterations", "min_fit_points", "min_handle_points", "cloud_points"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"HandleRefinement.{name} must be an int >= 1, got {value!r}")
+        if self.min_fit_points < 3:
+            raise ValueError(
+                f"HandleRefinement.min_fit_points must be >= 3 (a circle), got "
+                f"{self.min_fit_points}")
+
+
+@dataclass(frozen=True)
+class RefinedHandle:
+    """Result of :func:`refine_handle`, camera frame, metres.
+
+    ``rotation_applied``: the rotation was turned (step 3) by ``turn_deg`` about the object's y
+    axis (right-handed: ``rotation = predicted @ R_y(turn_deg)``); ``centre_applied``: the
+    centre moved onto the body's axis (step 4); ``handle_points`` and ``concentration``: what
+    step 3 saw (0 when step 2 failed); ``body_radius_m``: the fitted radius (NaN when step 2
+    failed)."""
+
+    rotation: np.ndarray
+    translation_m: np.ndarray
+    rotation_applied: bool
+    centre_applied: bool
+    turn_deg: float
+    handle_points: int
+    concentration: float
+    body_radius_m: float
+
+
+def fit_circle(x: np.ndarray, z: np.ndarray) -> tuple[float, float, float]:
+    """Least-squares algebraic circle (Kåsa) through points ``(x, z)`` (``(N,)`` each, N >= 3):
+    ``(centre_x, centre_z, radius)``, in the points' units. It minimises
+    ``sum (x^2 + z^2 - 2 a x - 2 b z - c)^2``; an arc of a circle gives its centre and radius
+    exactly (without noise), also when only part of it is seen."""
+    design = np.stack([x, z, np.ones_like(x)], axis=1)
+    solution, *_ = np.linalg.lstsq(design, x * x + z * z, rcond=None)
+    cx, cz = 0.5 * solution[0], 0.5 * solution[1]
+    radius_sq = solution[2] + cx * cx + cz * cz
+    return float(cx), float(cz), float(np.sqrt(max(radius_sq, 0.0)))
+
+
+def refine_handle(
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+    settings: HandleRefinement = HandleRefinement(),
+) -> RefinedHandle:
+    """A mug's pose turned toward its seen handle and centred on its body (module docstring).
+
+    Args:
+        points_cam_m: ``(N, 3)`` the mug's depth points, camera frame, metres.
+        rotation: ``(3, 3)`` object-to-camera rotation of the prediction (mug frame: y up,
+            handle along +x).
+        translation_m: ``(3,)`` box centre in the camera frame, metres.
+        size_m: ``(3,)`` full box extents along x, y, z, metres (all > 0).
+        settings: :class:`HandleRefinement`.
+
+    Returns:
+        :class:`RefinedHandle` (new arrays; unchanged copies where a step found too little).
+
+    Raises:
+        ValueError: wrong shapes, non-finite values or a non-positive size.
+    """
+    points = np.asarray(points_cam_m, dtype=np.float64)
+    rot = np.asarray(rotation, dtype=np.float64)
+    centre = np.asarray(translation_m, dtype=np.float64).reshape(-1)
+    size = np.asarray(size_m, dtype=np.float64).reshape(-1)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points_cam_m must be (N, 3), got {points.shape}")
+    if rot.shape != (3, 3) or centre.shape != (3,) or size.shape != (3,):
+        raise ValueError(
+            f"rotation (3, 3), translation_m (3,), size_m (3,) expected, got {rot.shape}, "
+            f"{centre.shape}, {size.shape}")
+    if not (np.isfinite(points).all() and np.isfinite(rot).all() and np.isfinite(centre).all()):
+        raise ValueError("points, rotation and translation must be finite")
+    if not (np.isfinite(size).all() and (size > 0).all()):
+        raise ValueError(f"size_m must be finite and positive, got {size}")
+
+    def unchanged(handle_points: int = 0, concentration: float = 0.0,
+                  radius: float = float("nan"), moved: np.ndarray | None = None) -> RefinedHandle:
+        return RefinedHandle(rot.copy(), centre.copy() if moved is None else moved, False,
+                             moved is not None, 0.0, handle_points, concentration, radius)
+
+    # (3, N) object-frame coordinates: rot.T @ (p - t)
+    local = rot.T @ (points - centre).T
+    band = np.abs(local[1]) < settings.band_fraction * size[1]
+    x, z = local[0, band], local[2, band]
+    keep = np.ones(x.shape[0], dtype=bool)
+    cx = cz = radius = 0.0
+    residual = np.zeros(0)
+    for _ in range(settings.fit_iterations):
+        if np.count_nonzero(keep) < settings.min_fit_points:
+            return unchanged()
+        cx, cz, radius = fit_circle(x[keep], z[keep])
+        residual = np.abs(np.hypot(x - cx, z - cz) - radius)
+        sigma = 1.4826 * float(np.median(residual[keep]))
+        keep = residual < max(settings.min_inlier_m, 3.0 * sigma)
+    predicted_radius = 0.5 * size[2]
+    change = settings.max_radius_change
+    if not (1.0 - change) * predicted_radius <= radius <= (1.0 + change) * predicted_radius:
+        return unchanged(radius=radius)
+    moved = centre + rot @ np.array([cx, 0.0, cz]) if settings.move_centre else None
+
+    beyond = np.hypot(x - cx, z - cz) - radius
+    handle = (beyond > settings.handle_gap_m) & (beyond < settings.max_reach_m)
+    count = int(np.count_nonzero(handle))
+    if count < settings.min_handle_points:
+        return unchanged(count, 0.0, radius, moved)
+    azimuth = np.arctan2(z[handle] - cz, x[handle] - cx)
+    mean_cos, mean_sin = float(np.cos(azimuth).mean()), float(np.sin(azimuth).mean())
+    concentration = float(np.hypot(mean_cos, mean_sin))
+    if concentration < settings.min_concentration:
+        return unchanged(count, concentration, radius, moved)
+    turn = np.arctan2(mean_sin, mean_cos)
+    c, s = np.cos(turn), np.sin(turn)
+    # Columns: the new x axis is the old frame's direction at azimuth `turn` (x toward z).
+    about_y = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+    # (a right-handed turn about y by -turn)
+    return RefinedHandle(rot @ about_y, centre.copy() if moved is None else moved, True,
+                         moved is not None, -float(np.degrees(turn)), count, concentration,
+                         radius)

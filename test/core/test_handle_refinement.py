@@ -1,0 +1,178 @@
+"""Mug handle refinement, against mugs whose pose is known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gpv_pose_core.handle_refinement import HandleRefinement, fit_circle, refine_handle
+
+
+def _about(axis: list[float], angle: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    skew = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+
+RADIUS, HEIGHT, REACH = 0.05, 0.09, 0.072  # body radius, height; handle reach from the axis
+SIZE = np.array([2 * REACH, HEIGHT, 2 * RADIUS])
+# object y up = camera -y, seen from above and ahead, the handle turned 35° toward the camera
+R_TRUE = _about([1, 0, 0], -0.5) @ np.diag([1.0, -1.0, -1.0]) @ _about([0, 1, 0], 0.6)
+T_TRUE = np.array([0.03, 0.04, 0.65])
+
+
+def _mug_points(count: int = 1200, handle: bool = True, seed: int = 0) -> np.ndarray:
+    """(N, 3) object-frame points: the body's half facing the camera (azimuths -150..30°, so
+    the handle's side at 0° is seen) and, with ``handle``, a handle loop beyond the body at +x."""
+    rng = np.random.default_rng(seed)
+    n_body = count * 9 // 10
+    azimuth = np.radians(rng.uniform(-150, 30, n_body))
+    y = rng.uniform(-HEIGHT / 2, HEIGHT / 2, n_body)
+    body = np.stack([RADIUS * np.cos(azimuth), y, RADIUS * np.sin(azimuth)], axis=1)
+    if not handle:
+        return body
+    s = rng.uniform(-np.pi / 2, np.pi / 2, count - n_body)  # along the loop
+    reach = RADIUS + (REACH - RADIUS) * np.cos(s)
+    loop = np.stack([reach, 0.025 * np.sin(s), rng.uniform(-0.004, 0.004, s.size)], axis=1)
+    return np.concatenate([body, loop])
+
+
+def _camera(local: np.ndarray, rotation: np.ndarray = R_TRUE,
+            translation: np.ndarray = T_TRUE) -> np.ndarray:
+    return local @ rotation.T + translation
+
+
+def test_fit_circle_is_exact_on_a_partial_arc() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        cx, cz, r = rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.02, 0.2)
+        start = rng.uniform(0, 2 * np.pi)
+        phi = start + rng.uniform(0, np.radians(100), 40)  # a 100° arc
+        got = fit_circle(cx + r * np.cos(phi), cz + r * np.sin(phi))
+        np.testing.assert_allclose(got, (cx, cz, r), atol=1e-10)
+
+
+@pytest.mark.parametrize("error_deg", [-40.0, -12.0, 15.0, 35.0])
+def test_a_mug_turned_about_its_axis_is_turned_back_to_its_handle(error_deg: float) -> None:
+    points = _camera(_mug_points())
+    predicted = R_TRUE @ _about([0, 1, 0], np.radians(error_deg))
+    out = refine_handle(points, predicted, T_TRUE, SIZE)
+    assert out.rotation_applied and out.centre_applied
+    assert _angle_deg(out.rotation, R_TRUE) < 1.0, _angle_deg(out.rotation, R_TRUE)
+    assert out.turn_deg == pytest.approx(-error_deg, abs=1.0)
+    # the up axis is the prediction's (only turned about it)
+    np.testing.assert_allclose(out.rotation[:, 1], predicted[:, 1], atol=1e-12)
+    # the loop's roots touch the body, so the fit sees a few of its points: 0.02 mm
+    assert out.body_radius_m == pytest.approx(RADIUS, abs=1e-4)
+    assert out.handle_points > 0 and out.concentration > 0.85
+    np.testing.assert_allclose(out.translation_m, T_TRUE, atol=2e-4)
+
+
+def test_the_centre_moves_onto_the_body_axis_and_keeps_its_height() -> None:
+    points = _camera(_mug_points())
+    offset = np.array([0.006, 0.003, -0.004])  # object frame
+    out = refine_handle(points, R_TRUE, T_TRUE + R_TRUE @ offset, SIZE)
+    expected = T_TRUE + R_TRUE @ np.array([0.0, offset[1], 0.0])
+    np.testing.assert_allclose(out.translation_m, expected, atol=2e-4)
+    kept = refine_handle(points, R_TRUE, T_TRUE + R_TRUE @ offset, SIZE,
+                         HandleRefinement(move_centre=False))
+    np.testing.assert_array_equal(kept.translation_m, T_TRUE + R_TRUE @ offset)
+    assert not kept.centre_applied
+
+
+def test_a_hidden_handle_leaves_the_rotation_and_centres_the_box() -> None:
+    predicted = R_TRUE @ _about([0, 1, 0], 0.4)
+    offset = np.array([0.005, 0.0, 0.002])
+    out = refine_handle(_camera(_mug_points(handle=False)), predicted,
+                        T_TRUE + R_TRUE @ offset, SIZE)
+    assert not out.rotation_applied and out.centre_applied and out.handle_points == 0
+    np.testing.assert_array_equal(out.rotation, predicted)
+    np.testing.assert_allclose(out.translation_m, T_TRUE, atol=1e-6)
+
+
+def test_strays_all_round_are_not_a_handle() -> None:
+    rng = np.random.default_rng(3)
+    phi = rng.uniform(0, 2 * np.pi, 60)
+    ring = np.stack([(RADIUS + 0.02) * np.cos(phi), rng.uniform(-0.02, 0.02, 60),
+                     (RADIUS + 0.02) * np.sin(phi)], axis=1)
+    points = _camera(np.concatenate([_mug_points(handle=False), ring]))
+    predicted = R_TRUE @ _about([0, 1, 0], 0.3)
+    out = refine_handle(points, predicted, T_TRUE, SIZE)
+    assert out.handle_points >= 50 and out.concentration < 0.85 and not out.rotation_applied
+    np.testing.assert_array_equal(out.rotation, predicted)
+    few = refine_handle(_camera(_mug_points(count=1200)), predicted, T_TRUE, SIZE,
+                        HandleRefinement(min_handle_points=10_000))
+    assert not few.rotation_applied and few.centre_applied
+
+
+def test_a_body_far_from_the_predicted_size_changes_nothing() -> None:
+    points = _camera(_mug_points())
+    predicted = R_TRUE @ _about([0, 1, 0], 0.3)
+    for scale in (0.5, 1.8):  # predicted radius 0.025 / 0.09 against the fitted 0.05
+        size = SIZE * np.array([1.0, 1.0, scale])
+        out = refine_handle(points, predicted, T_TRUE + 0.003, size)
+        assert not out.rotation_applied and not out.centre_applied
+        assert out.body_radius_m == pytest.approx(RADIUS, abs=1e-4)
+        np.testing.assert_array_equal(out.rotation, predicted)
+        np.testing.assert_array_equal(out.translation_m, T_TRUE + 0.003)
+    out = refine_handle(points[:5], predicted, T_TRUE, SIZE)  # too few points to fit
+    assert not out.centre_applied and np.isnan(out.body_radius_m)
+
+
+def test_the_result_follows_a_rigid_motion_of_the_scene() -> None:
+    points = _camera(_mug_points())
+    predicted = R_TRUE @ _about([0, 1, 0], -0.3)
+    t_pred = T_TRUE + np.array([0.004, -0.002, 0.003])
+    a = refine_handle(points, predicted, t_pred, SIZE)
+    motion, shift = _about([0.2, -1.0, 0.4], 0.9), np.array([0.1, -0.05, 0.2])
+    b = refine_handle(points @ motion.T + shift, motion @ predicted, motion @ t_pred + shift,
+                      SIZE)
+    np.testing.assert_allclose(b.rotation, motion @ a.rotation, atol=1e-9)
+    np.testing.assert_allclose(b.translation_m, motion @ a.translation_m + shift, atol=1e-9)
+
+
+def test_inputs_are_not_modified() -> None:
+    points = _camera(_mug_points())
+    predicted = R_TRUE @ _about([0, 1, 0], 0.2)
+    copies = [x.copy() for x in (points, predicted, T_TRUE, SIZE)]
+    out = refine_handle(points, predicted, T_TRUE, SIZE)
+    for before, after in zip(copies, (points, predicted, T_TRUE, SIZE), strict=True):
+        np.testing.assert_array_equal(before, after)
+    assert out.rotation is not predicted and out.translation_m is not T_TRUE
+
+
+@pytest.mark.parametrize(
+    ("points", "rotation", "size", "match"),
+    [
+        (np.zeros((4, 2)), np.eye(3), SIZE, "points_cam_m"),
+        (np.zeros((4, 3)), np.eye(4), SIZE, "rotation"),
+        (np.full((4, 3), np.nan), np.eye(3), SIZE, "finite"),
+        (np.zeros((4, 3)), np.eye(3), np.array([0.1, 0.0, 0.1]), "size_m"),
+    ],
+)
+def test_bad_inputs_are_named(points: np.ndarray, rotation: np.ndarray, size: np.ndarray,
+                              match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        refine_handle(points, rotation, T_TRUE, size)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"band_fraction": 0.7}, "band_fraction"),
+        ({"min_concentration": 1.5}, "min_concentration"),
+        ({"handle_gap_m": float("nan")}, "handle_gap_m"),
+        ({"max_reach_m": 0.005}, "max_reach_m"),
+        ({"fit_iterations": 0}, "fit_iterations"),
+        ({"min_handle_points": 2.5}, "min_handle_points"),
+        ({"cloud_points": True}, "cloud_points"),
+        ({"min_fit_points": 2}, "min_fit_points"),
+    ],
+)
+def test_bad_settings_are_named(kwargs: dict[str, float], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        HandleRefinement(**kwargs)  # type: ignore[arg-type]
