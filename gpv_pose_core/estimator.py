@@ -33,6 +33,9 @@ Mug handle (``refine_handle``, on by default): before the box refinement, a mug 
 points show is turned about its up axis toward the handle and its centre put on its body's axis
 (:mod:`gpv_pose_core.handle_refinement`), from the same points (``HandleRefinement.cloud_points``
 at least, drawn the same way). Not part of GPV-Pose either; ``refine_handle=False`` turns it off.
+Camera faces (``refine_faces``, on by default): likewise, a camera's rotation is snapped to the
+flat faces its points show (:mod:`gpv_pose_core.face_refinement`); ``refine_faces=False`` turns
+it off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -61,6 +64,7 @@ from torch import Tensor
 
 from gpv_pose_core.box_refinement import BoxRefinement, refine_box
 from gpv_pose_core.categories import CATEGORIES, is_rotationally_symmetric, mean_sizes_m
+from gpv_pose_core.face_refinement import FaceRefinement, refine_faces
 from gpv_pose_core.geometry import (
     average_pose_samples,
     recover_pose,
@@ -116,6 +120,7 @@ Precision = Literal["fp32", "bf16", "int8", "auto"]
 INT8_LEVELS = frozenset({"avx2", "avx512"})
 _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 _MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
+_CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
 
 
 class EstimatorInputError(ValueError):
@@ -266,6 +271,10 @@ class PoseEstimator:
             its points show (module docstring) with the default
             :class:`~gpv_pose_core.handle_refinement.HandleRefinement`; a ``HandleRefinement``:
             with those settings; False: the network's mug rotations unchanged.
+        refine_faces: True (default): :meth:`estimate_frame` snaps each camera's rotation to
+            the flat faces its points show (module docstring) with the default
+            :class:`~gpv_pose_core.face_refinement.FaceRefinement`; a ``FaceRefinement``: with
+            those settings; False: the network's camera rotations unchanged.
     """
 
     def __init__(
@@ -285,6 +294,7 @@ class PoseEstimator:
         samples: int = 1,
         refine_box: bool | BoxRefinement = True,
         refine_handle: bool | HandleRefinement = True,
+        refine_faces: bool | FaceRefinement = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -348,6 +358,13 @@ class PoseEstimator:
         else:
             raise EstimatorInputError(
                 f"refine_handle must be a bool or a HandleRefinement, got {refine_handle!r}")
+        if isinstance(refine_faces, FaceRefinement):
+            self.face_refinement: FaceRefinement | None = refine_faces
+        elif isinstance(refine_faces, bool):
+            self.face_refinement = FaceRefinement() if refine_faces else None
+        else:
+            raise EstimatorInputError(
+                f"refine_faces must be a bool or a FaceRefinement, got {refine_faces!r}")
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -552,12 +569,15 @@ class PoseEstimator:
 
     def _extra_sets(self, category_id: int) -> int:
         """Draws of an object for the refinements alone, after the network's ``samples``: enough
-        for the box refinement's ``cloud_points`` and, for a mug, the handle refinement's."""
+        for the box refinement's ``cloud_points`` and, for a mug, the handle refinement's, for a
+        camera, the face refinement's."""
         wanted = 0
         if self.box_refinement is not None:
             wanted = self.box_refinement.cloud_points
         if self.handle_refinement is not None and category_id == _MUG_ID:
             wanted = max(wanted, self.handle_refinement.cloud_points)
+        if self.face_refinement is not None and category_id == _CAMERA_ID:
+            wanted = max(wanted, self.face_refinement.cloud_points)
         return max(0, -(-wanted // self.num_points) - self.samples)
 
     def _refined_handle(
@@ -577,6 +597,23 @@ class PoseEstimator:
         refined = refine_handle(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
                                 self.handle_refinement)
         return refined.rotation, refined.translation_m
+
+    def _refined_faces(
+        self,
+        points_cam_m: np.ndarray,
+        rotation: np.ndarray,
+        translation_m: np.ndarray,
+        size_m: np.ndarray,
+    ) -> np.ndarray:
+        """A camera's rotation after the face refinement, or unchanged when it is off or the
+        network's pose is unusable (non-finite, or a size not positive)."""
+        if self.face_refinement is None:
+            return rotation
+        if not (np.isfinite(size_m).all() and (size_m > 0).all()
+                and np.isfinite(translation_m).all() and np.isfinite(rotation).all()):
+            return rotation
+        return refine_faces(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
+                            self.face_refinement).rotation
 
     def _refined_box(
         self,
@@ -697,6 +734,9 @@ class PoseEstimator:
                 rotation, translation = batch.rotation[i], batch.translation[i]
                 if category_id == _MUG_ID:
                     rotation, translation = self._refined_handle(
+                        points_list[i], rotation, translation, batch.size[i])
+                elif category_id == _CAMERA_ID:
+                    rotation = self._refined_faces(
                         points_list[i], rotation, translation, batch.size[i])
                 translation, size = self._refined_box(
                     points_list[i], rotation, translation, batch.size[i], category_id)

@@ -108,12 +108,21 @@ def fit_circle(x: np.ndarray, z: np.ndarray) -> tuple[float, float, float]:
     """Least-squares algebraic circle (Kåsa) through points ``(x, z)`` (``(N,)`` each, N >= 3):
     ``(centre_x, centre_z, radius)``, in the points' units. It minimises
     ``sum (x^2 + z^2 - 2 a x - 2 b z - c)^2``; an arc of a circle gives its centre and radius
-    exactly (without noise), also when only part of it is seen."""
-    design = np.stack([x, z, np.ones_like(x)], axis=1)
-    solution, *_ = np.linalg.lstsq(design, x * x + z * z, rcond=None)
-    cx, cz = 0.5 * solution[0], 0.5 * solution[1]
-    radius_sq = solution[2] + cx * cx + cz * cz
-    return float(cx), float(cz), float(np.sqrt(max(radius_sq, 0.0)))
+    exactly (without noise), also when only part of it is seen. Solved in closed form about the
+    points' mean (the same minimum; centring keeps the 2 x 2 system well conditioned)."""
+    mx, mz = float(x.mean()), float(z.mean())
+    u, v = x - mx, z - mz
+    uu, vv, uv = float(u @ u), float(v @ v), float(u @ v)
+    w = u * u + v * v
+    det = uu * vv - uv * uv
+    if det <= 0.0:  # all points on one line: no circle
+        return mx, mz, float("inf")
+    ru, rv = float(u @ w), float(v @ w)
+    # [uu uv; uv vv] [2a; 2b] = [u.w; v.w] about the mean
+    a = 0.5 * (vv * ru - uv * rv) / det
+    b = 0.5 * (uu * rv - uv * ru) / det
+    radius_sq = float(w.mean()) + a * a + b * b
+    return mx + a, mz + b, float(np.sqrt(radius_sq))
 
 
 def refine_handle(
@@ -171,7 +180,9 @@ def refine_handle(
             return unchanged()
         cx, cz, radius = fit_circle(x[keep], z[keep])
         residual = np.abs(np.hypot(x - cx, z - cz) - radius)
-        sigma = 1.4826 * float(np.median(residual[keep]))
+        kept = residual[keep]
+        middle = kept.shape[0] // 2
+        sigma = 1.4826 * float(np.partition(kept, middle)[middle])  # (upper) median
         keep = residual < max(settings.min_inlier_m, 3.0 * sigma)
     predicted_radius = 0.5 * size[2]
     change = settings.max_radius_change

@@ -3,8 +3,9 @@
 For each object count it generates a 640 x 480 synthetic scene (``gpv_pose_core.data.synth``) and
 times ``PoseEstimator.estimate_frame`` (sampling, network, pose recovery) for these variants of
 the same weights (with the box refinement of ``gpv_pose_core.box_refinement`` and the mug handle
-refinement of ``gpv_pose_core.handle_refinement``, as users run them, unless ``--no-refine-box`` /
-``--no-refine-handle``):
+refinement of ``gpv_pose_core.handle_refinement`` and the camera face refinement of
+``gpv_pose_core.face_refinement``, as users run them, unless ``--no-refine-box`` /
+``--no-refine-handle`` / ``--no-refine-faces``):
 
 - ``full_forward``: the authors' full forward (``GPVNet.forward``, all heads) in fp32;
 - ``fast_fp32``: the fast inference path ``GPVNet.forward_pose`` in fp32;
@@ -140,6 +141,7 @@ class BenchReport:
     samples: int = 1
     box_refinement: bool = True
     handle_refinement: bool = True
+    face_refinement: bool = True
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -283,7 +285,7 @@ def _time_variant(
         parts.append(result.timings_ms)
         poses = result.poses
     settings = {name: getattr(estimator, name, None)
-                for name in ("box_refinement", "handle_refinement")}
+                for name in ("box_refinement", "handle_refinement", "face_refinement")}
     if any(value is not None for value in settings.values()):
         # The accuracy columns compare the network paths: on the network's poses, since the
         # refinements' tests are thresholds that can turn rounding into a jump.
@@ -316,6 +318,7 @@ def run_bench(
     samples: int = 1,
     refine_box: bool = True,
     refine_handle: bool = True,
+    refine_faces: bool = True,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -336,8 +339,9 @@ def run_bench(
             for random weights and the authors' models).
         samples: point draws per object, their poses averaged (every variant, the reference
             too, so the differences compare like with like); objects/s counts objects.
-        refine_box, refine_handle: time the box / mug handle refinement too (as the
-            estimator's default); the accuracy columns are on the network's poses either way.
+        refine_box, refine_handle, refine_faces: time the box / mug handle / camera face
+            refinement too (as the estimator's default); the accuracy columns are on the
+            network's poses either way.
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -395,6 +399,7 @@ def run_bench(
         samples=samples,
         box_refinement=refine_box,
         handle_refinement=refine_handle,
+        face_refinement=refine_faces,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -421,6 +426,7 @@ def run_bench(
                 samples=samples,
                 refine_box=refine_box,
                 refine_handle=refine_handle,
+                refine_faces=refine_faces,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
@@ -483,6 +489,7 @@ def format_report(report: BenchReport) -> str:
         + (f" x {report.samples} draws averaged" if report.samples > 1 else "")
         + f"; box refinement: {'on' if report.box_refinement else 'off'}"
         + f"; handle refinement: {'on' if report.handle_refinement else 'off'}"
+        + f"; face refinement: {'on' if report.face_refinement else 'off'}"
         + f"; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
         f"instruction sets: {report.isa}",
@@ -569,6 +576,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="time the network's mug rotations without the handle refinement (default: with "
         "it; with --node: the node's refine_handle parameter)",
     )
+    parser.add_argument(
+        "--no-refine-faces", dest="refine_faces", action="store_false",
+        help="time the network's camera rotations without the face refinement (default: with "
+        "it; with --node: the node's refine_faces parameter)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -595,6 +607,7 @@ def run(args: argparse.Namespace) -> int:
             samples=getattr(args, "samples", 1),
             refine_box=getattr(args, "refine_box", True),
             refine_handle=getattr(args, "refine_handle", True),
+            refine_faces=getattr(args, "refine_faces", True),
         )
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)

@@ -383,6 +383,7 @@ def evaluate_dataset(
     samples: int = 1,
     refine_box: bool = True,
     refine_handle: bool = True,
+    refine_faces: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -400,6 +401,8 @@ def evaluate_dataset(
             boxes without the box refinement (``gpv_pose_core.box_refinement``).
         refine_handle: passed to ``PoseEstimator.from_checkpoint``: False scores the network's
             mug rotations without the handle refinement (``gpv_pose_core.handle_refinement``).
+        refine_faces: likewise for the cameras' face refinement
+            (``gpv_pose_core.face_refinement``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -411,7 +414,7 @@ def evaluate_dataset(
 
         estimator = PoseEstimator.from_checkpoint(
             checkpoint, device=device, precision=precision, seed=seed, samples=samples,
-            refine_box=refine_box, refine_handle=refine_handle,
+            refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress
@@ -478,6 +481,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "toward the handle the points show (gpv_pose_core.handle_refinement)",
     )
     parser.add_argument(
+        "--no-refine-faces", dest="refine_faces", action="store_false",
+        help="with --data: score the network's camera rotations as regressed, without snapping "
+        "them to the faces the points show (gpv_pose_core.face_refinement)",
+    )
+    parser.add_argument(
         "--max-frames", type=int, default=None, metavar="N", help="with --data: first N images"
     )
     parser.add_argument("--json", metavar="OUT.json", help="write the metrics (percent) as JSON")
@@ -496,9 +504,11 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.results is not None:
-            if args.samples != 1 or not args.refine_box or not args.refine_handle:
+            if (args.samples != 1 or not args.refine_box or not args.refine_handle
+                    or not args.refine_faces):
                 flag = ("--samples" if args.samples != 1 else
-                        "--no-refine-box" if not args.refine_box else "--no-refine-handle")
+                        "--no-refine-box" if not args.refine_box else
+                        "--no-refine-handle" if not args.refine_handle else "--no-refine-faces")
                 print(f"gpv-pose eval: {flag} needs --data, not --results", file=sys.stderr)
                 return 2
             for flag in ("checkpoint", "out", "max_frames"):
@@ -526,6 +536,7 @@ def run(args: argparse.Namespace) -> int:
                 samples=args.samples,
                 refine_box=args.refine_box,
                 refine_handle=args.refine_handle,
+                refine_faces=args.refine_faces,
             )
             print(f"{len(results)} images of {args.data} ({args.split})")
             if args.out:

@@ -293,6 +293,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-refine-handle", dest="refine_handle", action="store_false",
                         help="offline: the network's mug rotations as regressed, without "
                         "turning them toward the handle the points show")
+    parser.add_argument("--no-refine-faces", dest="refine_faces", action="store_false",
+                        help="offline: the network's camera rotations as regressed, without "
+                        "snapping them to the faces the points show")
     parser.add_argument("--slop", type=float, default=0.02,
                         help="offline: sync slop between depth and labels in seconds")
 
@@ -309,6 +312,7 @@ def _make_estimator(args: argparse.Namespace) -> Any:
         path, device=args.device, precision=args.precision, samples=args.samples,
         refine_box=getattr(args, "refine_box", True),
         refine_handle=getattr(args, "refine_handle", True),
+        refine_faces=getattr(args, "refine_faces", True),
     )
 
 

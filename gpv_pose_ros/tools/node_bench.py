@@ -603,6 +603,8 @@ def run(args: argparse.Namespace) -> int:
         node_params["refine_box"] = False
     if not getattr(args, "refine_handle", True):  # bench's --no-refine-handle
         node_params["refine_handle"] = False
+    if not getattr(args, "refine_faces", True):  # bench's --no-refine-faces
+        node_params["refine_faces"] = False
     try:
         result = run_node_bench(
             duration_s=args.node_duration, rate_hz=args.node_rate, objects=args.node_objects,

@@ -22,6 +22,7 @@ from gpv_pose_core.estimator import (  # noqa: E402
     PoseEstimator,
     resolve_precision,
 )
+from gpv_pose_core.face_refinement import FaceRefinement  # noqa: E402
 from gpv_pose_core.handle_refinement import HandleRefinement  # noqa: E402
 from gpv_pose_core.model.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
 from gpv_pose_core.model.network import GPVNet  # noqa: E402
@@ -528,9 +529,11 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
     # points, then more from the same generator up to cloud_points.
     settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0, max_change=1.0,
                              cloud_points=cloud_points)
+    # (the camera's face refinement off: its rotation stays the network's, its draws the box's)
     on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
-                       refine_box=settings)
-    off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False)
+                       refine_box=settings, refine_faces=False)
+    off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False,
+                        refine_faces=False)
     assert off.box_refinement is None and on.box_refinement == settings
     groups = label_pixel_groups(scene.labels)
     raw = off.estimate(scene.depth_m, scene.labels, K)
@@ -627,16 +630,45 @@ def test_a_mug_is_turned_to_its_handle_and_the_rest_left_alone() -> None:
     # the centre is put on the body's axis (the box centre of a canonical mug), its height kept
     off_axis = lambda t: np.linalg.norm((truth_r.T @ (t - truth_t))[[0, 2]])  # noqa: E731
     assert off_axis(raw.translation) > 0.004 and off_axis(turned.translation) < 0.0015
-    # the same network's outputs for a camera (no handle refinement): rotation unchanged
-    labels = np.where(mug.labels == 6001, 3001, 0).astype(np.int32)
-    [camera] = on.estimate(mug.depth_m, labels, K)
-    np.testing.assert_array_equal(camera.rotation, raw.rotation)
+    # the same cloud labelled a laptop (no rotation refinement): the network's rotation
+    labels = np.where(mug.labels == 6001, 5001, 0).astype(np.int32)
+    [laptop_on] = on.estimate(mug.depth_m, labels, K)
+    [laptop_off] = off.estimate(mug.depth_m, labels, K)
+    np.testing.assert_array_equal(laptop_on.rotation, laptop_off.rotation)
     with pytest.raises(EstimatorInputError, match="refine_handle"):
         PoseEstimator(net, refine_handle=1)  # type: ignore[arg-type]
 
 
+def test_a_camera_is_snapped_to_its_faces() -> None:
+    # A camera body (a box) whose rotation the fixed network gets 7° wrong: the face refinement
+    # takes it back to within a degree; refine_faces=False keeps the network's.
+    truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
+    truth_t = np.array([0.02, -0.01, 0.6])
+    truth_size = np.asarray(category_by_id(3).mean_size_m)
+    one = render_scene([AnalyticObject("box", 3001, truth_r, truth_t, truth_size)], K,
+                       HEIGHT, WIDTH)
+    predicted = truth_r @ rotation_about([0.5, -0.3, 1.0], np.radians(7.0))
+    visible = _visible_points(one.depth_m, one.labels == 3001)
+    net = _fixed_network(predicted[:, 1], predicted[:, 0], truth_t - visible.mean(axis=0),
+                         np.zeros(3))
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_faces=False)
+    assert off.face_refinement is None and on.face_refinement == FaceRefinement()
+    [raw] = off.estimate(one.depth_m, one.labels, K)
+    [snapped] = on.estimate(one.depth_m, one.labels, K)
+
+    def angle(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+    assert angle(raw.rotation, truth_r) == pytest.approx(7.0, abs=0.1)
+    assert angle(snapped.rotation, truth_r) < 1.0
+    np.testing.assert_array_equal(snapped.translation, raw.translation)
+    with pytest.raises(EstimatorInputError, match="refine_faces"):
+        PoseEstimator(net, refine_faces="on")  # type: ignore[arg-type]
+
+
 def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
-    est = PoseEstimator(random_net, num_points=256, refine_box=False)
+    est = PoseEstimator(random_net, num_points=256, refine_box=False, refine_faces=False)
     assert est._extra_sets(6) == 3 and est._extra_sets(3) == 0
     est.handle_refinement = HandleRefinement(cloud_points=2048)
     assert est._extra_sets(6) == 7 and est._extra_sets(1) == 0
@@ -644,6 +676,11 @@ def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GP
     assert est._extra_sets(6) == 0
     both = PoseEstimator(random_net, num_points=256)
     assert both._extra_sets(6) == both._extra_sets(2) == both._refine_sets == 3
+    # cameras: the face refinement's points, with the box refinement on or off
+    faces = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False)
+    assert faces._extra_sets(3) == 3 and faces._extra_sets(6) == 0
+    faces.face_refinement = None
+    assert faces._extra_sets(3) == 0
 
 
 def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPVNet) -> None:

@@ -102,6 +102,8 @@ def test_cli_corrected_iou_and_bad_input(tmp_path, capsys):
     assert "--no-refine-box needs --data" in capsys.readouterr().err
     assert cli_main(["eval", "--results", str(pkl), "--no-refine-handle"]) == 2
     assert "--no-refine-handle needs --data" in capsys.readouterr().err
+    assert cli_main(["eval", "--results", str(pkl), "--no-refine-faces"]) == 2
+    assert "--no-refine-faces needs --data" in capsys.readouterr().err
 
 
 def test_format_table_rows_and_missing_values():
@@ -342,6 +344,14 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     no_handle = predict_dataset(root, PoseEstimator.from_checkpoint(
         ckpt, precision="fp32", seed=0, refine_handle=False), max_frames=1, progress=False)[0]
     np.testing.assert_array_equal(load_results(out4)[0]["pred_RTs"], no_handle["pred_RTs"])
+    # --no-refine-faces: the network's camera rotations (the estimator's refine_faces=False)
+    out5 = tmp_path / "pred5.pkl"
+    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out5),
+                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
+                     "--no-refine-faces"]) == 0
+    no_faces = predict_dataset(root, PoseEstimator.from_checkpoint(
+        ckpt, precision="fp32", seed=0, refine_faces=False), max_frames=1, progress=False)[0]
+    np.testing.assert_array_equal(load_results(out5)[0]["pred_RTs"], no_faces["pred_RTs"])
 
 
 def test_cli_reports_mugs_by_handle_visibility(tmp_path, capsys):

@@ -54,6 +54,7 @@ def node(checkpoint, tmp_path_factory):
             # the known network's poses exactly (the refinements have their own tests)
             "refine_box": False,
             "refine_handle": False,
+            "refine_faces": False,
             **rh.RELIABLE_PARAMS,
         },
         log_path=tmp_path_factory.mktemp("log") / "node.log",

@@ -59,6 +59,7 @@ def test_category_id_map_parsing():
         ({"publish_overlay": 1}, "true or false"),
         ({"refine_box": "yes"}, "refine_box"),
         ({"refine_handle": 0}, "refine_handle"),
+        ({"refine_faces": "no"}, "refine_faces"),
         ({"num_points": 1.5}, "integer"),
         ({"bogus": 1}, "unknown parameters"),
     ],
@@ -82,7 +83,7 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         "checkpoint": str(checkpoint), "num_points": 128, "min_valid_points": 10,
         "precision": "fp32", "seed": 3, "category_id_map": ["7:1", "6:0"],
         "sync_slop_s": 0.05, "qos_depth": 3, "diagnostics_period_s": 0.5, "samples": 2,
-        "refine_box": False, "refine_handle": False,
+        "refine_box": False, "refine_handle": False, "refine_faces": False,
     }}}))
     node = rh.NodeProcess(
         params_file=params_file, namespace="robot1",
@@ -96,16 +97,18 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         client.wait_for_node(90.0, node)
         got = client.get_parameters(
             ["checkpoint", "num_points", "category_id_map", "sync_slop_s", "qos_reliability",
-             "qos_depth", "publish_overlay", "samples", "refine_box", "refine_handle"])
+             "qos_depth", "publish_overlay", "samples", "refine_box", "refine_handle",
+             "refine_faces"])
         assert got == {
             "checkpoint": str(checkpoint), "num_points": 128, "category_id_map": ["7:1", "6:0"],
             "sync_slop_s": 0.05, "qos_reliability": "best_effort", "qos_depth": 3,
             "publish_overlay": False, "samples": 2, "refine_box": False,
-            "refine_handle": False,
+            "refine_handle": False, "refine_faces": False,
         }
         assert "128 points per object (2 draws averaged)" in node.log_text()
         assert "box refinement off" in node.log_text()
         assert "mug handle refinement off" in node.log_text()
+        assert "camera face refinement off" in node.log_text()
         # parameters are read once: changing one at run time is refused with a reason
         (result,) = client.set_parameters({"max_objects": 2})
         assert not result.successful and "read-only" in result.reason

@@ -1,0 +1,223 @@
+"""Snap a camera's predicted rotation to the flat faces its points show.
+
+A camera (REFERENCE §1: the lens looks along +z, x is the body's width, y its height) is made of
+boxes whose faces are perpendicular to its axes: the body, the grip, the hump, the front of the
+lens. Where the network's rotation is a few degrees off, the faces in its points say by how
+much. This module finds them and turns the rotation onto them:
+
+1. **Object frame.** The points go into the predicted frame, ``L = R^T (p - t)``.
+2. **Planes.** Up to ``max_planes`` times: RANSAC on what is left of the points (``hypotheses``
+   planes through three of them, each scored by how many of them, or of a subsample of
+   ``score_points`` where there are more, lie within ``inlier_m``); the best one is refitted by
+   least squares to its inliers, and the refitted plane's inliers are set aside. A plane with
+   fewer than ``min_fraction`` of the points ends the search.
+3. **Faces.** A plane counts as a face of the axis its normal is nearest to when the normal is
+   within ``max_angle_deg`` of it, its inliers are not a strip (the second singular value of
+   their spread at least ``min_flatness`` times the first: a strip along the lens's side also
+   fits a plane), and it lies at least ``min_face_offset`` of the box's extent from the centre
+   along that axis (a face, not a cut through the middle). Of two faces of one axis the one with
+   more points counts.
+4. **Rotation.** One face: the least rotation that takes its axis onto the face's normal. More:
+   the rotation that best takes their axes onto their normals, weighted by their points
+   (Wahba's problem, solved with an SVD). The new rotation is ``R @ Q``.
+
+The RANSAC draws from its own generator (``seed``), so the result is a function of the points.
+Chosen on the validation splits (``--seed 93000``) with the ``default`` model, measured on the
+test splits in the model card; tried on laptops too, where it moved 3D50 and 3D75 down (the lid
+is a plane that is no face of the box) and is not used. It is not part of GPV-Pose; it is on by
+default in :class:`~gpv_pose_core.PoseEstimator` (``refine_faces=False`` turns it off), for
+cameras, on the same points as the box refinement (at least 1,024 per object), before it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["FaceRefinement", "RefinedFaces", "refine_faces", "fit_plane"]
+
+
+@dataclass(frozen=True)
+class FaceRefinement:
+    """Settings of :func:`refine_faces` (module docstring, steps 1-4; lengths in metres), and
+    ``cloud_points``: the least number of a camera's points the estimator refines from (drawn as
+    for :class:`~gpv_pose_core.box_refinement.BoxRefinement`)."""
+
+    inlier_m: float = 0.002
+    max_planes: int = 3
+    hypotheses: int = 300
+    score_points: int = 2048
+    min_fraction: float = 0.1
+    max_angle_deg: float = 15.0
+    min_flatness: float = 0.45
+    min_face_offset: float = 0.3
+    seed: int = 0
+    cloud_points: int = 1024
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("inlier_m", self.inlier_m, 0.0, None),
+            ("min_fraction", self.min_fraction, 0.0, 1.0),
+            ("max_angle_deg", self.max_angle_deg, 0.0, 45.0),
+            ("min_flatness", self.min_flatness, 0.0, 1.0),
+            ("min_face_offset", self.min_face_offset, 0.0, 0.5),
+        )
+        for name, value, low, high in checks:
+            if not np.isfinite(value) or value < low or (high is not None and value > high):
+                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
+                raise ValueError(f"FaceRefinement.{name} must be in {bound}, got {value!r}")
+        for name in ("max_planes", "hypotheses", "score_points", "cloud_points", "seed"):
+            value = getattr(self, name)
+            least = 0 if name == "seed" else 1
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or (
+                    value < least):
+                raise ValueError(f"FaceRefinement.{name} must be an int >= {least}, got "
+                                 f"{value!r}")
+        if self.score_points < 3:
+            raise ValueError(f"FaceRefinement.score_points must be >= 3, got {self.score_points}")
+
+
+@dataclass(frozen=True)
+class RefinedFaces:
+    """Result of :func:`refine_faces`: ``rotation`` (camera frame), ``applied`` (False: the
+    prediction unchanged, no face found), ``face_axes`` the object axes (0 x, 1 y, 2 z) whose
+    faces were used, ``turn_deg`` the angle of the correction."""
+
+    rotation: np.ndarray
+    applied: bool
+    face_axes: tuple[int, ...]
+    turn_deg: float
+
+
+def fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares plane of ``points (N >= 3, 3)``: ``(centroid, unit normal, singular
+    values)``, the normal the direction of least spread, the singular values of the centred
+    points in decreasing order (the third is the plane's residual; the first two its spread)."""
+    centroid = points.mean(axis=0)
+    _, singular, vt = np.linalg.svd(points - centroid, full_matrices=False)
+    return centroid, vt[2], singular
+
+
+def _best_plane(points: np.ndarray, inlier_m: float, hypotheses: int, score_points: int,
+                rng: np.random.Generator) -> np.ndarray:
+    """RANSAC: the inlier mask (over ``points``) of the best of ``hypotheses`` planes through
+    three points, each scored on a subsample of ``score_points`` (module docstring, step 2)."""
+    count = points.shape[0]
+    sample = points if count <= score_points else points[
+        rng.choice(count, size=score_points, replace=False)]
+    triples = rng.integers(0, count, size=(hypotheses, 3))
+    a, b, c = points[triples[:, 0]], points[triples[:, 1]], points[triples[:, 2]]
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    good = length > 1e-12
+    if not good.any():
+        return np.zeros(count, dtype=bool)
+    normals = (normals[good] / length[good, None]).astype(np.float32)
+    offsets = np.einsum("ij,ij->i", normals, a[good].astype(np.float32))
+    sample32 = sample.astype(np.float32)
+    support = np.zeros(normals.shape[0], dtype=np.int64)
+    for start in range(0, normals.shape[0], _HYPOTHESIS_BLOCK):  # (S, block) stays in cache
+        block = slice(start, start + _HYPOTHESIS_BLOCK)
+        distance = sample32 @ normals[block].T
+        distance -= offsets[block]
+        support[block] = (np.abs(distance, out=distance) < inlier_m).sum(axis=0)
+    best = int(np.argmax(support))
+    return np.abs(points @ normals[best].astype(np.float64) - float(offsets[best])) < inlier_m
+
+
+#: Hypotheses scored per block in ``_best_plane``.
+_HYPOTHESIS_BLOCK = 128
+
+
+def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The least rotation taking unit vector ``a`` onto unit vector ``b`` (Rodrigues)."""
+    axis = np.cross(a, b)
+    sin = float(np.linalg.norm(axis))
+    cos = float(a @ b)
+    if sin < 1e-12:
+        return np.eye(3)  # b == a here (faces are within max_angle_deg of their axis)
+    k = axis / sin
+    skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    angle = np.arctan2(sin, cos)
+    return np.eye(3) + np.sin(angle) * skew + (1.0 - np.cos(angle)) * skew @ skew
+
+
+def refine_faces(
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+    settings: FaceRefinement = FaceRefinement(),
+) -> RefinedFaces:
+    """A camera's rotation snapped to the faces its points show (module docstring).
+
+    Args:
+        points_cam_m: ``(N, 3)`` the object's depth points, camera frame, metres.
+        rotation: ``(3, 3)`` object-to-camera rotation of the prediction.
+        translation_m: ``(3,)`` box centre in the camera frame, metres.
+        size_m: ``(3,)`` full box extents along x, y, z, metres (all > 0).
+        settings: :class:`FaceRefinement`.
+
+    Returns:
+        :class:`RefinedFaces` (a new array; an unchanged copy where no face was found).
+
+    Raises:
+        ValueError: wrong shapes, non-finite values or a non-positive size.
+    """
+    points = np.asarray(points_cam_m, dtype=np.float64)
+    rot = np.asarray(rotation, dtype=np.float64)
+    centre = np.asarray(translation_m, dtype=np.float64).reshape(-1)
+    size = np.asarray(size_m, dtype=np.float64).reshape(-1)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points_cam_m must be (N, 3), got {points.shape}")
+    if rot.shape != (3, 3) or centre.shape != (3,) or size.shape != (3,):
+        raise ValueError(
+            f"rotation (3, 3), translation_m (3,), size_m (3,) expected, got {rot.shape}, "
+            f"{centre.shape}, {size.shape}")
+    if not (np.isfinite(points).all() and np.isfinite(rot).all() and np.isfinite(centre).all()):
+        raise ValueError("points, rotation and translation must be finite")
+    if not (np.isfinite(size).all() and (size > 0).all()):
+        raise ValueError(f"size_m must be finite and positive, got {size}")
+
+    local = (points - centre) @ rot  # (N, 3) object frame
+    least = max(3, int(np.ceil(settings.min_fraction * local.shape[0])))
+    rng = np.random.default_rng(settings.seed)
+    cos_limit = np.cos(np.radians(settings.max_angle_deg))
+    faces: dict[int, tuple[np.ndarray, int]] = {}  # axis -> (normal toward +axis, points)
+    rest = local
+    for _ in range(settings.max_planes):
+        if rest.shape[0] < least:
+            break
+        inliers = _best_plane(rest, settings.inlier_m, settings.hypotheses,
+                              settings.score_points, rng)
+        if np.count_nonzero(inliers) < least:
+            break
+        centroid, normal, singular = fit_plane(rest[inliers])
+        # the refitted plane's points are set aside, and count as its support
+        inliers = np.abs((rest - centroid) @ normal) < settings.inlier_m
+        count = int(np.count_nonzero(inliers))
+        rest = rest[~inliers]
+        axis = int(np.argmax(np.abs(normal)))
+        if abs(normal[axis]) < cos_limit:
+            continue
+        if singular[1] < settings.min_flatness * singular[0]:
+            continue
+        if abs(centroid[axis]) < settings.min_face_offset * size[axis]:
+            continue
+        if axis not in faces or faces[axis][1] < count:
+            faces[axis] = (normal * np.sign(normal[axis]), count)
+    if not faces:
+        return RefinedFaces(rot.copy(), False, (), 0.0)
+    axes = tuple(sorted(faces))
+    if len(axes) == 1:
+        (axis,) = axes
+        correction = _rotation_taking(np.eye(3)[axis], faces[axis][0])
+    else:
+        # Wahba: the rotation Q maximising sum w_k n_k . (Q e_k)
+        attitude = sum(faces[k][1] * np.outer(faces[k][0], np.eye(3)[k]) for k in axes)
+        u, _, vt = np.linalg.svd(attitude)
+        fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+        correction = u @ fix @ vt
+    turn = float(np.degrees(np.arccos(np.clip((np.trace(correction) - 1.0) / 2.0, -1.0, 1.0))))
+    return RefinedFaces(rot @ correction, True, axes, turn)

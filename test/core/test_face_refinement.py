@@ -1,0 +1,143 @@
+"""Camera face refinement, against boxes whose pose is known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gpv_pose_core.face_refinement import FaceRefinement, fit_plane, refine_faces
+
+
+def _about(axis: list[float], angle_deg: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    skew = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    angle = np.radians(angle_deg)
+    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+
+SIZE = np.array([0.12, 0.08, 0.10])
+R_TRUE = _about([0.4, 1.0, -0.3], 50.0)
+T_TRUE = np.array([-0.05, 0.02, 0.7])
+
+
+def _faces(count: int = 1024, noise_m: float = 0.0, seed: int = 0) -> np.ndarray:
+    """(count, 3) object-frame points on three faces of the box (+x, -y, +z), a third each."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.5, 0.5, size=(count, 3)) * SIZE
+    face = np.arange(count) % 3
+    points[face == 0, 0] = SIZE[0] / 2
+    points[face == 1, 1] = -SIZE[1] / 2
+    points[face == 2, 2] = SIZE[2] / 2
+    return points + rng.normal(0.0, noise_m, size=points.shape) if noise_m else points
+
+
+def _camera(local: np.ndarray) -> np.ndarray:
+    return local @ R_TRUE.T + T_TRUE
+
+
+def test_fit_plane_is_exact_on_planar_points() -> None:
+    rng = np.random.default_rng(2)
+    normal = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    basis = np.linalg.svd(normal[None, :])[2][1:]  # two in-plane directions
+    points = rng.normal(size=(50, 2)) @ basis + 0.1 * normal
+    centroid, got, singular = fit_plane(points)
+    assert abs(abs(got @ normal) - 1.0) < 1e-12
+    assert abs(centroid @ normal - 0.1) < 1e-12 and singular[2] < 1e-12
+
+
+@pytest.mark.parametrize(("axis", "error_deg"), [([1, 0, 0], 6.0), ([0.3, 1, 0.2], -9.0),
+                                                 ([0.5, -0.4, 1], 12.0)])
+def test_a_rotation_a_few_degrees_off_is_snapped_to_the_faces(axis: list[float],
+                                                               error_deg: float) -> None:
+    points = _camera(_faces(noise_m=0.0005))
+    predicted = R_TRUE @ _about(axis, error_deg)
+    out = refine_faces(points, predicted, T_TRUE, SIZE)
+    assert out.applied and out.face_axes == (0, 1, 2)
+    assert _angle_deg(out.rotation, R_TRUE) < 0.3, _angle_deg(out.rotation, R_TRUE)
+    assert out.turn_deg == pytest.approx(abs(error_deg), abs=0.3)
+    np.testing.assert_allclose(out.rotation @ out.rotation.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(out.rotation) == pytest.approx(1.0)
+
+
+def test_one_face_turns_its_axis_only() -> None:
+    local = _faces()
+    one = _camera(local[np.arange(len(local)) % 3 == 1])  # the -y face alone
+    predicted = R_TRUE @ _about([1, 0, 0], 7.0)
+    out = refine_faces(one, predicted, T_TRUE, SIZE)
+    assert out.applied and out.face_axes == (1,)
+    np.testing.assert_allclose(out.rotation[:, 1], R_TRUE[:, 1], atol=1e-9)
+    assert out.turn_deg == pytest.approx(7.0, abs=1e-6)
+
+
+def test_faces_further_off_than_max_angle_are_not_used() -> None:
+    points = _camera(_faces())
+    predicted = R_TRUE @ _about([0, 0, 1], 25.0)  # x and y faces 25° off, z still aligned
+    out = refine_faces(points, predicted, T_TRUE, SIZE)
+    # (the z face's inliers take in a few edge points of the others: a few hundredths of a degree)
+    assert out.face_axes == (2,) and out.turn_deg < 0.2
+    assert _angle_deg(out.rotation, predicted) < 0.2
+
+
+def test_strips_and_cuts_through_the_middle_are_not_faces() -> None:
+    rng = np.random.default_rng(4)
+    # a strip 1 cm wide along z on the +x face (as along a lens's side), and the y = 0 plane
+    strip = np.stack([np.full(400, SIZE[0] / 2), rng.uniform(-0.005, 0.005, 400),
+                      rng.uniform(-0.05, 0.05, 400)], axis=1)
+    middle = np.stack([rng.uniform(-0.06, 0.06, 400), np.zeros(400),
+                       rng.uniform(-0.05, 0.05, 400)], axis=1)
+    predicted = R_TRUE @ _about([0.2, 1, 0.1], 6.0)
+    for local in (strip, middle):
+        out = refine_faces(_camera(local), predicted, T_TRUE, SIZE)
+        assert not out.applied and out.face_axes == ()
+        np.testing.assert_array_equal(out.rotation, predicted)
+    # no plane at all: scattered points
+    blob = rng.uniform(-0.5, 0.5, size=(600, 3)) * SIZE
+    assert not refine_faces(_camera(blob), predicted, T_TRUE, SIZE).applied
+
+
+def test_the_result_is_a_function_of_the_points_and_follows_a_rigid_motion() -> None:
+    points = _camera(_faces(noise_m=0.001))
+    predicted = R_TRUE @ _about([1, 1, 0], 8.0)
+    a = refine_faces(points, predicted, T_TRUE, SIZE)
+    b = refine_faces(points.copy(), predicted.copy(), T_TRUE.copy(), SIZE.copy())
+    np.testing.assert_array_equal(a.rotation, b.rotation)
+    motion, shift = _about([0.2, -1.0, 0.4], 40.0), np.array([0.1, -0.05, 0.2])
+    c = refine_faces(points @ motion.T + shift, motion @ predicted, motion @ T_TRUE + shift, SIZE)
+    np.testing.assert_allclose(c.rotation, motion @ a.rotation, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("points", "rotation", "size", "match"),
+    [
+        (np.zeros((4, 2)), np.eye(3), SIZE, "points_cam_m"),
+        (np.zeros((4, 3)), np.eye(2), SIZE, "rotation"),
+        (np.full((4, 3), np.inf), np.eye(3), SIZE, "finite"),
+        (np.zeros((4, 3)), np.eye(3), np.array([0.1, -0.1, 0.1]), "size_m"),
+    ],
+)
+def test_bad_inputs_are_named(points: np.ndarray, rotation: np.ndarray, size: np.ndarray,
+                              match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        refine_faces(points, rotation, T_TRUE, size)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"inlier_m": -0.001}, "inlier_m"),
+        ({"max_angle_deg": 60.0}, "max_angle_deg"),
+        ({"min_flatness": float("nan")}, "min_flatness"),
+        ({"min_face_offset": 0.7}, "min_face_offset"),
+        ({"hypotheses": 0}, "hypotheses"),
+        ({"max_planes": 1.5}, "max_planes"),
+        ({"seed": -1}, "seed"),
+        ({"score_points": 2}, "score_points"),
+    ],
+)
+def test_bad_settings_are_named(kwargs: dict[str, float], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        FaceRefinement(**kwargs)  # type: ignore[arg-type]
