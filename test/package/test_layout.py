@@ -144,9 +144,10 @@ def test_dependencies_run_one_way(graph, room: str, forbidden: tuple[str, ...]) 
 
 def test_top_level_holds_only_the_first_imports() -> None:
     top = sorted(p.stem for p in (REPO / "gpv_pose_core").glob("*.py"))
-    # the estimator and its numpy steps: sampling -> (network) -> geometry -> box_refinement
-    assert top == ["__init__", "box_refinement", "categories", "estimator", "geometry",
-                   "rotations", "sampling"]
+    # the estimator and its numpy steps: sampling -> (network) -> geometry ->
+    # handle_refinement (mugs) / face_refinement (cameras) -> box_refinement
+    assert top == ["__init__", "box_refinement", "categories", "estimator", "face_refinement",
+                   "geometry", "handle_refinement", "rotations", "sampling"]
     rooms = sorted(p.name for p in (REPO / "gpv_pose_core").iterdir()
                    if p.is_dir() and p.name != "__pycache__")
     assert rooms == ["data", "evaluation", "model", "training"]
