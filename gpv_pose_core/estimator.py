@@ -123,6 +123,13 @@ _MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
 _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
 
 
+def _usable(rotation: np.ndarray, translation_m: np.ndarray, size_m: np.ndarray) -> bool:
+    """Whether a network pose can be refined: finite, with a positive size (a diverged model's
+    pose is passed through unrefined, where the refinements would raise)."""
+    return bool(np.isfinite(size_m).all() and (size_m > 0).all()
+                and np.isfinite(translation_m).all() and np.isfinite(rotation).all())
+
+
 class EstimatorInputError(ValueError):
     """Frame-level input the estimator cannot use (shapes, types, intrinsics)."""
 
@@ -589,10 +596,7 @@ class PoseEstimator:
     ) -> tuple[np.ndarray, np.ndarray]:
         """A mug's (rotation, translation) after the handle refinement, or unchanged when it is
         off or the network's pose is unusable (non-finite, or a size not positive)."""
-        if self.handle_refinement is None:
-            return rotation, translation_m
-        if not (np.isfinite(size_m).all() and (size_m > 0).all()
-                and np.isfinite(translation_m).all() and np.isfinite(rotation).all()):
+        if self.handle_refinement is None or not _usable(rotation, translation_m, size_m):
             return rotation, translation_m
         refined = refine_handle(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
                                 self.handle_refinement)
@@ -607,10 +611,7 @@ class PoseEstimator:
     ) -> np.ndarray:
         """A camera's rotation after the face refinement, or unchanged when it is off or the
         network's pose is unusable (non-finite, or a size not positive)."""
-        if self.face_refinement is None:
-            return rotation
-        if not (np.isfinite(size_m).all() and (size_m > 0).all()
-                and np.isfinite(translation_m).all() and np.isfinite(rotation).all()):
+        if self.face_refinement is None or not _usable(rotation, translation_m, size_m):
             return rotation
         return refine_faces(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
                             self.face_refinement).rotation
@@ -625,10 +626,7 @@ class PoseEstimator:
     ) -> tuple[np.ndarray, np.ndarray]:
         """(translation, size) after the box refinement, or unchanged when it is off or the
         network's box is unusable (non-finite or not positive)."""
-        if self.box_refinement is None:
-            return translation_m, size_m
-        if not (np.isfinite(size_m).all() and (size_m > 0).all()
-                and np.isfinite(translation_m).all() and np.isfinite(rotation).all()):
+        if self.box_refinement is None or not _usable(rotation, translation_m, size_m):
             return translation_m, size_m
         refined = refine_box(
             points_cam_m.reshape(-1, 3),

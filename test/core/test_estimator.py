@@ -692,3 +692,7 @@ def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPV
                  (np.array([0.0, 0.0, 0.6]), np.array([0.1, 0.0, 0.1]))):
         out_t, out_s = est._refined_box(points, np.eye(3), t, s, 3)
         assert out_t is t and out_s is s
+        rotation = np.eye(3)
+        out_r, out_t = est._refined_handle(points, rotation, t, s)
+        assert out_r is rotation and out_t is t
+        assert est._refined_faces(points, rotation, t, s) is rotation
