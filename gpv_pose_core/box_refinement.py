@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BoxRefinement", "RefinedBox", "refine_box"]
+__all__ = ["BoxRefinement", "RefinedBox", "refine_box", "object_arrays"]
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,38 @@ def _low_high_quantiles(rows: np.ndarray, q: float) -> tuple[np.ndarray, np.ndar
     return low, high
 
 
+def object_arrays(
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+    min_points: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The inputs of a refinement step as float64 arrays ``(N, 3), (3, 3), (3,), (3,)``,
+    checked (shared by this module, ``handle_refinement`` and ``face_refinement``).
+
+    Raises:
+        ValueError: wrong shapes, fewer than ``min_points`` points, non-finite values or a
+            non-positive size.
+    """
+    points = np.asarray(points_cam_m, dtype=np.float64)
+    rot = np.asarray(rotation, dtype=np.float64)
+    centre = np.asarray(translation_m, dtype=np.float64).reshape(-1)
+    size = np.asarray(size_m, dtype=np.float64).reshape(-1)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < min_points:
+        raise ValueError(f"points_cam_m must be (N >= {min_points}, 3), got {points.shape}")
+    if rot.shape != (3, 3) or centre.shape != (3,) or size.shape != (3,):
+        raise ValueError(
+            f"rotation (3, 3), translation_m (3,), size_m (3,) expected, got {rot.shape}, "
+            f"{centre.shape}, {size.shape}"
+        )
+    if not (np.isfinite(points).all() and np.isfinite(rot).all() and np.isfinite(centre).all()):
+        raise ValueError("points, rotation and translation must be finite")
+    if not (np.isfinite(size).all() and (size > 0).all()):
+        raise ValueError(f"size_m must be finite and positive, got {size}")
+    return points, rot, centre, size
+
+
 def refine_box(
     points_cam_m: np.ndarray,
     rotation: np.ndarray,
@@ -130,21 +162,8 @@ def refine_box(
     Raises:
         ValueError: wrong shapes, no points, non-finite values or a non-positive size.
     """
-    points = np.asarray(points_cam_m, dtype=np.float64)
-    rot = np.asarray(rotation, dtype=np.float64)
-    centre = np.asarray(translation_m, dtype=np.float64).reshape(-1)
-    size = np.asarray(size_m, dtype=np.float64).reshape(-1)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"points_cam_m must be (N >= 1, 3), got {points.shape}")
-    if rot.shape != (3, 3) or centre.shape != (3,) or size.shape != (3,):
-        raise ValueError(
-            f"rotation (3, 3), translation_m (3,), size_m (3,) expected, got {rot.shape}, "
-            f"{centre.shape}, {size.shape}"
-        )
-    if not (np.isfinite(points).all() and np.isfinite(rot).all() and np.isfinite(centre).all()):
-        raise ValueError("points, rotation and translation must be finite")
-    if not (np.isfinite(size).all() and (size > 0).all()):
-        raise ValueError(f"size_m must be finite and positive, got {size}")
+    points, rot, centre, size = object_arrays(points_cam_m, rotation, translation_m, size_m,
+                                              min_points=1)
 
     # (3, N) object-frame coordinates, one contiguous row per box axis: rot.T @ (p - t)
     local = rot.T @ (points - centre).T

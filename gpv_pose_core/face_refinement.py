@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gpv_pose_core.box_refinement import object_arrays
+
 __all__ = ["FaceRefinement", "RefinedFaces", "refine_faces", "fit_plane"]
 
 
@@ -160,20 +162,7 @@ def refine_faces(
     Raises:
         ValueError: wrong shapes, non-finite values or a non-positive size.
     """
-    points = np.asarray(points_cam_m, dtype=np.float64)
-    rot = np.asarray(rotation, dtype=np.float64)
-    centre = np.asarray(translation_m, dtype=np.float64).reshape(-1)
-    size = np.asarray(size_m, dtype=np.float64).reshape(-1)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points_cam_m must be (N, 3), got {points.shape}")
-    if rot.shape != (3, 3) or centre.shape != (3,) or size.shape != (3,):
-        raise ValueError(
-            f"rotation (3, 3), translation_m (3,), size_m (3,) expected, got {rot.shape}, "
-            f"{centre.shape}, {size.shape}")
-    if not (np.isfinite(points).all() and np.isfinite(rot).all() and np.isfinite(centre).all()):
-        raise ValueError("points, rotation and translation must be finite")
-    if not (np.isfinite(size).all() and (size > 0).all()):
-        raise ValueError(f"size_m must be finite and positive, got {size}")
+    points, rot, centre, size = object_arrays(points_cam_m, rotation, translation_m, size_m)
 
     local = (points - centre) @ rot  # (N, 3) object frame
     least = max(3, int(np.ceil(settings.min_fraction * local.shape[0])))
