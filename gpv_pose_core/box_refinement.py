@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BoxRefinement", "RefinedBox", "refine_box", "object_arrays"]
+__all__ = ["BoxRefinement", "RefinedBox", "refine_box", "object_arrays", "check_settings"]
 
 
 @dataclass(frozen=True)
@@ -62,14 +62,7 @@ class BoxRefinement:
             ("weight", self.weight, 0.0, 1.0),
             ("cloud_points", self.cloud_points, 1, None),
         )
-        for name, value, low, high in checks:
-            if not np.isfinite(value) or value < low or (high is not None and value > high):
-                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
-                raise ValueError(f"BoxRefinement.{name} must be in {bound}, got {value!r}")
-        for name in ("min_points", "cloud_points"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                raise ValueError(f"BoxRefinement.{name} must be an int, got {value!r}")
+        check_settings(self, checks, ints=("min_points", "cloud_points"))
         if not 0.0 <= self.quantile < 0.5:  # also False for NaN
             raise ValueError(f"BoxRefinement.quantile must be in [0, 0.5), got {self.quantile!r}")
 
@@ -102,6 +95,33 @@ def _low_high_quantiles(rows: np.ndarray, q: float) -> tuple[np.ndarray, np.ndar
     top, next_top = ordered[:, count - 1 - below], ordered[:, count - 1 - above]
     high = top - frac * (top - next_top)
     return low, high
+
+
+def check_settings(
+    settings: object,
+    ranges: tuple[tuple[str, float, float, float | None], ...],
+    ints: tuple[str, ...] = (),
+    least_int: int | None = None,
+) -> None:
+    """The settings dataclasses' checks (shared with ``handle_refinement`` and
+    ``face_refinement``): each ``(name, value, low, high)`` of ``ranges`` finite and in
+    ``[low, high]`` (``high`` None: no upper bound), each field named in ``ints`` an int (not a
+    bool), at least ``least_int`` when given.
+
+    Raises:
+        ValueError: naming the class and the field.
+    """
+    owner = type(settings).__name__
+    for name, value, low, high in ranges:
+        if not np.isfinite(value) or value < low or (high is not None and value > high):
+            bound = f"[{low}, {high}]" if high is not None else f">= {low}"
+            raise ValueError(f"{owner}.{name} must be in {bound}, got {value!r}")
+    for name in ints:
+        value = getattr(settings, name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or (
+                least_int is not None and value < least_int):
+            bound = "an int" if least_int is None else f"an int >= {least_int}"
+            raise ValueError(f"{owner}.{name} must be {bound}, got {value!r}")
 
 
 def object_arrays(

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpv_pose_core.box_refinement import object_arrays
+from gpv_pose_core.box_refinement import check_settings, object_arrays
 
 __all__ = ["FaceRefinement", "RefinedFaces", "refine_faces", "fit_plane"]
 
@@ -65,17 +65,9 @@ class FaceRefinement:
             ("min_flatness", self.min_flatness, 0.0, 1.0),
             ("min_face_offset", self.min_face_offset, 0.0, 0.5),
         )
-        for name, value, low, high in checks:
-            if not np.isfinite(value) or value < low or (high is not None and value > high):
-                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
-                raise ValueError(f"FaceRefinement.{name} must be in {bound}, got {value!r}")
-        for name in ("max_planes", "hypotheses", "score_points", "cloud_points", "seed"):
-            value = getattr(self, name)
-            least = 0 if name == "seed" else 1
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or (
-                    value < least):
-                raise ValueError(f"FaceRefinement.{name} must be an int >= {least}, got "
-                                 f"{value!r}")
+        check_settings(self, checks, ("max_planes", "hypotheses", "score_points",
+                                      "cloud_points"), least_int=1)
+        check_settings(self, (), ("seed",), least_int=0)
         if self.score_points < 3:
             raise ValueError(f"FaceRefinement.score_points must be >= 3, got {self.score_points}")
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpv_pose_core.box_refinement import object_arrays
+from gpv_pose_core.box_refinement import check_settings, object_arrays
 
 __all__ = ["HandleRefinement", "RefinedHandle", "refine_handle", "fit_circle"]
 
@@ -68,18 +68,12 @@ class HandleRefinement:
             ("max_reach_m", self.max_reach_m, 0.0, None),
             ("min_concentration", self.min_concentration, 0.0, 1.0),
         )
-        for name, value, low, high in checks:
-            if not np.isfinite(value) or value < low or (high is not None and value > high):
-                bound = f"[{low}, {high}]" if high is not None else f">= {low}"
-                raise ValueError(f"HandleRefinement.{name} must be in {bound}, got {value!r}")
+        check_settings(self, checks, ("fit_iterations", "min_fit_points", "min_handle_points",
+                                      "cloud_points"), least_int=1)
         if self.max_reach_m <= self.handle_gap_m:
             raise ValueError(
                 f"HandleRefinement.max_reach_m ({self.max_reach_m}) must exceed handle_gap_m "
                 f"({self.handle_gap_m})")
-        for name in ("fit_iterations", "min_fit_points", "min_handle_points", "cloud_points"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"HandleRefinement.{name} must be an int >= 1, got {value!r}")
         if self.min_fit_points < 3:
             raise ValueError(
                 f"HandleRefinement.min_fit_points must be >= 3 (a circle), got "
