@@ -22,11 +22,12 @@ much. This module finds them and turns the rotation onto them:
    (Wahba's problem, solved with an SVD). The new rotation is ``R @ Q``.
 
 The RANSAC draws from its own generator (``seed``), so the result is a function of the points.
-Chosen on the validation splits (``--seed 93000``) with the ``default`` model, measured on the
-test splits in the model card; tried on laptops too, where it moved 3D50 and 3D75 down (the lid
-is a plane that is no face of the box) and is not used. It is not part of GPV-Pose; it is on by
-default in :class:`~gpv_pose_core.PoseEstimator` (``refine_faces=False`` turns it off), for
-cameras, on the same points as the box refinement (at least 1,024 per object), before it.
+The settings were explored with the ``default`` model on the validation splits (``--seed
+93000``) and on the test splits together (model card, with the figures); tried on laptops too,
+where it moved 3D50 and 3D75 down (the lid is a plane that is no face of the box), it is not
+used there. It is not part of GPV-Pose; it is on by default in
+:class:`~gpv_pose_core.PoseEstimator` (``refine_faces=False`` turns it off), for cameras, on the
+same points as the box refinement (at least 1,024 per object), before it.
 """
 
 from __future__ import annotations
