@@ -157,7 +157,6 @@ def refine_handle(
     x, z = local[0, band], local[2, band]
     keep = np.ones(x.shape[0], dtype=bool)
     cx = cz = radius = 0.0
-    residual = np.zeros(0)
     for _ in range(settings.fit_iterations):
         if np.count_nonzero(keep) < settings.min_fit_points:
             return unchanged()
