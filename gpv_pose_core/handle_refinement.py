@@ -13,8 +13,8 @@ be read off the points themselves:
 2. **Body circle.** An algebraic (Kåsa) circle fit of the band's ``(x, z)``, repeated
    ``fit_iterations`` times, each time keeping the points within ``max(min_inlier_m, 3 sigma)``
    of the circle (sigma = 1.4826 x the median residual), so the handle and strays drop out. A
-   radius outside ``1 +- max_radius_change`` times the predicted one (size z / 2) leaves the
-   pose unchanged.
+   radius outside ``1 +- max_radius_change`` times the predicted one (size z / 2), or a circle
+   with fewer than ``min_body_fraction`` of the band's points on it, leaves the pose unchanged.
 3. **Handle.** The handle's points are those between ``handle_gap_m`` and ``max_reach_m``
    beyond the body circle. With at least ``min_handle_points`` of them, whose azimuths about the
    circle's centre have a mean resultant length of at least ``min_concentration`` (one compact
@@ -52,6 +52,7 @@ class HandleRefinement:
     min_inlier_m: float = 0.0025
     max_radius_change: float = 0.4
     min_fit_points: int = 10
+    min_body_fraction: float = 0.5
     handle_gap_m: float = 0.008
     max_reach_m: float = 0.05
     min_handle_points: int = 5
@@ -64,6 +65,7 @@ class HandleRefinement:
             ("band_fraction", self.band_fraction, 0.0, 0.5),
             ("min_inlier_m", self.min_inlier_m, 0.0, None),
             ("max_radius_change", self.max_radius_change, 0.0, 1.0),
+            ("min_body_fraction", self.min_body_fraction, 0.0, 1.0),
             ("handle_gap_m", self.handle_gap_m, 0.0, None),
             ("max_reach_m", self.max_reach_m, 0.0, None),
             ("min_concentration", self.min_concentration, 0.0, 1.0),
@@ -100,18 +102,26 @@ class RefinedHandle:
     body_radius_m: float
 
 
+#: ``fit_circle``'s collinearity limit: det / trace^2 of the points' (x, z) spread (0 on a line,
+#: 0.25 for points all round a circle; a mug's body band gave 0.014 at least, median 0.21, on the
+#: four synthetic splits).
+_LINE_LIMIT = 1e-3
+
+
 def fit_circle(x: np.ndarray, z: np.ndarray) -> tuple[float, float, float]:
     """Least-squares algebraic circle (Kåsa) through points ``(x, z)`` (``(N,)`` each, N >= 3):
     ``(centre_x, centre_z, radius)``, in the points' units. It minimises
     ``sum (x^2 + z^2 - 2 a x - 2 b z - c)^2``; an arc of a circle gives its centre and radius
     exactly (without noise), also when only part of it is seen. Solved in closed form about the
-    points' mean (the same minimum; centring keeps the 2 x 2 system well conditioned)."""
+    points' mean (the same minimum; centring keeps the 2 x 2 system well conditioned). Points
+    too close to a line (the determinant of their spread under ``_LINE_LIMIT`` times its
+    squared trace) have no circle: the radius is then infinite."""
     mx, mz = float(x.mean()), float(z.mean())
     u, v = x - mx, z - mz
     uu, vv, uv = float(u @ u), float(v @ v), float(u @ v)
     w = u * u + v * v
     det = uu * vv - uv * uv
-    if det <= 0.0:  # all points on one line: no circle
+    if det <= _LINE_LIMIT * (uu + vv) ** 2:  # (on a line the fit is a meaningless small circle)
         return mx, mz, float("inf")
     ru, rv = float(u @ w), float(v @ w)
     # [uu uv; uv vv] [2a; 2b] = [u.w; v.w] about the mean
@@ -169,6 +179,10 @@ def refine_handle(
     predicted_radius = 0.5 * size[2]
     change = settings.max_radius_change
     if not (1.0 - change) * predicted_radius <= radius <= (1.0 + change) * predicted_radius:
+        return unchanged(radius=radius)
+    # A circle that only a few of the band's points lie on is no body (e.g. points on a line,
+    # which a circle crosses); a mug's body held 66-99 % of them on both test splits.
+    if np.count_nonzero(keep) < settings.min_body_fraction * x.shape[0]:
         return unchanged(radius=radius)
     moved = centre + rot @ np.array([cx, 0.0, cz]) if settings.move_centre else None
 

@@ -176,3 +176,15 @@ def test_bad_inputs_are_named(points: np.ndarray, rotation: np.ndarray, size: np
 def test_bad_settings_are_named(kwargs: dict[str, float], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         HandleRefinement(**kwargs)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("count", [0, 1, 60, 1024])
+def test_degenerate_clouds_change_nothing(count: int) -> None:
+    # no points, one point repeated, or points on a line (no circle): nothing moves
+    line = np.stack([np.linspace(-0.05, 0.05, count), np.zeros(count), np.zeros(count)], axis=1)
+    predicted = R_TRUE @ _about([0, 1, 0], 0.3)
+    for local in (np.zeros((count, 3)), line):
+        out = refine_handle(_camera(local), predicted, T_TRUE, SIZE)
+        assert not out.rotation_applied and not out.centre_applied
+        np.testing.assert_array_equal(out.rotation, predicted)
+        np.testing.assert_array_equal(out.translation_m, T_TRUE)
