@@ -56,7 +56,7 @@ import os
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal, NamedTuple
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -121,6 +121,20 @@ INT8_LEVELS = frozenset({"avx2", "avx512"})
 _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 _MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
 _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
+
+
+_Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement)
+
+
+def _settings(argument: str, value: object, kind: type[_Settings]) -> _Settings | None:
+    """A refinement's settings from the estimator's ``refine_*`` argument: True = the defaults,
+    False = None (off), or the given settings."""
+    if isinstance(value, kind):
+        return value
+    if isinstance(value, bool):
+        return kind() if value else None
+    raise EstimatorInputError(
+        f"{argument} must be a bool or a {kind.__name__}, got {value!r}")
 
 
 def _usable(rotation: np.ndarray, translation_m: np.ndarray, size_m: np.ndarray) -> bool:
@@ -284,6 +298,10 @@ class PoseEstimator:
             those settings; False: the network's camera rotations unchanged.
     """
 
+    #: The attributes holding the settings of the steps after the network (None = off), in
+    #: the order they run: each may be set to None or to new settings between frames.
+    REFINEMENT_ATTRIBUTES = ("handle_refinement", "face_refinement", "box_refinement")
+
     def __init__(
         self,
         network: nn.Module,
@@ -351,27 +369,10 @@ class PoseEstimator:
         self.min_points = int(min_points)
         self.max_objects = max_objects
         self.samples = samples
-        if isinstance(refine_box, BoxRefinement):
-            self.box_refinement: BoxRefinement | None = refine_box
-        elif isinstance(refine_box, bool):
-            self.box_refinement = BoxRefinement() if refine_box else None
-        else:
-            raise EstimatorInputError(
-                f"refine_box must be a bool or a BoxRefinement, got {refine_box!r}")
-        if isinstance(refine_handle, HandleRefinement):
-            self.handle_refinement: HandleRefinement | None = refine_handle
-        elif isinstance(refine_handle, bool):
-            self.handle_refinement = HandleRefinement() if refine_handle else None
-        else:
-            raise EstimatorInputError(
-                f"refine_handle must be a bool or a HandleRefinement, got {refine_handle!r}")
-        if isinstance(refine_faces, FaceRefinement):
-            self.face_refinement: FaceRefinement | None = refine_faces
-        elif isinstance(refine_faces, bool):
-            self.face_refinement = FaceRefinement() if refine_faces else None
-        else:
-            raise EstimatorInputError(
-                f"refine_faces must be a bool or a FaceRefinement, got {refine_faces!r}")
+        # The steps after the network: None = off (REFINEMENT_ATTRIBUTES names them).
+        self.box_refinement = _settings("refine_box", refine_box, BoxRefinement)
+        self.handle_refinement = _settings("refine_handle", refine_handle, HandleRefinement)
+        self.face_refinement = _settings("refine_faces", refine_faces, FaceRefinement)
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)

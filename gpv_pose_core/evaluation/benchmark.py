@@ -44,6 +44,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from gpv_pose_core.evaluation.refinement_flags import (
+    add_refinement_flags,
+    refinement_options,
+)
 from gpv_pose_core.model import hardware
 from gpv_pose_core.model.network import GPVNet, PoseOutput
 from gpv_pose_core.model.ops import gcn3d_kernels
@@ -285,7 +289,7 @@ def _time_variant(
         parts.append(result.timings_ms)
         poses = result.poses
     settings = {name: getattr(estimator, name, None)
-                for name in ("box_refinement", "handle_refinement", "face_refinement")}
+                for name in getattr(estimator, "REFINEMENT_ATTRIBUTES", ())}
     if any(value is not None for value in settings.values()):
         # The accuracy columns compare the network paths: on the network's poses, since the
         # refinements' tests are thresholds that can turn rounding into a jump.
@@ -566,21 +570,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="point draws per object, their poses averaged (S times the network's work; "
         "default 1)",
     )
-    parser.add_argument(
-        "--no-refine-box", dest="refine_box", action="store_false",
-        help="time the network's boxes without the box refinement (default: with it, as the "
-        "estimator runs; with --node: the node's refine_box parameter)",
-    )
-    parser.add_argument(
-        "--no-refine-handle", dest="refine_handle", action="store_false",
-        help="time the network's mug rotations without the handle refinement (default: with "
-        "it; with --node: the node's refine_handle parameter)",
-    )
-    parser.add_argument(
-        "--no-refine-faces", dest="refine_faces", action="store_false",
-        help="time the network's camera rotations without the face refinement (default: with "
-        "it; with --node: the node's refine_faces parameter)",
-    )
+    add_refinement_flags(parser, "time ")
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -605,9 +595,7 @@ def run(args: argparse.Namespace) -> int:
             log=sys.stdout,
             num_points=getattr(args, "num_points", None),
             samples=getattr(args, "samples", 1),
-            refine_box=getattr(args, "refine_box", True),
-            refine_handle=getattr(args, "refine_handle", True),
-            refine_faces=getattr(args, "refine_faces", True),
+            **refinement_options(args),
         )
     except BenchError as err:
         print(f"gpv-pose bench: {err}", file=sys.stderr)

@@ -37,6 +37,11 @@ from gpv_pose_core.evaluation.nocs_metrics import (
     mug_handle_summary,
     summarize,
 )
+from gpv_pose_core.evaluation.refinement_flags import (
+    add_refinement_flags,
+    refinement_flags_off,
+    refinement_options,
+)
 
 __all__ = [
     "TABLE_COLUMNS",
@@ -470,21 +475,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --data: point draws per object, their poses averaged (S times the network's "
         "work; default 1)",
     )
-    parser.add_argument(
-        "--no-refine-box", dest="refine_box", action="store_false",
-        help="with --data: score the network's boxes as regressed, without refining their centre "
-        "and size from the object's points (gpv_pose_core.box_refinement)",
-    )
-    parser.add_argument(
-        "--no-refine-handle", dest="refine_handle", action="store_false",
-        help="with --data: score the network's mug rotations as regressed, without turning them "
-        "toward the handle the points show (gpv_pose_core.handle_refinement)",
-    )
-    parser.add_argument(
-        "--no-refine-faces", dest="refine_faces", action="store_false",
-        help="with --data: score the network's camera rotations as regressed, without snapping "
-        "them to the faces the points show (gpv_pose_core.face_refinement)",
-    )
+    add_refinement_flags(parser, "with --data: scores ")
     parser.add_argument(
         "--max-frames", type=int, default=None, metavar="N", help="with --data: first N images"
     )
@@ -504,12 +495,10 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.results is not None:
-            if (args.samples != 1 or not args.refine_box or not args.refine_handle
-                    or not args.refine_faces):
-                flag = ("--samples" if args.samples != 1 else
-                        "--no-refine-box" if not args.refine_box else
-                        "--no-refine-handle" if not args.refine_handle else "--no-refine-faces")
-                print(f"gpv-pose eval: {flag} needs --data, not --results", file=sys.stderr)
+            data_only = (["--samples"] if args.samples != 1 else []) + refinement_flags_off(args)
+            if data_only:
+                print(f"gpv-pose eval: {data_only[0]} needs --data, not --results",
+                      file=sys.stderr)
                 return 2
             for flag in ("checkpoint", "out", "max_frames"):
                 if getattr(args, flag) is not None:
@@ -534,9 +523,7 @@ def run(args: argparse.Namespace) -> int:
                 progress=not args.no_progress,
                 return_evaluation=True,
                 samples=args.samples,
-                refine_box=args.refine_box,
-                refine_handle=args.refine_handle,
-                refine_faces=args.refine_faces,
+                **refinement_options(args),
             )
             print(f"{len(results)} images of {args.data} ({args.split})")
             if args.out:

@@ -40,6 +40,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gpv_pose_core.evaluation.refinement_flags import (
+    add_refinement_flags,
+    refinement_options,
+)
 from gpv_pose_ros.bags.replay_errors import evaluation_text, percentile_text
 from gpv_pose_ros.bags.replay_live import LiveReplayError, replay_live
 from gpv_pose_ros.bags.replay_records import (
@@ -287,15 +291,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=1, metavar="S",
                         help="offline: point draws per object, their poses averaged (S times "
                         "the network's work; default 1)")
-    parser.add_argument("--no-refine-box", dest="refine_box", action="store_false",
-                        help="offline: the network's boxes as regressed, without refining their "
-                        "centre and size from the object's points")
-    parser.add_argument("--no-refine-handle", dest="refine_handle", action="store_false",
-                        help="offline: the network's mug rotations as regressed, without "
-                        "turning them toward the handle the points show")
-    parser.add_argument("--no-refine-faces", dest="refine_faces", action="store_false",
-                        help="offline: the network's camera rotations as regressed, without "
-                        "snapping them to the faces the points show")
+    add_refinement_flags(parser, "offline: ")
     parser.add_argument("--slop", type=float, default=0.02,
                         help="offline: sync slop between depth and labels in seconds")
 
@@ -310,9 +306,7 @@ def _make_estimator(args: argparse.Namespace) -> Any:
         raise CheckpointError(f"{err} with --checkpoint FILE") from None
     return PoseEstimator.from_checkpoint(
         path, device=args.device, precision=args.precision, samples=args.samples,
-        refine_box=getattr(args, "refine_box", True),
-        refine_handle=getattr(args, "refine_handle", True),
-        refine_faces=getattr(args, "refine_faces", True),
+        **refinement_options(args),
     )
 
 

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from gpv_pose_core.evaluation.refinement_flags import refinement_options
+
 #: The package root (so the node process imports this checkout, also when not pip-installed).
 _PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 
@@ -599,12 +601,8 @@ def run(args: argparse.Namespace) -> int:
         node_params["workers"] = args.node_workers
     if getattr(args, "samples", 1) != 1:  # bench's --samples: the node's samples parameter
         node_params["samples"] = args.samples
-    if not getattr(args, "refine_box", True):  # bench's --no-refine-box: the node's refine_box
-        node_params["refine_box"] = False
-    if not getattr(args, "refine_handle", True):  # bench's --no-refine-handle
-        node_params["refine_handle"] = False
-    if not getattr(args, "refine_faces", True):  # bench's --no-refine-faces
-        node_params["refine_faces"] = False
+    # bench's --no-refine-*: the node parameters of the same names
+    node_params.update({name: False for name, on in refinement_options(args).items() if not on})
     try:
         result = run_node_bench(
             duration_s=args.node_duration, rate_hz=args.node_rate, objects=args.node_objects,

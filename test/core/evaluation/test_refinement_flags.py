@@ -1,0 +1,44 @@
+"""The shared --no-refine-* switches of gpv-pose eval, bench and replay."""
+
+from __future__ import annotations
+
+import argparse
+
+from gpv_pose_core.estimator import PoseEstimator
+from gpv_pose_core.evaluation.refinement_flags import (
+    REFINEMENTS,
+    add_refinement_flags,
+    refinement_flags_off,
+    refinement_options,
+)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser()
+    add_refinement_flags(parser, "with --data: ")
+    return parser
+
+
+def test_the_switches_set_the_estimators_arguments() -> None:
+    on = _parser().parse_args([])
+    assert refinement_options(on) == {"refine_box": True, "refine_handle": True,
+                                      "refine_faces": True}
+    assert refinement_flags_off(on) == []
+    off = _parser().parse_args(["--no-refine-faces", "--no-refine-box"])
+    assert refinement_options(off) == {"refine_box": False, "refine_handle": True,
+                                       "refine_faces": False}
+    assert refinement_flags_off(off) == ["--no-refine-box", "--no-refine-faces"]
+    # a namespace without them (a caller's own): the estimator's defaults
+    assert all(refinement_options(argparse.Namespace()).values())
+    assert "with --data: " in _parser().format_help()
+
+
+def test_every_switch_is_an_estimator_argument_with_its_settings_attribute() -> None:
+    import inspect
+
+    parameters = inspect.signature(PoseEstimator.__init__).parameters
+    assert [name for name, _, _ in REFINEMENTS] == [
+        p for p in parameters if p.startswith("refine_")]
+    assert sorted(PoseEstimator.REFINEMENT_ATTRIBUTES) == sorted(
+        {"refine_box": "box_refinement", "refine_handle": "handle_refinement",
+         "refine_faces": "face_refinement"}[name] for name, _, _ in REFINEMENTS)
