@@ -18,8 +18,10 @@ The public names (each documented where it is defined):
 
 The rooms: ``model/`` (the network, its 3D-GCN operations and native kernels, checkpoints,
 packaged weights), ``training/``, ``evaluation/`` (NOCS metrics, dataset evaluation, the speed
-benchmark), ``data/`` (the NOCS reader, the synthetic generator). Names other than
-``categories`` load on first use, so ``import gpv_pose_core.categories`` stays light.
+benchmark), ``data/`` (the NOCS reader, the synthetic generator), ``refinement/`` (the
+estimator's numpy steps after the network: mug handle, camera faces, laptop planes, box). Names
+other than ``categories`` load on first use, so ``import gpv_pose_core.categories`` stays
+light.
 
 ``GPV_POSE_ISA=generic|avx2|avx512|amx`` (set before the process starts) runs the native
 kernels, oneDNN and ATen at that instruction-set level (``model.ops.isa``).

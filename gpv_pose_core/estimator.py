@@ -23,7 +23,7 @@ frame-level problems raise :class:`EstimatorInputError`.
 
 Box refinement (``refine_box``, on by default): after the network, :meth:`estimate_frame` moves
 each object's box centre and size toward the extent of the object's own sampled points, where
-those points fit the predicted box (:mod:`gpv_pose_core.box_refinement`; the rotation is never
+those points fit the predicted box (:mod:`gpv_pose_core.refinement.box`; the rotation is never
 changed). It looks at ``BoxRefinement.cloud_points`` (1024) points at least: with fewer per
 network draw (the 256-point model) more are drawn from the same mask after the network's draws,
 for the refinement alone. It is not part of GPV-Pose; ``refine_box=False`` gives the network's
@@ -31,11 +31,13 @@ regression alone, as :meth:`estimate_points` always does.
 
 Mug handle (``refine_handle``, on by default): before the box refinement, a mug whose handle its
 points show is turned about its up axis toward the handle and its centre put on its body's axis
-(:mod:`gpv_pose_core.handle_refinement`), from the same points (``HandleRefinement.cloud_points``
+(:mod:`gpv_pose_core.refinement.handle`), from the same points (``HandleRefinement.cloud_points``
 at least, drawn the same way). Not part of GPV-Pose either; ``refine_handle=False`` turns it off.
 Camera faces (``refine_faces``, on by default): likewise, a camera's rotation is snapped to the
-flat faces its points show (:mod:`gpv_pose_core.face_refinement`); ``refine_faces=False`` turns
-it off.
+flat faces its points show (:mod:`gpv_pose_core.refinement.faces`); ``refine_faces=False`` turns
+it off. Laptops (``refine_laptop``, on by default): a laptop's rotation is turned onto the planes
+of its base and lid (:mod:`gpv_pose_core.refinement.laptop`); ``refine_laptop=False`` turns it
+off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -62,15 +64,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gpv_pose_core.box_refinement import BoxRefinement, refine_box
 from gpv_pose_core.categories import CATEGORIES, is_rotationally_symmetric, mean_sizes_m
-from gpv_pose_core.face_refinement import FaceRefinement, refine_faces
 from gpv_pose_core.geometry import (
     average_pose_samples,
     recover_pose,
     symmetric_y_only,
 )
-from gpv_pose_core.handle_refinement import HandleRefinement, refine_handle
 from gpv_pose_core.model.checkpoints import (
     load_network,
     read_metadata,
@@ -83,6 +82,10 @@ from gpv_pose_core.model.hardware import (
 )
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.outputs import PoseOutput
+from gpv_pose_core.refinement.box import BoxRefinement, refine_box
+from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
+from gpv_pose_core.refinement.handle import HandleRefinement, refine_handle
+from gpv_pose_core.refinement.laptop import LaptopRefinement, refine_laptop
 from gpv_pose_core.sampling import (
     CATEGORY_BAND_FLOOR_M,
     DEFAULT_MAX_DEPTH_M,
@@ -121,9 +124,10 @@ INT8_LEVELS = frozenset({"avx2", "avx512"})
 _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 _MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
 _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
+_LAPTOP_ID = next(c.id for c in CATEGORIES if c.name == "laptop")
 
 
-_Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement)
+_Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement, LaptopRefinement)
 
 
 def _settings(argument: str, value: object, kind: type[_Settings]) -> _Settings | None:
@@ -286,21 +290,27 @@ class PoseEstimator:
             the draws' estimates are averaged (module docstring), at ``samples`` times the
             network's work.
         refine_box: True (default): :meth:`estimate_frame` refines each box from the object's
-            points with the default :class:`~gpv_pose_core.box_refinement.BoxRefinement`; a
+            points with the default :class:`~gpv_pose_core.refinement.box.BoxRefinement`; a
             ``BoxRefinement``: with those settings; False: the network's boxes unchanged.
         refine_handle: True (default): :meth:`estimate_frame` turns each mug toward the handle
             its points show (module docstring) with the default
-            :class:`~gpv_pose_core.handle_refinement.HandleRefinement`; a ``HandleRefinement``:
+            :class:`~gpv_pose_core.refinement.handle.HandleRefinement`; a ``HandleRefinement``:
             with those settings; False: the network's mug rotations unchanged.
         refine_faces: True (default): :meth:`estimate_frame` snaps each camera's rotation to
             the flat faces its points show (module docstring) with the default
-            :class:`~gpv_pose_core.face_refinement.FaceRefinement`; a ``FaceRefinement``: with
+            :class:`~gpv_pose_core.refinement.faces.FaceRefinement`; a ``FaceRefinement``: with
             those settings; False: the network's camera rotations unchanged.
+        refine_laptop: True (default): :meth:`estimate_frame` turns each laptop's rotation
+            onto the planes of its base and lid (module docstring) with the default
+            :class:`~gpv_pose_core.refinement.laptop.LaptopRefinement`; a
+            ``LaptopRefinement``: with those settings; False: the network's laptop rotations
+            unchanged.
     """
 
     #: The attributes holding the settings of the steps after the network (None = off), in
     #: the order they run: each may be set to None or to new settings between frames.
-    REFINEMENT_ATTRIBUTES = ("handle_refinement", "face_refinement", "box_refinement")
+    REFINEMENT_ATTRIBUTES = ("handle_refinement", "face_refinement", "laptop_refinement",
+                             "box_refinement")
 
     def __init__(
         self,
@@ -320,6 +330,7 @@ class PoseEstimator:
         refine_box: bool | BoxRefinement = True,
         refine_handle: bool | HandleRefinement = True,
         refine_faces: bool | FaceRefinement = True,
+        refine_laptop: bool | LaptopRefinement = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -373,6 +384,7 @@ class PoseEstimator:
         self.box_refinement = _settings("refine_box", refine_box, BoxRefinement)
         self.handle_refinement = _settings("refine_handle", refine_handle, HandleRefinement)
         self.face_refinement = _settings("refine_faces", refine_faces, FaceRefinement)
+        self.laptop_refinement = _settings("refine_laptop", refine_laptop, LaptopRefinement)
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -499,7 +511,7 @@ class PoseEstimator:
         self, points: np.ndarray | Tensor, category_index: np.ndarray | Tensor
     ) -> PoseBatch:
         """Poses of point sets the caller already has: the network's regression alone (no box
-        refinement; :func:`gpv_pose_core.box_refinement.refine_box` applies it to one object).
+        refinement; :func:`gpv_pose_core.refinement.box.refine_box` applies it to one object).
 
         Args:
             points: ``(B, N, 3)`` metres, camera frame (N = ``num_points`` as trained).
@@ -578,7 +590,7 @@ class PoseEstimator:
     def _extra_sets(self, category_id: int) -> int:
         """Draws of an object for the refinements alone, after the network's ``samples``: enough
         for the box refinement's ``cloud_points`` and, for a mug, the handle refinement's, for a
-        camera, the face refinement's."""
+        camera, the face refinement's, for a laptop, the laptop refinement's."""
         wanted = 0
         if self.box_refinement is not None:
             wanted = self.box_refinement.cloud_points
@@ -586,6 +598,8 @@ class PoseEstimator:
             wanted = max(wanted, self.handle_refinement.cloud_points)
         if self.face_refinement is not None and category_id == _CAMERA_ID:
             wanted = max(wanted, self.face_refinement.cloud_points)
+        if self.laptop_refinement is not None and category_id == _LAPTOP_ID:
+            wanted = max(wanted, self.laptop_refinement.cloud_points)
         return max(0, -(-wanted // self.num_points) - self.samples)
 
     def _refined_handle(
@@ -616,6 +630,20 @@ class PoseEstimator:
             return rotation
         return refine_faces(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
                             self.face_refinement).rotation
+
+    def _refined_laptop(
+        self,
+        points_cam_m: np.ndarray,
+        rotation: np.ndarray,
+        translation_m: np.ndarray,
+        size_m: np.ndarray,
+    ) -> np.ndarray:
+        """A laptop's rotation after the laptop refinement, or unchanged when it is off or the
+        network's pose is unusable (non-finite, or a size not positive)."""
+        if self.laptop_refinement is None or not _usable(rotation, translation_m, size_m):
+            return rotation
+        return refine_laptop(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
+                             self.laptop_refinement).rotation
 
     def _refined_box(
         self,
@@ -736,6 +764,9 @@ class PoseEstimator:
                         points_list[i], rotation, translation, batch.size[i])
                 elif category_id == _CAMERA_ID:
                     rotation = self._refined_faces(
+                        points_list[i], rotation, translation, batch.size[i])
+                elif category_id == _LAPTOP_ID:
+                    rotation = self._refined_laptop(
                         points_list[i], rotation, translation, batch.size[i])
                 translation, size = self._refined_box(
                     points_list[i], rotation, translation, batch.size[i], category_id)

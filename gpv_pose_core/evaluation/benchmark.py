@@ -2,10 +2,11 @@
 
 For each object count it generates a 640 x 480 synthetic scene (``gpv_pose_core.data.synth``) and
 times ``PoseEstimator.estimate_frame`` (sampling, network, pose recovery) for these variants of
-the same weights (with the box refinement of ``gpv_pose_core.box_refinement`` and the mug handle
-refinement of ``gpv_pose_core.handle_refinement`` and the camera face refinement of
-``gpv_pose_core.face_refinement``, as users run them, unless ``--no-refine-box`` /
-``--no-refine-handle`` / ``--no-refine-faces``):
+the same weights (with the box refinement of ``gpv_pose_core.refinement.box``, the mug handle
+refinement of ``gpv_pose_core.refinement.handle``, the camera face refinement of
+``gpv_pose_core.refinement.faces`` and the laptop refinement of
+``gpv_pose_core.refinement.laptop``, as users run them, unless ``--no-refine-box`` /
+``--no-refine-handle`` / ``--no-refine-faces`` / ``--no-refine-laptop``):
 
 - ``full_forward``: the authors' full forward (``GPVNet.forward``, all heads) in fp32;
 - ``fast_fp32``: the fast inference path ``GPVNet.forward_pose`` in fp32;
@@ -146,6 +147,7 @@ class BenchReport:
     box_refinement: bool = True
     handle_refinement: bool = True
     face_refinement: bool = True
+    laptop_refinement: bool = True
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -323,6 +325,7 @@ def run_bench(
     refine_box: bool = True,
     refine_handle: bool = True,
     refine_faces: bool = True,
+    refine_laptop: bool = True,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -343,9 +346,9 @@ def run_bench(
             for random weights and the authors' models).
         samples: point draws per object, their poses averaged (every variant, the reference
             too, so the differences compare like with like); objects/s counts objects.
-        refine_box, refine_handle, refine_faces: time the box / mug handle / camera face
-            refinement too (as the estimator's default); the accuracy columns are on the
-            network's poses either way.
+        refine_box, refine_handle, refine_faces, refine_laptop: time the box / mug handle /
+            camera face / laptop refinement too (as the estimator's default); the accuracy
+            columns are on the network's poses either way.
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -404,6 +407,7 @@ def run_bench(
         box_refinement=refine_box,
         handle_refinement=refine_handle,
         face_refinement=refine_faces,
+        laptop_refinement=refine_laptop,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -431,6 +435,7 @@ def run_bench(
                 refine_box=refine_box,
                 refine_handle=refine_handle,
                 refine_faces=refine_faces,
+                refine_laptop=refine_laptop,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)
@@ -494,6 +499,7 @@ def format_report(report: BenchReport) -> str:
         + f"; box refinement: {'on' if report.box_refinement else 'off'}"
         + f"; handle refinement: {'on' if report.handle_refinement else 'off'}"
         + f"; face refinement: {'on' if report.face_refinement else 'off'}"
+        + f"; laptop refinement: {'on' if report.laptop_refinement else 'off'}"
         + f"; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
         f"instruction sets: {report.isa}",

@@ -389,6 +389,7 @@ def evaluate_dataset(
     refine_box: bool = True,
     refine_handle: bool = True,
     refine_faces: bool = True,
+    refine_laptop: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -403,11 +404,13 @@ def evaluate_dataset(
         device, precision, seed, samples: passed to ``PoseEstimator.from_checkpoint``
             (``samples``: point draws per object, their estimates averaged).
         refine_box: passed to ``PoseEstimator.from_checkpoint``: False scores the network's
-            boxes without the box refinement (``gpv_pose_core.box_refinement``).
+            boxes without the box refinement (``gpv_pose_core.refinement.box``).
         refine_handle: passed to ``PoseEstimator.from_checkpoint``: False scores the network's
-            mug rotations without the handle refinement (``gpv_pose_core.handle_refinement``).
+            mug rotations without the handle refinement (``gpv_pose_core.refinement.handle``).
         refine_faces: likewise for the cameras' face refinement
-            (``gpv_pose_core.face_refinement``).
+            (``gpv_pose_core.refinement.faces``).
+        refine_laptop: likewise for the laptops' refinement
+            (``gpv_pose_core.refinement.laptop``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -420,6 +423,7 @@ def evaluate_dataset(
         estimator = PoseEstimator.from_checkpoint(
             checkpoint, device=device, precision=precision, seed=seed, samples=samples,
             refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
+            refine_laptop=refine_laptop,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress

@@ -1,7 +1,8 @@
 """The command-line switches of the estimator's steps after the network, shared by
-``gpv-pose eval``, ``bench`` and ``replay``: ``--no-refine-box``, ``--no-refine-handle`` and
-``--no-refine-faces`` set ``PoseEstimator``'s ``refine_box``, ``refine_handle`` and
-``refine_faces`` (and, with ``bench --node``, the node parameters of the same names)."""
+``gpv-pose eval``, ``bench`` and ``replay``: ``--no-refine-box``, ``--no-refine-handle``,
+``--no-refine-faces`` and ``--no-refine-laptop`` set ``PoseEstimator``'s ``refine_box``,
+``refine_handle``, ``refine_faces`` and ``refine_laptop`` (and, with ``bench --node``, the node
+parameters of the same names)."""
 
 from __future__ import annotations
 
@@ -18,36 +19,41 @@ class RefinementOptions(TypedDict):
     refine_box: bool
     refine_handle: bool
     refine_faces: bool
+    refine_laptop: bool
 
 #: (estimator argument / node parameter, flag, what turning it off leaves as regressed)
 REFINEMENTS: tuple[tuple[str, str, str], ...] = (
     ("refine_box", "--no-refine-box",
      "the network's boxes, without refining their centre and size from the object's points "
-     "(gpv_pose_core.box_refinement)"),
+     "(gpv_pose_core.refinement.box)"),
     ("refine_handle", "--no-refine-handle",
      "the network's mug rotations, without turning them toward the handle the points show "
-     "(gpv_pose_core.handle_refinement)"),
+     "(gpv_pose_core.refinement.handle)"),
     ("refine_faces", "--no-refine-faces",
      "the network's camera rotations, without snapping them to the faces the points show "
-     "(gpv_pose_core.face_refinement)"),
+     "(gpv_pose_core.refinement.faces)"),
+    ("refine_laptop", "--no-refine-laptop",
+     "the network's laptop rotations, without turning them onto the base and lid planes the "
+     "points show (gpv_pose_core.refinement.laptop)"),
 )
 
 
 def add_refinement_flags(parser: argparse.ArgumentParser, prefix: str = "") -> None:
-    """Add the three ``--no-refine-*`` switches; ``prefix`` starts each help text (e.g.
-    ``"with --data: "``)."""
+    """Add the ``--no-refine-*`` switches of ``REFINEMENTS``; ``prefix`` starts each help
+    text (e.g. ``"with --data: "``)."""
     for name, flag, left in REFINEMENTS:
         parser.add_argument(flag, dest=name, action="store_false",
                             help=f"{prefix}{left}; default: on, as the estimator runs")
 
 
 def refinement_options(args: argparse.Namespace) -> RefinementOptions:
-    """The estimator's ``refine_box``, ``refine_handle``, ``refine_faces`` from parsed arguments
-    (True where a namespace lacks one, as the estimator's default)."""
+    """The estimator's ``refine_*`` switches of ``REFINEMENTS`` from parsed arguments (True
+    where a namespace lacks one, as the estimator's default)."""
     return RefinementOptions(
         refine_box=bool(getattr(args, "refine_box", True)),
         refine_handle=bool(getattr(args, "refine_handle", True)),
         refine_faces=bool(getattr(args, "refine_faces", True)),
+        refine_laptop=bool(getattr(args, "refine_laptop", True)),
     )
 
 

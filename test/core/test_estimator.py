@@ -13,7 +13,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analytic_scene import AnalyticObject, render_scene, rotation_about  # noqa: E402
 
-from gpv_pose_core.box_refinement import BoxRefinement, refine_box  # noqa: E402
 from gpv_pose_core.categories import category_by_id, is_rotationally_symmetric  # noqa: E402
 from gpv_pose_core.estimator import (  # noqa: E402
     EstimatorInputError,
@@ -22,10 +21,12 @@ from gpv_pose_core.estimator import (  # noqa: E402
     PoseEstimator,
     resolve_precision,
 )
-from gpv_pose_core.face_refinement import FaceRefinement  # noqa: E402
-from gpv_pose_core.handle_refinement import HandleRefinement  # noqa: E402
 from gpv_pose_core.model.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
 from gpv_pose_core.model.network import GPVNet  # noqa: E402
+from gpv_pose_core.refinement.box import BoxRefinement, refine_box  # noqa: E402
+from gpv_pose_core.refinement.faces import FaceRefinement  # noqa: E402
+from gpv_pose_core.refinement.handle import HandleRefinement  # noqa: E402
+from gpv_pose_core.refinement.laptop import LaptopRefinement  # noqa: E402
 from gpv_pose_core.sampling import (  # noqa: E402
     category_outlier_band_m,
     label_pixel_groups,
@@ -112,9 +113,10 @@ def _visible_points(depth_m: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def test_end_to_end_recovers_the_fixed_pose(
     fixed_net: GPVNet, scene, depth_kind: str, num_points: int
 ) -> None:
-    # the network's regression alone: the box refinement has its own tests below
-    est = PoseEstimator(
-        fixed_net, precision="fp32", seed=0, num_points=num_points, refine_box=False)
+    # the network's regression alone: the box and laptop refinements have their own tests
+    # (the flat box 5001 is a laptop, which the laptop refinement would turn onto its plane)
+    est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=num_points,
+                        refine_box=False, refine_laptop=False)
     depth = scene.depth_m if depth_kind == "metres" else scene.depth_mm
     result = est.estimate_frame(depth, scene.labels, K)
     assert isinstance(result, FrameResult)
@@ -529,11 +531,12 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
     # points, then more from the same generator up to cloud_points.
     settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0, max_change=1.0,
                              cloud_points=cloud_points)
-    # (the camera's face refinement off: its rotation stays the network's, its draws the box's)
+    # (the camera's face and the laptop's refinements off: their rotations stay the network's,
+    # their draws the box's)
     on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
-                       refine_box=settings, refine_faces=False)
+                       refine_box=settings, refine_faces=False, refine_laptop=False)
     off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False,
-                        refine_faces=False)
+                        refine_faces=False, refine_laptop=False)
     assert off.box_refinement is None and on.box_refinement == settings
     groups = label_pixel_groups(scene.labels)
     raw = off.estimate(scene.depth_m, scene.labels, K)
@@ -667,6 +670,40 @@ def test_a_camera_is_snapped_to_its_faces() -> None:
         PoseEstimator(net, refine_faces="on")  # type: ignore[arg-type]
 
 
+def test_a_laptop_is_turned_onto_its_base() -> None:
+    # A laptop shut flat (a thin box) whose rotation the fixed network tilts 7° off: the laptop
+    # refinement turns its up axis back onto the keyboard's normal (no lid: the heading is the
+    # network's); refine_laptop=False keeps the network's.
+    truth_r = rotation_about([1.0, 0.0, 0.0], -2.2) @ rotation_about([0.0, 1.0, 0.0], 0.4)
+    truth_t = np.array([0.03, 0.02, 0.8])
+    truth_size = np.array([0.32, 0.02, 0.23])
+    one = render_scene([AnalyticObject("box", 5001, truth_r, truth_t, truth_size)], K,
+                       HEIGHT, WIDTH)
+    predicted = truth_r @ rotation_about([1.0, 0.0, 0.4], np.radians(7.0))
+    visible = _visible_points(one.depth_m, one.labels == 5001)
+    net = _fixed_network(predicted[:, 1], predicted[:, 0], truth_t - visible.mean(axis=0),
+                         np.zeros(3))
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_laptop=False)
+    assert off.laptop_refinement is None and on.laptop_refinement == LaptopRefinement()
+    [raw] = off.estimate(one.depth_m, one.labels, K)
+    [turned] = on.estimate(one.depth_m, one.labels, K)
+
+    def angle(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+    assert angle(raw.rotation[:, 1], truth_r[:, 1]) == pytest.approx(7.0, abs=0.1)
+    assert angle(turned.rotation[:, 1], truth_r[:, 1]) < 0.5
+    np.testing.assert_array_equal(turned.translation, raw.translation)
+    # other categories keep the network's rotation: the same box labelled a can
+    as_can = render_scene([AnalyticObject("box", 4001, truth_r, truth_t, truth_size)], K,
+                          HEIGHT, WIDTH)
+    [can] = on.estimate(as_can.depth_m, as_can.labels, K)
+    np.testing.assert_allclose(can.rotation[:, 1], raw.rotation[:, 1], atol=1e-9)
+    with pytest.raises(EstimatorInputError, match="refine_laptop"):
+        PoseEstimator(net, refine_laptop="on")  # type: ignore[arg-type]
+
+
 def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
     est = PoseEstimator(random_net, num_points=256, refine_box=False, refine_faces=False)
     assert est._extra_sets(6) == 3 and est._extra_sets(3) == 0
@@ -681,6 +718,14 @@ def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GP
     assert faces._extra_sets(3) == 3 and faces._extra_sets(6) == 0
     faces.face_refinement = None
     assert faces._extra_sets(3) == 0
+    # laptops: the laptop refinement's
+    laptops = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False,
+                            refine_faces=False)
+    assert laptops._extra_sets(5) == 3 and laptops._extra_sets(3) == 0
+    laptops.laptop_refinement = LaptopRefinement(cloud_points=2048)
+    assert laptops._extra_sets(5) == 7
+    laptops.laptop_refinement = None
+    assert laptops._extra_sets(5) == 0
 
 
 def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPVNet) -> None:
@@ -696,3 +741,4 @@ def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPV
         out_r, out_t = est._refined_handle(points, rotation, t, s)
         assert out_r is rotation and out_t is t
         assert est._refined_faces(points, rotation, t, s) is rotation
+        assert est._refined_laptop(points, rotation, t, s) is rotation

@@ -128,6 +128,10 @@ def test_no_import_cycles(graph: dict[str, set[str]]) -> None:
                                  "gpv_pose_core.evaluation")),
         ("gpv_pose_core.data", ("gpv_pose_core.training", "gpv_pose_core.evaluation")),
         ("gpv_pose_core.evaluation", ("gpv_pose_core.training",)),
+        # the steps after the network are numpy on points: no torch, no network, no estimator
+        ("gpv_pose_core.refinement", ("torch", "gpv_pose_core.model", "gpv_pose_core.training",
+                                      "gpv_pose_core.data", "gpv_pose_core.evaluation",
+                                      "gpv_pose_core.estimator")),
         ("msg_adapters", ("gpv_pose_ros", "rclpy")),
     ],
 )
@@ -144,10 +148,10 @@ def test_dependencies_run_one_way(graph, room: str, forbidden: tuple[str, ...]) 
 
 def test_top_level_holds_only_the_first_imports() -> None:
     top = sorted(p.stem for p in (REPO / "gpv_pose_core").glob("*.py"))
-    # the estimator and its numpy steps: sampling -> (network) -> geometry ->
-    # handle_refinement (mugs) / face_refinement (cameras) -> box_refinement
-    assert top == ["__init__", "box_refinement", "categories", "estimator", "face_refinement",
-                   "geometry", "handle_refinement", "rotations", "sampling"]
+    # the estimator and its numpy steps: sampling -> (network) -> geometry -> refinement/
+    assert top == ["__init__", "categories", "estimator", "geometry", "rotations", "sampling"]
     rooms = sorted(p.name for p in (REPO / "gpv_pose_core").iterdir()
                    if p.is_dir() and p.name != "__pycache__")
-    assert rooms == ["data", "evaluation", "model", "training"]
+    assert rooms == ["data", "evaluation", "model", "refinement", "training"]
+    steps = sorted(p.stem for p in (REPO / "gpv_pose_core" / "refinement").glob("*.py"))
+    assert steps == ["__init__", "box", "checks", "faces", "handle", "laptop", "planes"]

@@ -104,6 +104,8 @@ def test_cli_corrected_iou_and_bad_input(tmp_path, capsys):
     assert "--no-refine-handle needs --data" in capsys.readouterr().err
     assert cli_main(["eval", "--results", str(pkl), "--no-refine-faces"]) == 2
     assert "--no-refine-faces needs --data" in capsys.readouterr().err
+    assert cli_main(["eval", "--results", str(pkl), "--no-refine-laptop"]) == 2
+    assert "--no-refine-laptop needs --data" in capsys.readouterr().err
 
 
 def test_format_table_rows_and_missing_values():
@@ -352,6 +354,14 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     no_faces = predict_dataset(root, PoseEstimator.from_checkpoint(
         ckpt, precision="fp32", seed=0, refine_faces=False), max_frames=1, progress=False)[0]
     np.testing.assert_array_equal(load_results(out5)[0]["pred_RTs"], no_faces["pred_RTs"])
+    # --no-refine-laptop: the network's laptop rotations (the estimator's refine_laptop=False)
+    out6 = tmp_path / "pred6.pkl"
+    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out6),
+                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
+                     "--no-refine-laptop"]) == 0
+    no_laptop = predict_dataset(root, PoseEstimator.from_checkpoint(
+        ckpt, precision="fp32", seed=0, refine_laptop=False), max_frames=1, progress=False)[0]
+    np.testing.assert_array_equal(load_results(out6)[0]["pred_RTs"], no_laptop["pred_RTs"])
 
 
 def test_cli_reports_mugs_by_handle_visibility(tmp_path, capsys):

@@ -22,12 +22,13 @@ def _parser() -> argparse.ArgumentParser:
 def test_the_switches_set_the_estimators_arguments() -> None:
     on = _parser().parse_args([])
     assert refinement_options(on) == {"refine_box": True, "refine_handle": True,
-                                      "refine_faces": True}
+                                      "refine_faces": True, "refine_laptop": True}
     assert refinement_flags_off(on) == []
-    off = _parser().parse_args(["--no-refine-faces", "--no-refine-box"])
+    off = _parser().parse_args(["--no-refine-laptop", "--no-refine-faces", "--no-refine-box"])
     assert refinement_options(off) == {"refine_box": False, "refine_handle": True,
-                                       "refine_faces": False}
-    assert refinement_flags_off(off) == ["--no-refine-box", "--no-refine-faces"]
+                                       "refine_faces": False, "refine_laptop": False}
+    assert refinement_flags_off(off) == ["--no-refine-box", "--no-refine-faces",
+                                         "--no-refine-laptop"]
     # a namespace without them (a caller's own): the estimator's defaults
     assert all(refinement_options(argparse.Namespace()).values())
     assert "with --data: " in _parser().format_help()
@@ -41,4 +42,5 @@ def test_every_switch_is_an_estimator_argument_with_its_settings_attribute() -> 
         p for p in parameters if p.startswith("refine_")]
     assert sorted(PoseEstimator.REFINEMENT_ATTRIBUTES) == sorted(
         {"refine_box": "box_refinement", "refine_handle": "handle_refinement",
-         "refine_faces": "face_refinement"}[name] for name, _, _ in REFINEMENTS)
+         "refine_faces": "face_refinement", "refine_laptop": "laptop_refinement"}[name]
+        for name, _, _ in REFINEMENTS)

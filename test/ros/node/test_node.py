@@ -55,6 +55,7 @@ def node(checkpoint, tmp_path_factory):
             "refine_box": False,
             "refine_handle": False,
             "refine_faces": False,
+            "refine_laptop": False,
             **rh.RELIABLE_PARAMS,
         },
         log_path=tmp_path_factory.mktemp("log") / "node.log",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gpv_pose_core.handle_refinement import HandleRefinement, fit_circle, refine_handle
+from gpv_pose_core.refinement.handle import HandleRefinement, fit_circle, refine_handle
 
 
 def _about(axis: list[float], angle: float) -> np.ndarray:

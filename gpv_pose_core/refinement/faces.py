@@ -6,11 +6,12 @@ lens. Where the network's rotation is a few degrees off, the faces in its points
 much. This module finds them and turns the rotation onto them:
 
 1. **Object frame.** The points go into the predicted frame, ``L = R^T (p - t)``.
-2. **Planes.** Up to ``max_planes`` times: RANSAC on what is left of the points (``hypotheses``
-   planes through three of them, each scored by how many of them, or of a subsample of
-   ``score_points`` where there are more, lie within ``inlier_m``); the best one is refitted by
-   least squares to its inliers, and the refitted plane's inliers are set aside. A plane with
-   fewer than ``min_fraction`` of the points ends the search.
+2. **Planes** (:func:`gpv_pose_core.refinement.planes.find_planes`). Up to ``max_planes``
+   times: RANSAC on what is left of the points (``hypotheses`` planes through three of them,
+   each scored by how many of them, or of a subsample of ``score_points`` where there are more,
+   lie within ``inlier_m``); the best one is refitted by least squares to its inliers, and the
+   refitted plane's inliers are set aside. A plane with fewer than ``min_fraction`` of the
+   points ends the search.
 3. **Faces.** A plane counts as a face of the axis its normal is nearest to when the normal is
    within ``max_angle_deg`` of it, its inliers are not a strip (the second singular value of
    their spread at least ``min_flatness`` times the first: a strip along the lens's side also
@@ -36,16 +37,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpv_pose_core.box_refinement import check_settings, object_arrays
+from gpv_pose_core.refinement.checks import check_settings, object_arrays
+from gpv_pose_core.refinement.planes import find_planes
 
-__all__ = ["FaceRefinement", "RefinedFaces", "refine_faces", "fit_plane"]
+__all__ = ["FaceRefinement", "RefinedFaces", "refine_faces"]
 
 
 @dataclass(frozen=True)
 class FaceRefinement:
     """Settings of :func:`refine_faces` (module docstring, steps 1-4; lengths in metres), and
     ``cloud_points``: the least number of a camera's points the estimator refines from (drawn as
-    for :class:`~gpv_pose_core.box_refinement.BoxRefinement`)."""
+    for :class:`~gpv_pose_core.refinement.box.BoxRefinement`)."""
 
     inlier_m: float = 0.002
     max_planes: int = 3
@@ -83,41 +85,6 @@ class RefinedFaces:
     applied: bool
     face_axes: tuple[int, ...]
     turn_deg: float
-
-
-def fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares plane of ``points (N >= 3, 3)``: ``(centroid, unit normal, singular
-    values)``, the normal the direction of least spread, the singular values of the centred
-    points in decreasing order (the third is the plane's residual; the first two its spread)."""
-    centroid = points.mean(axis=0)
-    _, singular, vt = np.linalg.svd(points - centroid, full_matrices=False)
-    return centroid, vt[2], singular
-
-
-def _best_plane(points: np.ndarray, inlier_m: float, hypotheses: int, score_points: int,
-                rng: np.random.Generator) -> np.ndarray:
-    """RANSAC: the inlier mask (over ``points``) of the best of ``hypotheses`` planes through
-    three points, each scored on a subsample of ``score_points`` (module docstring, step 2)."""
-    count = points.shape[0]
-    sample = points if count <= score_points else points[
-        rng.choice(count, size=score_points, replace=False)]
-    triples = rng.integers(0, count, size=(hypotheses, 3))
-    a, b, c = points[triples[:, 0]], points[triples[:, 1]], points[triples[:, 2]]
-    normals = np.cross(b - a, c - a)
-    length = np.linalg.norm(normals, axis=1)
-    good = length > 1e-12
-    if not good.any():
-        return np.zeros(count, dtype=bool)
-    normals = (normals[good] / length[good, None]).astype(np.float32)
-    offsets = np.einsum("ij,ij->i", normals, a[good].astype(np.float32))
-    distance = sample.astype(np.float32) @ normals.T  # (S, H), float32: ~1 MB at the defaults
-    distance -= offsets
-    np.abs(distance, out=distance)
-    # (count_nonzero over the boolean table: ~3x faster here than sum)
-    support = np.count_nonzero(distance < inlier_m, axis=0)
-    best = int(np.argmax(support))
-    return np.abs(points @ normals[best].astype(np.float64) - float(offsets[best])) < inlier_m
-
 
 
 def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -158,23 +125,12 @@ def refine_faces(
     points, rot, centre, size = object_arrays(points_cam_m, rotation, translation_m, size_m)
 
     local = (points - centre) @ rot  # (N, 3) object frame
-    least = max(3, int(np.ceil(settings.min_fraction * local.shape[0])))
     rng = np.random.default_rng(settings.seed)
     cos_limit = np.cos(np.radians(settings.max_angle_deg))
     faces: dict[int, tuple[np.ndarray, int]] = {}  # axis -> (normal toward +axis, points)
-    rest = local
-    for _ in range(settings.max_planes):
-        if rest.shape[0] < least:
-            break
-        inliers = _best_plane(rest, settings.inlier_m, settings.hypotheses,
-                              settings.score_points, rng)
-        if np.count_nonzero(inliers) < least:
-            break
-        centroid, normal, singular = fit_plane(rest[inliers])
-        # the refitted plane's points are set aside, and count as its support
-        inliers = np.abs((rest - centroid) @ normal) < settings.inlier_m
-        count = int(np.count_nonzero(inliers))
-        rest = rest[~inliers]
+    for plane in find_planes(local, settings.inlier_m, settings.max_planes, settings.hypotheses,
+                             settings.score_points, settings.min_fraction, rng):
+        normal, singular, centroid = plane.normal, plane.singular, plane.centroid
         axis = int(np.argmax(np.abs(normal)))
         if abs(normal[axis]) < cos_limit:
             continue
@@ -182,8 +138,8 @@ def refine_faces(
             continue
         if abs(centroid[axis]) < settings.min_face_offset * size[axis]:
             continue
-        if axis not in faces or faces[axis][1] < count:
-            faces[axis] = (normal * np.sign(normal[axis]), count)
+        if axis not in faces or faces[axis][1] < plane.count:
+            faces[axis] = (normal * np.sign(normal[axis]), plane.count)
     if not faces:
         return RefinedFaces(rot.copy(), False, (), 0.0)
     axes = tuple(sorted(faces))

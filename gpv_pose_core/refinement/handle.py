@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpv_pose_core.box_refinement import check_settings, object_arrays
+from gpv_pose_core.refinement.checks import check_settings, object_arrays
 
 __all__ = ["HandleRefinement", "RefinedHandle", "refine_handle", "fit_circle"]
 
@@ -45,7 +45,7 @@ __all__ = ["HandleRefinement", "RefinedHandle", "refine_handle", "fit_circle"]
 class HandleRefinement:
     """Settings of :func:`refine_handle` (module docstring, steps 1-4; lengths in metres), and
     ``cloud_points``: the least number of a mug's points the estimator refines from (drawn as
-    for :class:`~gpv_pose_core.box_refinement.BoxRefinement`)."""
+    for :class:`~gpv_pose_core.refinement.box.BoxRefinement`)."""
 
     band_fraction: float = 0.45
     fit_iterations: int = 4

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gpv_pose_core.box_refinement import BoxRefinement, _low_high_quantiles, refine_box
+from gpv_pose_core.refinement.box import BoxRefinement, _low_high_quantiles, refine_box
 
 
 def _rotation(axis: list[float], angle: float) -> np.ndarray:

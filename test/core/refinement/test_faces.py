@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gpv_pose_core.face_refinement import FaceRefinement, fit_plane, refine_faces
+from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
 
 
 def _about(axis: list[float], angle_deg: float) -> np.ndarray:
@@ -37,16 +37,6 @@ def _faces(count: int = 1024, noise_m: float = 0.0, seed: int = 0) -> np.ndarray
 
 def _camera(local: np.ndarray) -> np.ndarray:
     return local @ R_TRUE.T + T_TRUE
-
-
-def test_fit_plane_is_exact_on_planar_points() -> None:
-    rng = np.random.default_rng(2)
-    normal = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
-    basis = np.linalg.svd(normal[None, :])[2][1:]  # two in-plane directions
-    points = rng.normal(size=(50, 2)) @ basis + 0.1 * normal
-    centroid, got, singular = fit_plane(points)
-    assert abs(abs(got @ normal) - 1.0) < 1e-12
-    assert abs(centroid @ normal - 0.1) < 1e-12 and singular[2] < 1e-12
 
 
 @pytest.mark.parametrize(("axis", "error_deg"), [([1, 0, 0], 6.0), ([0.3, 1, 0.2], -9.0),

@@ -1,0 +1,14 @@
+"""The estimator's steps after the network, numpy only: each reads what an object's own depth
+points say about its pose and corrects the network's prediction where they are clear.
+
+In the order :class:`~gpv_pose_core.PoseEstimator` runs them (``REFINEMENT_ATTRIBUTES``):
+
+- ``handle`` (mugs): turn about the up axis toward the handle, centre on the body's axis;
+- ``faces`` (cameras): snap the rotation to the flat faces;
+- ``laptop`` (laptops): turn the rotation onto the base's and the lid's planes;
+- ``box`` (every object): move the box's centre and size toward the points' extent.
+
+``planes`` holds the plane fit and RANSAC search of ``faces`` and ``laptop``, ``checks`` the
+input and settings checks all four share. None of this is part of GPV-Pose; each step is on by
+default and has its own ``refine_*`` switch.
+"""
