@@ -65,6 +65,8 @@ setup(
         "tqdm>=4.60",
         "pyyaml>=6",
         "scipy>=1.10",
+        # numpy's BLAS kept off the cores torch needs (model.hardware)
+        "threadpoolctl>=3.1",
         "trimesh>=4",
         "embreex>=2.17",
         "matplotlib>=3.7",

@@ -79,6 +79,7 @@ from gpv_pose_core.model.hardware import (
     cpu_supports_amx_bf16,
     isa_level,
     keep_freed_heap_memory,
+    numpy_blas_on_calling_thread,
 )
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.outputs import PoseOutput
@@ -667,6 +668,27 @@ class PoseEstimator:
         )
         return refined.translation_m, refined.size_m
 
+    def _refined_pose(
+        self,
+        points_cam_m: np.ndarray,
+        category_id: int,
+        rotation: np.ndarray,
+        translation_m: np.ndarray,
+        size_m: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One object's (rotation, translation, size) after the steps that are on, in the order
+        of ``REFINEMENT_ATTRIBUTES``: its category's rotation step, then the box."""
+        if category_id == _MUG_ID:
+            rotation, translation_m = self._refined_handle(
+                points_cam_m, rotation, translation_m, size_m)
+        elif category_id == _CAMERA_ID:
+            rotation = self._refined_faces(points_cam_m, rotation, translation_m, size_m)
+        elif category_id == _LAPTOP_ID:
+            rotation = self._refined_laptop(points_cam_m, rotation, translation_m, size_m)
+        translation_m, size_m = self._refined_box(
+            points_cam_m, rotation, translation_m, size_m, category_id)
+        return rotation, translation_m, size_m
+
     def estimate_frame(
         self,
         depth: np.ndarray,
@@ -757,19 +779,16 @@ class PoseEstimator:
             points_t = torch.from_numpy(np.concatenate(network_points)).to(self.device)
             index_t = torch.tensor([c - 1 for _, c, _ in accepted], device=self.device)
             batch = self._run(points_t, index_t.repeat_interleave(self.samples), self.samples)
+            # (numpy's BLAS threads, started by a refinement's products, would spin on the
+            # cores torch's threads need next: model.hardware.numpy_blas_on_calling_thread)
+            with numpy_blas_on_calling_thread():
+                refined = [
+                    self._refined_pose(points_list[i], category_id, batch.rotation[i],
+                                       batch.translation[i], batch.size[i])
+                    for i, (_, category_id, _) in enumerate(accepted)
+                ]
             for i, (label, category_id, count) in enumerate(accepted):
-                rotation, translation = batch.rotation[i], batch.translation[i]
-                if category_id == _MUG_ID:
-                    rotation, translation = self._refined_handle(
-                        points_list[i], rotation, translation, batch.size[i])
-                elif category_id == _CAMERA_ID:
-                    rotation = self._refined_faces(
-                        points_list[i], rotation, translation, batch.size[i])
-                elif category_id == _LAPTOP_ID:
-                    rotation = self._refined_laptop(
-                        points_list[i], rotation, translation, batch.size[i])
-                translation, size = self._refined_box(
-                    points_list[i], rotation, translation, batch.size[i], category_id)
+                rotation, translation, size = refined[i]
                 poses.append(
                     ObjectPose(
                         category=_CATEGORY_BY_ID[category_id].name,

@@ -13,8 +13,10 @@ import ctypes
 import os
 import platform
 import threading
+from contextlib import AbstractContextManager, nullcontext
 from functools import lru_cache
 from pathlib import Path
+from typing import Any, cast
 
 import torch
 
@@ -23,6 +25,7 @@ from gpv_pose_core.model.ops import isa
 __all__ = [
     "keep_freed_heap_memory",
     "heap_tuning_status",
+    "numpy_blas_on_calling_thread",
     "cpu_flags",
     "cpu_model_name",
     "cpu_supports_amx_bf16",
@@ -165,3 +168,29 @@ def _apply_heap_tuning() -> str:
 def heap_tuning_status() -> str:
     """``"applied"``, ``"untried"`` or why ``keep_freed_heap_memory`` did not apply."""
     return _heap_state
+
+
+@lru_cache(maxsize=1)
+def _blas_controller() -> Any:
+    """threadpoolctl's view of the BLAS libraries loaded (numpy's), once; None without it."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # a dependency; an install without it only loses this guard
+        return None
+    return ThreadpoolController()
+
+
+def numpy_blas_on_calling_thread() -> AbstractContextManager[object]:
+    """A context in which numpy's BLAS (OpenBLAS in numpy's wheels, or MKL) runs its products
+    on the calling thread, restored on exit; torch's thread pool is not touched.
+
+    Why: the steps after the network run a few products large enough for OpenBLAS to start
+    its own threads (a (1024, 3) x (3, 300) RANSAC score), and those threads keep spinning on
+    the cores when the call returns, where torch's threads then run the next frame's network:
+    measured on a 2-core AMD EPYC, a 5-object `fast` int8 frame with a laptop took 126 ms
+    against 34 ms without its laptop step, and 35 ms with the step under this context.
+    """
+    controller = _blas_controller()
+    if controller is None:
+        return nullcontext()
+    return cast(AbstractContextManager[object], controller.limit(limits=1, user_api="blas"))

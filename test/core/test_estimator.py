@@ -12,7 +12,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from analytic_scene import AnalyticObject, render_scene, rotation_about  # noqa: E402
+from threadpoolctl import threadpool_info  # noqa: E402
 
+import gpv_pose_core.estimator as estimator_module  # noqa: E402
 from gpv_pose_core.categories import category_by_id, is_rotationally_symmetric  # noqa: E402
 from gpv_pose_core.estimator import (  # noqa: E402
     EstimatorInputError,
@@ -694,6 +696,21 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
 
     assert angle(raw.rotation[:, 1], truth_r[:, 1]) == pytest.approx(7.0, abs=0.1)
     assert angle(turned.rotation[:, 1], truth_r[:, 1]) < 0.5
+    # the steps after the network run with numpy's BLAS on the calling thread (threads it
+    # started would spin on the cores the next network call needs: model.hardware)
+    seen: list[list[int]] = []
+    real = estimator_module.refine_laptop
+
+    def spy(*args, **kwargs):
+        seen.append([lib["num_threads"] for lib in threadpool_info()
+                     if lib["user_api"] == "blas"])
+        return real(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(estimator_module, "refine_laptop", spy)
+        [again] = on.estimate(one.depth_m, one.labels, K)
+    assert len(seen) == 1 and all(n == 1 for n in seen[0])
+    np.testing.assert_array_equal(again.rotation, turned.rotation)
     np.testing.assert_array_equal(turned.translation, raw.translation)
     # other categories keep the network's rotation: the same box labelled a can
     as_can = render_scene([AnalyticObject("box", 4001, truth_r, truth_t, truth_size)], K,
