@@ -618,33 +618,26 @@ class PoseEstimator:
                                 self.handle_refinement)
         return refined.rotation, refined.translation_m
 
-    def _refined_faces(
+    def _refined_rotation(
         self,
+        category_id: int,
         points_cam_m: np.ndarray,
         rotation: np.ndarray,
         translation_m: np.ndarray,
         size_m: np.ndarray,
     ) -> np.ndarray:
-        """A camera's rotation after the face refinement, or unchanged when it is off or the
+        """A camera's rotation after the face refinement, a laptop's after the laptop
+        refinement; unchanged for other categories, when that step is off, or when the
         network's pose is unusable (non-finite, or a size not positive)."""
-        if self.face_refinement is None or not _usable(rotation, translation_m, size_m):
+        steps: dict[int, tuple[Any, Callable[..., Any]]] = {
+            _CAMERA_ID: (self.face_refinement, refine_faces),
+            _LAPTOP_ID: (self.laptop_refinement, refine_laptop),
+        }
+        settings, step = steps.get(category_id, (None, None))
+        if settings is None or step is None or not _usable(rotation, translation_m, size_m):
             return rotation
-        return refine_faces(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
-                            self.face_refinement).rotation
-
-    def _refined_laptop(
-        self,
-        points_cam_m: np.ndarray,
-        rotation: np.ndarray,
-        translation_m: np.ndarray,
-        size_m: np.ndarray,
-    ) -> np.ndarray:
-        """A laptop's rotation after the laptop refinement, or unchanged when it is off or the
-        network's pose is unusable (non-finite, or a size not positive)."""
-        if self.laptop_refinement is None or not _usable(rotation, translation_m, size_m):
-            return rotation
-        return refine_laptop(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
-                             self.laptop_refinement).rotation
+        return step(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
+                    settings).rotation
 
     def _refined_box(
         self,
@@ -681,10 +674,9 @@ class PoseEstimator:
         if category_id == _MUG_ID:
             rotation, translation_m = self._refined_handle(
                 points_cam_m, rotation, translation_m, size_m)
-        elif category_id == _CAMERA_ID:
-            rotation = self._refined_faces(points_cam_m, rotation, translation_m, size_m)
-        elif category_id == _LAPTOP_ID:
-            rotation = self._refined_laptop(points_cam_m, rotation, translation_m, size_m)
+        else:
+            rotation = self._refined_rotation(
+                category_id, points_cam_m, rotation, translation_m, size_m)
         translation_m, size_m = self._refined_box(
             points_cam_m, rotation, translation_m, size_m, category_id)
         return rotation, translation_m, size_m

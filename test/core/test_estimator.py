@@ -698,17 +698,20 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
     assert angle(turned.rotation[:, 1], truth_r[:, 1]) < 0.5
     # the steps after the network run with numpy's BLAS on the calling thread (threads it
     # started would spin on the cores the next network call needs: model.hardware)
+    # (numpy's own BLAS: other libraries loaded later, e.g. scipy's, run none of its products)
     seen: list[list[int]] = []
     real = estimator_module.refine_laptop
 
     def spy(*args, **kwargs):
         seen.append([lib["num_threads"] for lib in threadpool_info()
-                     if lib["user_api"] == "blas"])
+                     if lib["user_api"] == "blas" and "numpy" in lib["filepath"]])
         return real(*args, **kwargs)
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(estimator_module, "refine_laptop", spy)
         [again] = on.estimate(one.depth_m, one.labels, K)
+    if not seen[0]:
+        pytest.skip("numpy's BLAS is not one threadpoolctl can see here")
     assert len(seen) == 1 and all(n == 1 for n in seen[0])
     np.testing.assert_array_equal(again.rotation, turned.rotation)
     np.testing.assert_array_equal(turned.translation, raw.translation)
@@ -757,5 +760,5 @@ def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPV
         rotation = np.eye(3)
         out_r, out_t = est._refined_handle(points, rotation, t, s)
         assert out_r is rotation and out_t is t
-        assert est._refined_faces(points, rotation, t, s) is rotation
-        assert est._refined_laptop(points, rotation, t, s) is rotation
+        assert est._refined_rotation(3, points, rotation, t, s) is rotation  # camera
+        assert est._refined_rotation(5, points, rotation, t, s) is rotation  # laptop

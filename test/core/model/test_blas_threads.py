@@ -10,7 +10,10 @@ from gpv_pose_core.model.hardware import numpy_blas_on_calling_thread
 
 
 def _blas_threads() -> list[int]:
-    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+    # numpy's own BLAS (its wheels bundle it under numpy.libs); libraries loaded after the
+    # guard's first use (e.g. scipy's) are not limited, and run none of numpy's products
+    return [lib["num_threads"] for lib in threadpool_info()
+            if lib["user_api"] == "blas" and "numpy" in lib["filepath"]]
 
 
 def test_the_context_sets_numpys_blas_to_one_thread_and_restores_it() -> None:
