@@ -338,30 +338,20 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     plain = predict_dataset(root, PoseEstimator.from_checkpoint(
         ckpt, precision="fp32", seed=0, refine_box=False), max_frames=1, progress=False)[0]
     np.testing.assert_array_equal(entry3["pred_scales"], plain["pred_scales"])
-    # --no-refine-handle: the network's mug rotations (the estimator's refine_handle=False)
-    out4 = tmp_path / "pred4.pkl"
-    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out4),
-                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
-                     "--no-refine-handle"]) == 0
-    no_handle = predict_dataset(root, PoseEstimator.from_checkpoint(
-        ckpt, precision="fp32", seed=0, refine_handle=False), max_frames=1, progress=False)[0]
-    np.testing.assert_array_equal(load_results(out4)[0]["pred_RTs"], no_handle["pred_RTs"])
-    # --no-refine-faces: the network's camera rotations (the estimator's refine_faces=False)
-    out5 = tmp_path / "pred5.pkl"
-    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out5),
-                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
-                     "--no-refine-faces"]) == 0
-    no_faces = predict_dataset(root, PoseEstimator.from_checkpoint(
-        ckpt, precision="fp32", seed=0, refine_faces=False), max_frames=1, progress=False)[0]
-    np.testing.assert_array_equal(load_results(out5)[0]["pred_RTs"], no_faces["pred_RTs"])
-    # --no-refine-laptop: the network's laptop rotations (the estimator's refine_laptop=False)
-    out6 = tmp_path / "pred6.pkl"
-    assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out", str(out6),
-                     "--max-frames", "1", "--precision", "fp32", "--no-progress",
-                     "--no-refine-laptop"]) == 0
-    no_laptop = predict_dataset(root, PoseEstimator.from_checkpoint(
-        ckpt, precision="fp32", seed=0, refine_laptop=False), max_frames=1, progress=False)[0]
-    np.testing.assert_array_equal(load_results(out6)[0]["pred_RTs"], no_laptop["pred_RTs"])
+    # --no-refine-handle / -faces / -laptop: the network's mug / camera / laptop rotations (the
+    # estimator's refine_handle / refine_faces / refine_laptop = False)
+    for flag, argument in (("--no-refine-handle", "refine_handle"),
+                           ("--no-refine-faces", "refine_faces"),
+                           ("--no-refine-laptop", "refine_laptop")):
+        out_flag = tmp_path / f"pred_{argument}.pkl"
+        assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out",
+                         str(out_flag), "--max-frames", "1", "--precision", "fp32",
+                         "--no-progress", flag]) == 0
+        expected = predict_dataset(root, PoseEstimator.from_checkpoint(
+            ckpt, precision="fp32", seed=0, **{argument: False}), max_frames=1,
+            progress=False)[0]
+        np.testing.assert_array_equal(load_results(out_flag)[0]["pred_RTs"],
+                                      expected["pred_RTs"])
 
 
 def test_cli_reports_mugs_by_handle_visibility(tmp_path, capsys):
