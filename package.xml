@@ -23,7 +23,7 @@
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <exec_depend>python3-threadpoolctl</exec_depend>
+  <!-- threadpoolctl has no rosdep key: setup.py installs it with pip (model/hardware.py) -->
   <exec_depend>python3-pytorch-pip</exec_depend>
   <exec_depend>python3-safetensors-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>

@@ -10,6 +10,7 @@ machine answers like an AVX2 machine.
 from __future__ import annotations
 
 import ctypes
+import logging
 import os
 import platform
 import threading
@@ -175,7 +176,10 @@ def _blas_controller() -> Any:
     """threadpoolctl's view of the BLAS libraries loaded (numpy's), once; None without it."""
     try:
         from threadpoolctl import ThreadpoolController
-    except ImportError:  # a dependency; an install without it only loses this guard
+    except ImportError:  # a dependency (setup.py); an install without it only loses the guard
+        logging.getLogger("gpv_pose").warning(
+            "threadpoolctl is not installed: numpy's BLAS threads may slow the network after "
+            "the face and laptop refinements (pip install threadpoolctl)")
         return None
     return ThreadpoolController()
 

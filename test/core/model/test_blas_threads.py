@@ -28,3 +28,19 @@ def test_the_context_sets_numpys_blas_to_one_thread_and_restores_it() -> None:
         np.testing.assert_allclose(a @ a.T[:, :5], np.einsum("ij,kj->ik", a, a[:5]),
                                    atol=1e-12)
     assert _blas_threads() == before
+
+
+def test_without_threadpoolctl_the_context_does_nothing_and_says_so(monkeypatch, caplog) -> None:
+    import sys
+
+    from gpv_pose_core.model import hardware
+
+    hardware._blas_controller.cache_clear()
+    monkeypatch.setitem(sys.modules, "threadpoolctl", None)  # import threadpoolctl fails
+    try:
+        with caplog.at_level("WARNING", logger="gpv_pose"):
+            with numpy_blas_on_calling_thread():
+                assert (np.ones((3, 3)) @ np.ones((3, 3)))[0, 0] == 3.0
+        assert "threadpoolctl is not installed" in caplog.text
+    finally:
+        hardware._blas_controller.cache_clear()  # the next use finds threadpoolctl again
