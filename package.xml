@@ -23,9 +23,9 @@
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- threadpoolctl has no rosdep key: setup.py installs it with pip (model/hardware.py) -->
+  <!-- safetensors and threadpoolctl have no rosdep key (rosdistro's rosdep/python.yaml):
+       setup.py installs them with pip -->
   <exec_depend>python3-pytorch-pip</exec_depend>
-  <exec_depend>python3-safetensors-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-trimesh-pip</exec_depend>
 
