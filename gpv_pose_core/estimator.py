@@ -126,6 +126,9 @@ _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 _MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
 _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
 _LAPTOP_ID = next(c.id for c in CATEGORIES if c.name == "laptop")
+# The estimator attribute of the step that turns a category's rotation (before the box step).
+_ROTATION_STEP = {_MUG_ID: "handle_refinement", _CAMERA_ID: "face_refinement",
+                  _LAPTOP_ID: "laptop_refinement"}
 
 
 _Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement, LaptopRefinement)
@@ -312,6 +315,11 @@ class PoseEstimator:
     #: the order they run: each may be set to None or to new settings between frames.
     REFINEMENT_ATTRIBUTES = ("handle_refinement", "face_refinement", "laptop_refinement",
                              "box_refinement")
+    #: What :meth:`refinements_text` calls each of them, in the order it names them.
+    REFINEMENT_LABELS = {"box_refinement": "box refinement",
+                         "handle_refinement": "mug handle refinement",
+                         "face_refinement": "camera face refinement",
+                         "laptop_refinement": "laptop refinement"}
 
     def __init__(
         self,
@@ -592,15 +600,10 @@ class PoseEstimator:
         """Draws of an object for the refinements alone, after the network's ``samples``: enough
         for the box refinement's ``cloud_points`` and, for a mug, the handle refinement's, for a
         camera, the face refinement's, for a laptop, the laptop refinement's."""
-        wanted = 0
-        if self.box_refinement is not None:
-            wanted = self.box_refinement.cloud_points
-        if self.handle_refinement is not None and category_id == _MUG_ID:
-            wanted = max(wanted, self.handle_refinement.cloud_points)
-        if self.face_refinement is not None and category_id == _CAMERA_ID:
-            wanted = max(wanted, self.face_refinement.cloud_points)
-        if self.laptop_refinement is not None and category_id == _LAPTOP_ID:
-            wanted = max(wanted, self.laptop_refinement.cloud_points)
+        steps = [self.box_refinement]
+        if category_id in _ROTATION_STEP:
+            steps.append(getattr(self, _ROTATION_STEP[category_id]))
+        wanted = max((step.cloud_points for step in steps if step is not None), default=0)
         return max(0, -(-wanted // self.num_points) - self.samples)
 
     def _refined_handle(
@@ -618,6 +621,12 @@ class PoseEstimator:
                                 self.handle_refinement)
         return refined.rotation, refined.translation_m
 
+    def refinements_text(self) -> str:
+        """Which steps after the network are on, for logs: ``"box refinement on, mug handle
+        refinement on, camera face refinement off, laptop refinement on"``."""
+        return ", ".join(f"{label} {'off' if getattr(self, name) is None else 'on'}"
+                         for name, label in self.REFINEMENT_LABELS.items())
+
     def _refined_rotation(
         self,
         category_id: int,
@@ -629,15 +638,16 @@ class PoseEstimator:
         """A camera's rotation after the face refinement, a laptop's after the laptop
         refinement; unchanged for other categories, when that step is off, or when the
         network's pose is unusable (non-finite, or a size not positive)."""
-        steps: dict[int, tuple[Any, Callable[..., Any]]] = {
-            _CAMERA_ID: (self.face_refinement, refine_faces),
-            _LAPTOP_ID: (self.laptop_refinement, refine_laptop),
-        }
-        settings, step = steps.get(category_id, (None, None))
-        if settings is None or step is None or not _usable(rotation, translation_m, size_m):
+        if not _usable(rotation, translation_m, size_m):
             return rotation
-        return step(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
-                    settings).rotation
+        points = points_cam_m.reshape(-1, 3)
+        if category_id == _CAMERA_ID and self.face_refinement is not None:
+            return refine_faces(points, rotation, translation_m, size_m,
+                                self.face_refinement).rotation
+        if category_id == _LAPTOP_ID and self.laptop_refinement is not None:
+            return refine_laptop(points, rotation, translation_m, size_m,
+                                 self.laptop_refinement).rotation
+        return rotation
 
     def _refined_box(
         self,

@@ -144,6 +144,7 @@ class BenchReport:
     native_kernels: str
     isa: str = ""
     samples: int = 1
+    # (named as PoseEstimator.REFINEMENT_ATTRIBUTES: whether each step ran)
     box_refinement: bool = True
     handle_refinement: bool = True
     face_refinement: bool = True
@@ -491,15 +492,15 @@ def _format_row(scene: SceneResult, v: VariantResult) -> str:
 
 def format_report(report: BenchReport) -> str:
     """Human-readable table of a report."""
+    from gpv_pose_core.estimator import PoseEstimator
+
     lines = [
         f"CPU: {report.cpu}",
         f"device: {report.device}; weights: {report.weights}; "
         f"{report.num_points} points per object"
         + (f" x {report.samples} draws averaged" if report.samples > 1 else "")
-        + f"; box refinement: {'on' if report.box_refinement else 'off'}"
-        + f"; handle refinement: {'on' if report.handle_refinement else 'off'}"
-        + f"; face refinement: {'on' if report.face_refinement else 'off'}"
-        + f"; laptop refinement: {'on' if report.laptop_refinement else 'off'}"
+        + "".join(f"; {label}: {'on' if getattr(report, name) else 'off'}"
+                  for name, label in PoseEstimator.REFINEMENT_LABELS.items())
         + f"; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
         f"instruction sets: {report.isa}",

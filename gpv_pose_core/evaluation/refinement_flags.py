@@ -7,7 +7,7 @@ parameters of the same names)."""
 from __future__ import annotations
 
 import argparse
-from typing import TypedDict
+from typing import TypedDict, cast
 
 __all__ = ["REFINEMENTS", "RefinementOptions", "add_refinement_flags", "refinement_options",
            "refinement_flags_off"]
@@ -49,12 +49,8 @@ def add_refinement_flags(parser: argparse.ArgumentParser, prefix: str = "") -> N
 def refinement_options(args: argparse.Namespace) -> RefinementOptions:
     """The estimator's ``refine_*`` switches of ``REFINEMENTS`` from parsed arguments (True
     where a namespace lacks one, as the estimator's default)."""
-    return RefinementOptions(
-        refine_box=bool(getattr(args, "refine_box", True)),
-        refine_handle=bool(getattr(args, "refine_handle", True)),
-        refine_faces=bool(getattr(args, "refine_faces", True)),
-        refine_laptop=bool(getattr(args, "refine_laptop", True)),
-    )
+    return cast(RefinementOptions,
+                {name: bool(getattr(args, name, True)) for name, _, _ in REFINEMENTS})
 
 
 def refinement_flags_off(args: argparse.Namespace) -> list[str]:

@@ -252,17 +252,10 @@ class _PoseServing(_NodeBase):
         self._serving = True
         samples = getattr(self.estimator, "samples", 1)
         draws = f" ({samples} draws averaged)" if samples > 1 else ""
-        refined = getattr(self.estimator, "box_refinement", None) is not None
-        refinement = "on" if refined else "off"
-        handle = "on" if getattr(self.estimator, "handle_refinement", None) is not None else "off"
-        faces = "on" if getattr(self.estimator, "face_refinement", None) is not None else "off"
-        laptop = "on" if getattr(self.estimator, "laptop_refinement", None) is not None else "off"
         self.get_logger().info(
             f"ready: model {self._model_description()}, {self.estimator.num_points} points per "
             f"object{draws}, device {self.estimator.device}, "
-            f"precision {self.estimator.precision}, box refinement {refinement}, "
-            f"mug handle refinement {handle}, camera face refinement {faces}, "
-            f"laptop refinement {laptop}, "
+            f"precision {self.estimator.precision}, {self.estimator.refinements_text()}, "
             f"{self.worker_plan.describe()}; listening on {self._sub_depth.topic_name}, "
             f"{self._sub_info.topic_name}, {self._sub_labels.topic_name}"
         )

@@ -72,6 +72,16 @@ def rotation_about(axis: np.ndarray | list[float], angle_rad: float) -> np.ndarr
     return np.eye(3) + np.sin(angle_rad) * skew + (1.0 - np.cos(angle_rad)) * (skew @ skew)
 
 
+def rotation_about_deg(axis: np.ndarray | list[float], angle_deg: float) -> np.ndarray:
+    """:func:`rotation_about` with the angle in degrees."""
+    return rotation_about(axis, np.radians(angle_deg))
+
+
+def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle in degrees of the rotation between two ``(3, 3)`` rotations."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def _hit_box(origin: np.ndarray, direction: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Ray parameter of the first hit with an axis-aligned box (slab method); inf if none."""
     with np.errstate(divide="ignore", invalid="ignore"):

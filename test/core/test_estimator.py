@@ -11,7 +11,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from analytic_scene import AnalyticObject, render_scene, rotation_about  # noqa: E402
+from analytic_scene import (  # noqa: E402
+    AnalyticObject,
+    render_scene,
+    rotation_about,
+    rotation_angle_deg,
+)
 from threadpoolctl import threadpool_info  # noqa: E402
 
 import gpv_pose_core.estimator as estimator_module  # noqa: E402
@@ -626,47 +631,46 @@ def test_a_mug_is_turned_to_its_handle_and_the_rest_left_alone() -> None:
     [raw] = off.estimate(mug.depth_m, mug.labels, K)
     [turned] = on.estimate(mug.depth_m, mug.labels, K)
 
-    def angle(a: np.ndarray, b: np.ndarray) -> float:
-        return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
-
-    assert angle(raw.rotation, truth_r) == pytest.approx(25.0, abs=0.5)
+    assert rotation_angle_deg(raw.rotation, truth_r) == pytest.approx(25.0, abs=0.5)
     # (not to 0: only the side of the handle facing the camera is seen, 3 mm off its middle)
-    assert angle(turned.rotation, truth_r) < 4.0
+    assert rotation_angle_deg(turned.rotation, truth_r) < 4.0
     # the centre is put on the body's axis (the box centre of a canonical mug), its height kept
     off_axis = lambda t: np.linalg.norm((truth_r.T @ (t - truth_t))[[0, 2]])  # noqa: E731
     assert off_axis(raw.translation) > 0.004 and off_axis(turned.translation) < 0.0015
-    # the same cloud labelled a laptop (no rotation refinement): the network's rotation
-    labels = np.where(mug.labels == 6001, 5001, 0).astype(np.int32)
-    [laptop_on] = on.estimate(mug.depth_m, labels, K)
-    [laptop_off] = off.estimate(mug.depth_m, labels, K)
-    np.testing.assert_array_equal(laptop_on.rotation, laptop_off.rotation)
+    # the same cloud labelled a bowl (no rotation refinement): the network's rotation
+    labels = np.where(mug.labels == 6001, 2001, 0).astype(np.int32)
+    [bowl_on] = on.estimate(mug.depth_m, labels, K)
+    [bowl_off] = off.estimate(mug.depth_m, labels, K)
+    np.testing.assert_array_equal(bowl_on.rotation, bowl_off.rotation)
     with pytest.raises(EstimatorInputError, match="refine_handle"):
         PoseEstimator(net, refine_handle=1)  # type: ignore[arg-type]
+
+
+def _box_seen_off(label: int, truth_r: np.ndarray, truth_t: np.ndarray,
+                  size: np.ndarray, predicted: np.ndarray):
+    """A one-box scene labelled ``label`` and a fixed network that gives it the rotation
+    ``predicted`` (its translation right on average, its size the category's mean)."""
+    one = render_scene([AnalyticObject("box", label, truth_r, truth_t, size)], K, HEIGHT, WIDTH)
+    visible = _visible_points(one.depth_m, one.labels == label)
+    net = _fixed_network(predicted[:, 1], predicted[:, 0], truth_t - visible.mean(axis=0),
+                         np.zeros(3))
+    return one, net
 
 
 def test_a_camera_is_snapped_to_its_faces() -> None:
     # A camera body (a box) whose rotation the fixed network gets 7° wrong: the face refinement
     # takes it back to within a degree; refine_faces=False keeps the network's.
     truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
-    truth_t = np.array([0.02, -0.01, 0.6])
-    truth_size = np.asarray(category_by_id(3).mean_size_m)
-    one = render_scene([AnalyticObject("box", 3001, truth_r, truth_t, truth_size)], K,
-                       HEIGHT, WIDTH)
     predicted = truth_r @ rotation_about([0.5, -0.3, 1.0], np.radians(7.0))
-    visible = _visible_points(one.depth_m, one.labels == 3001)
-    net = _fixed_network(predicted[:, 1], predicted[:, 0], truth_t - visible.mean(axis=0),
-                         np.zeros(3))
+    one, net = _box_seen_off(3001, truth_r, np.array([0.02, -0.01, 0.6]),
+                             np.asarray(category_by_id(3).mean_size_m), predicted)
     on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
     off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_faces=False)
     assert off.face_refinement is None and on.face_refinement == FaceRefinement()
     [raw] = off.estimate(one.depth_m, one.labels, K)
     [snapped] = on.estimate(one.depth_m, one.labels, K)
-
-    def angle(a: np.ndarray, b: np.ndarray) -> float:
-        return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
-
-    assert angle(raw.rotation, truth_r) == pytest.approx(7.0, abs=0.1)
-    assert angle(snapped.rotation, truth_r) < 1.0
+    assert rotation_angle_deg(raw.rotation, truth_r) == pytest.approx(7.0, abs=0.1)
+    assert rotation_angle_deg(snapped.rotation, truth_r) < 1.0
     np.testing.assert_array_equal(snapped.translation, raw.translation)
     with pytest.raises(EstimatorInputError, match="refine_faces"):
         PoseEstimator(net, refine_faces="on")  # type: ignore[arg-type]
@@ -677,14 +681,9 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
     # refinement turns its up axis back onto the keyboard's normal (no lid: the heading is the
     # network's); refine_laptop=False keeps the network's.
     truth_r = rotation_about([1.0, 0.0, 0.0], -2.2) @ rotation_about([0.0, 1.0, 0.0], 0.4)
-    truth_t = np.array([0.03, 0.02, 0.8])
-    truth_size = np.array([0.32, 0.02, 0.23])
-    one = render_scene([AnalyticObject("box", 5001, truth_r, truth_t, truth_size)], K,
-                       HEIGHT, WIDTH)
+    truth_t, truth_size = np.array([0.03, 0.02, 0.8]), np.array([0.32, 0.02, 0.23])
     predicted = truth_r @ rotation_about([1.0, 0.0, 0.4], np.radians(7.0))
-    visible = _visible_points(one.depth_m, one.labels == 5001)
-    net = _fixed_network(predicted[:, 1], predicted[:, 0], truth_t - visible.mean(axis=0),
-                         np.zeros(3))
+    one, net = _box_seen_off(5001, truth_r, truth_t, truth_size, predicted)
     on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
     off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_laptop=False)
     assert off.laptop_refinement is None and on.laptop_refinement == LaptopRefinement()

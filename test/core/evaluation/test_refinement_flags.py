@@ -44,3 +44,14 @@ def test_every_switch_is_an_estimator_argument_with_its_settings_attribute() -> 
         {"refine_box": "box_refinement", "refine_handle": "handle_refinement",
          "refine_faces": "face_refinement", "refine_laptop": "laptop_refinement"}[name]
         for name, _, _ in REFINEMENTS)
+
+
+def test_the_estimator_names_every_step_and_whether_it_is_on() -> None:
+    from gpv_pose_core.model.network import GPVNet
+
+    assert set(PoseEstimator.REFINEMENT_LABELS) == set(PoseEstimator.REFINEMENT_ATTRIBUTES)
+    est = PoseEstimator(GPVNet().eval(), refine_faces=False)
+    assert est.refinements_text() == ("box refinement on, mug handle refinement on, camera face "
+                                      "refinement off, laptop refinement on")
+    est.box_refinement = None
+    assert est.refinements_text().startswith("box refinement off, ")

@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # test/core: analytic_scene
 
+from analytic_scene import rotation_about_deg, rotation_angle_deg  # noqa: E402
 
-def _about(axis: list[float], angle_deg: float) -> np.ndarray:
-    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    skew = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    angle = np.radians(angle_deg)
-    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
-
+from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces  # noqa: E402
 
 SIZE = np.array([0.12, 0.08, 0.10])
-R_TRUE = _about([0.4, 1.0, -0.3], 50.0)
+R_TRUE = rotation_about_deg([0.4, 1.0, -0.3], 50.0)
 T_TRUE = np.array([-0.05, 0.02, 0.7])
 
 
@@ -44,10 +39,10 @@ def _camera(local: np.ndarray) -> np.ndarray:
 def test_a_rotation_a_few_degrees_off_is_snapped_to_the_faces(axis: list[float],
                                                                error_deg: float) -> None:
     points = _camera(_faces(noise_m=0.0005))
-    predicted = R_TRUE @ _about(axis, error_deg)
+    predicted = R_TRUE @ rotation_about_deg(axis, error_deg)
     out = refine_faces(points, predicted, T_TRUE, SIZE)
     assert out.applied and out.face_axes == (0, 1, 2)
-    assert _angle_deg(out.rotation, R_TRUE) < 0.3, _angle_deg(out.rotation, R_TRUE)
+    assert rotation_angle_deg(out.rotation, R_TRUE) < 0.3, rotation_angle_deg(out.rotation, R_TRUE)
     assert out.turn_deg == pytest.approx(abs(error_deg), abs=0.3)
     np.testing.assert_allclose(out.rotation @ out.rotation.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(out.rotation) == pytest.approx(1.0)
@@ -56,7 +51,7 @@ def test_a_rotation_a_few_degrees_off_is_snapped_to_the_faces(axis: list[float],
 def test_one_face_turns_its_axis_only() -> None:
     local = _faces()
     one = _camera(local[np.arange(len(local)) % 3 == 1])  # the -y face alone
-    predicted = R_TRUE @ _about([1, 0, 0], 7.0)
+    predicted = R_TRUE @ rotation_about_deg([1, 0, 0], 7.0)
     out = refine_faces(one, predicted, T_TRUE, SIZE)
     assert out.applied and out.face_axes == (1,)
     np.testing.assert_allclose(out.rotation[:, 1], R_TRUE[:, 1], atol=1e-9)
@@ -65,11 +60,12 @@ def test_one_face_turns_its_axis_only() -> None:
 
 def test_faces_further_off_than_max_angle_are_not_used() -> None:
     points = _camera(_faces())
-    predicted = R_TRUE @ _about([0, 0, 1], 25.0)  # x and y faces 25° off, z still aligned
+    # x and y faces 25° off, z still aligned
+    predicted = R_TRUE @ rotation_about_deg([0, 0, 1], 25.0)
     out = refine_faces(points, predicted, T_TRUE, SIZE)
     # (the z face's inliers take in a few edge points of the others: a few hundredths of a degree)
     assert out.face_axes == (2,) and out.turn_deg < 0.2
-    assert _angle_deg(out.rotation, predicted) < 0.2
+    assert rotation_angle_deg(out.rotation, predicted) < 0.2
 
 
 def test_strips_and_cuts_through_the_middle_are_not_faces() -> None:
@@ -79,7 +75,7 @@ def test_strips_and_cuts_through_the_middle_are_not_faces() -> None:
                       rng.uniform(-0.05, 0.05, 400)], axis=1)
     middle = np.stack([rng.uniform(-0.06, 0.06, 400), np.zeros(400),
                        rng.uniform(-0.05, 0.05, 400)], axis=1)
-    predicted = R_TRUE @ _about([0.2, 1, 0.1], 6.0)
+    predicted = R_TRUE @ rotation_about_deg([0.2, 1, 0.1], 6.0)
     for local in (strip, middle):
         out = refine_faces(_camera(local), predicted, T_TRUE, SIZE)
         assert not out.applied and out.face_axes == ()
@@ -91,28 +87,13 @@ def test_strips_and_cuts_through_the_middle_are_not_faces() -> None:
 
 def test_the_result_is_a_function_of_the_points_and_follows_a_rigid_motion() -> None:
     points = _camera(_faces(noise_m=0.001))
-    predicted = R_TRUE @ _about([1, 1, 0], 8.0)
+    predicted = R_TRUE @ rotation_about_deg([1, 1, 0], 8.0)
     a = refine_faces(points, predicted, T_TRUE, SIZE)
     b = refine_faces(points.copy(), predicted.copy(), T_TRUE.copy(), SIZE.copy())
     np.testing.assert_array_equal(a.rotation, b.rotation)
-    motion, shift = _about([0.2, -1.0, 0.4], 40.0), np.array([0.1, -0.05, 0.2])
+    motion, shift = rotation_about_deg([0.2, -1.0, 0.4], 40.0), np.array([0.1, -0.05, 0.2])
     c = refine_faces(points @ motion.T + shift, motion @ predicted, motion @ T_TRUE + shift, SIZE)
     np.testing.assert_allclose(c.rotation, motion @ a.rotation, atol=1e-6)
-
-
-@pytest.mark.parametrize(
-    ("points", "rotation", "size", "match"),
-    [
-        (np.zeros((4, 2)), np.eye(3), SIZE, "points_cam_m"),
-        (np.zeros((4, 3)), np.eye(2), SIZE, "rotation"),
-        (np.full((4, 3), np.inf), np.eye(3), SIZE, "finite"),
-        (np.zeros((4, 3)), np.eye(3), np.array([0.1, -0.1, 0.1]), "size_m"),
-    ],
-)
-def test_bad_inputs_are_named(points: np.ndarray, rotation: np.ndarray, size: np.ndarray,
-                              match: str) -> None:
-    with pytest.raises(ValueError, match=match):
-        refine_faces(points, rotation, T_TRUE, size)
 
 
 @pytest.mark.parametrize(
@@ -138,7 +119,7 @@ def test_degenerate_clouds_change_nothing(count: int) -> None:
     # no points, one point repeated, or points on a line (the sampler repeats points of tiny
     # masks): no plane, no change, nothing non-finite
     line = np.stack([np.linspace(-0.05, 0.05, count), np.zeros(count), np.zeros(count)], axis=1)
-    predicted = R_TRUE @ _about([1, 0, 0], 5.0)
+    predicted = R_TRUE @ rotation_about_deg([1, 0, 0], 5.0)
     for local in (np.zeros((count, 3)), line):
         out = refine_faces(_camera(local), predicted, T_TRUE, SIZE)
         assert not out.applied

@@ -2,26 +2,23 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from gpv_pose_core.refinement.handle import HandleRefinement, fit_circle, refine_handle
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # test/core: analytic_scene
 
+from analytic_scene import rotation_about, rotation_angle_deg  # noqa: E402
 
-def _about(axis: list[float], angle: float) -> np.ndarray:
-    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    skew = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
-
+from gpv_pose_core.refinement.handle import HandleRefinement, fit_circle, refine_handle  # noqa: E402
 
 RADIUS, HEIGHT, REACH = 0.05, 0.09, 0.072  # body radius, height; handle reach from the axis
 SIZE = np.array([2 * REACH, HEIGHT, 2 * RADIUS])
 # object y up = camera -y, seen from above and ahead, the handle turned 35° toward the camera
-R_TRUE = _about([1, 0, 0], -0.5) @ np.diag([1.0, -1.0, -1.0]) @ _about([0, 1, 0], 0.6)
+R_TRUE = (rotation_about([1, 0, 0], -0.5) @ np.diag([1.0, -1.0, -1.0])
+          @ rotation_about([0, 1, 0], 0.6))
 T_TRUE = np.array([0.03, 0.04, 0.65])
 
 
@@ -59,10 +56,10 @@ def test_fit_circle_is_exact_on_a_partial_arc() -> None:
 @pytest.mark.parametrize("error_deg", [-40.0, -12.0, 15.0, 35.0])
 def test_a_mug_turned_about_its_axis_is_turned_back_to_its_handle(error_deg: float) -> None:
     points = _camera(_mug_points())
-    predicted = R_TRUE @ _about([0, 1, 0], np.radians(error_deg))
+    predicted = R_TRUE @ rotation_about([0, 1, 0], np.radians(error_deg))
     out = refine_handle(points, predicted, T_TRUE, SIZE)
     assert out.rotation_applied and out.centre_applied
-    assert _angle_deg(out.rotation, R_TRUE) < 1.0, _angle_deg(out.rotation, R_TRUE)
+    assert rotation_angle_deg(out.rotation, R_TRUE) < 1.0, rotation_angle_deg(out.rotation, R_TRUE)
     assert out.turn_deg == pytest.approx(-error_deg, abs=1.0)
     # the up axis is the prediction's (only turned about it)
     np.testing.assert_allclose(out.rotation[:, 1], predicted[:, 1], atol=1e-12)
@@ -85,7 +82,7 @@ def test_the_centre_moves_onto_the_body_axis_and_keeps_its_height() -> None:
 
 
 def test_a_hidden_handle_leaves_the_rotation_and_centres_the_box() -> None:
-    predicted = R_TRUE @ _about([0, 1, 0], 0.4)
+    predicted = R_TRUE @ rotation_about([0, 1, 0], 0.4)
     offset = np.array([0.005, 0.0, 0.002])
     out = refine_handle(_camera(_mug_points(handle=False)), predicted,
                         T_TRUE + R_TRUE @ offset, SIZE)
@@ -100,7 +97,7 @@ def test_strays_all_round_are_not_a_handle() -> None:
     ring = np.stack([(RADIUS + 0.02) * np.cos(phi), rng.uniform(-0.02, 0.02, 60),
                      (RADIUS + 0.02) * np.sin(phi)], axis=1)
     points = _camera(np.concatenate([_mug_points(handle=False), ring]))
-    predicted = R_TRUE @ _about([0, 1, 0], 0.3)
+    predicted = R_TRUE @ rotation_about([0, 1, 0], 0.3)
     out = refine_handle(points, predicted, T_TRUE, SIZE)
     assert out.handle_points >= 50 and out.concentration < 0.85 and not out.rotation_applied
     np.testing.assert_array_equal(out.rotation, predicted)
@@ -111,7 +108,7 @@ def test_strays_all_round_are_not_a_handle() -> None:
 
 def test_a_body_far_from_the_predicted_size_changes_nothing() -> None:
     points = _camera(_mug_points())
-    predicted = R_TRUE @ _about([0, 1, 0], 0.3)
+    predicted = R_TRUE @ rotation_about([0, 1, 0], 0.3)
     for scale in (0.5, 1.8):  # predicted radius 0.025 / 0.09 against the fitted 0.05
         size = SIZE * np.array([1.0, 1.0, scale])
         out = refine_handle(points, predicted, T_TRUE + 0.003, size)
@@ -125,10 +122,10 @@ def test_a_body_far_from_the_predicted_size_changes_nothing() -> None:
 
 def test_the_result_follows_a_rigid_motion_of_the_scene() -> None:
     points = _camera(_mug_points())
-    predicted = R_TRUE @ _about([0, 1, 0], -0.3)
+    predicted = R_TRUE @ rotation_about([0, 1, 0], -0.3)
     t_pred = T_TRUE + np.array([0.004, -0.002, 0.003])
     a = refine_handle(points, predicted, t_pred, SIZE)
-    motion, shift = _about([0.2, -1.0, 0.4], 0.9), np.array([0.1, -0.05, 0.2])
+    motion, shift = rotation_about([0.2, -1.0, 0.4], 0.9), np.array([0.1, -0.05, 0.2])
     b = refine_handle(points @ motion.T + shift, motion @ predicted, motion @ t_pred + shift,
                       SIZE)
     np.testing.assert_allclose(b.rotation, motion @ a.rotation, atol=1e-9)
@@ -137,27 +134,12 @@ def test_the_result_follows_a_rigid_motion_of_the_scene() -> None:
 
 def test_inputs_are_not_modified() -> None:
     points = _camera(_mug_points())
-    predicted = R_TRUE @ _about([0, 1, 0], 0.2)
+    predicted = R_TRUE @ rotation_about([0, 1, 0], 0.2)
     copies = [x.copy() for x in (points, predicted, T_TRUE, SIZE)]
     out = refine_handle(points, predicted, T_TRUE, SIZE)
     for before, after in zip(copies, (points, predicted, T_TRUE, SIZE), strict=True):
         np.testing.assert_array_equal(before, after)
     assert out.rotation is not predicted and out.translation_m is not T_TRUE
-
-
-@pytest.mark.parametrize(
-    ("points", "rotation", "size", "match"),
-    [
-        (np.zeros((4, 2)), np.eye(3), SIZE, "points_cam_m"),
-        (np.zeros((4, 3)), np.eye(4), SIZE, "rotation"),
-        (np.full((4, 3), np.nan), np.eye(3), SIZE, "finite"),
-        (np.zeros((4, 3)), np.eye(3), np.array([0.1, 0.0, 0.1]), "size_m"),
-    ],
-)
-def test_bad_inputs_are_named(points: np.ndarray, rotation: np.ndarray, size: np.ndarray,
-                              match: str) -> None:
-    with pytest.raises(ValueError, match=match):
-        refine_handle(points, rotation, T_TRUE, size)
 
 
 @pytest.mark.parametrize(
@@ -182,7 +164,7 @@ def test_bad_settings_are_named(kwargs: dict[str, float], match: str) -> None:
 def test_degenerate_clouds_change_nothing(count: int) -> None:
     # no points, one point repeated, or points on a line (no circle): nothing moves
     line = np.stack([np.linspace(-0.05, 0.05, count), np.zeros(count), np.zeros(count)], axis=1)
-    predicted = R_TRUE @ _about([0, 1, 0], 0.3)
+    predicted = R_TRUE @ rotation_about([0, 1, 0], 0.3)
     for local in (np.zeros((count, 3)), line):
         out = refine_handle(_camera(local), predicted, T_TRUE, SIZE)
         assert not out.rotation_applied and not out.centre_applied

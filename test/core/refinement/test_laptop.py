@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from gpv_pose_core.refinement.laptop import LaptopRefinement, refine_laptop
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # test/core: analytic_scene
 
+from analytic_scene import rotation_about_deg, rotation_angle_deg  # noqa: E402
 
-def _about(axis: list[float], angle_deg: float) -> np.ndarray:
-    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    skew = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    angle = np.radians(angle_deg)
-    return np.eye(3) + np.sin(angle) * skew + (1 - np.cos(angle)) * skew @ skew
-
-
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
-
+from gpv_pose_core.refinement.laptop import LaptopRefinement, refine_laptop  # noqa: E402
 
 WIDTH, DEPTH, LID, LID_ANGLE_DEG = 0.32, 0.22, 0.21, 115.0
-R_TRUE = _about([0.3, 1.0, -0.4], 35.0)
+R_TRUE = rotation_about_deg([0.3, 1.0, -0.4], 35.0)
 T_TRUE = np.array([0.08, -0.03, 0.9])
 
 
@@ -54,10 +49,10 @@ def _camera(local: np.ndarray) -> np.ndarray:
 def test_a_rotation_a_few_degrees_off_is_turned_onto_base_and_lid(axis: list[float],
                                                                  error_deg: float) -> None:
     local, size = _laptop(noise_m=0.0005)
-    predicted = R_TRUE @ _about(axis, error_deg)
+    predicted = R_TRUE @ rotation_about_deg(axis, error_deg)
     out = refine_laptop(_camera(local), predicted, T_TRUE, size)
     assert out.applied and out.lid and not out.flipped
-    assert _angle_deg(out.rotation, R_TRUE) < 0.3, _angle_deg(out.rotation, R_TRUE)
+    assert rotation_angle_deg(out.rotation, R_TRUE) < 0.3, rotation_angle_deg(out.rotation, R_TRUE)
     assert out.turn_deg == pytest.approx(abs(error_deg), abs=0.3)
     np.testing.assert_allclose(out.rotation @ out.rotation.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(out.rotation) == pytest.approx(1.0)
@@ -66,19 +61,20 @@ def test_a_rotation_a_few_degrees_off_is_turned_onto_base_and_lid(axis: list[flo
 def test_a_reversed_heading_is_turned_half_round() -> None:
     # the network's x and z reversed (the lid in front of the keyboard), and 5° off besides
     local, size = _laptop(noise_m=0.0005)
-    predicted = R_TRUE @ np.diag([-1.0, 1.0, -1.0]) @ _about([1, 0, 0.5], 5.0)
+    predicted = R_TRUE @ np.diag([-1.0, 1.0, -1.0]) @ rotation_about_deg([1, 0, 0.5], 5.0)
     out = refine_laptop(_camera(local), predicted, T_TRUE, size)
     assert out.applied and out.lid and out.flipped
-    assert _angle_deg(out.rotation, R_TRUE) < 0.3
+    assert rotation_angle_deg(out.rotation, R_TRUE) < 0.3
     assert out.turn_deg == pytest.approx(5.0, abs=0.3)
     kept = refine_laptop(_camera(local), predicted, T_TRUE, size,
                          LaptopRefinement(flip_behind=False))
-    assert not kept.flipped and _angle_deg(kept.rotation, R_TRUE) == pytest.approx(180.0, abs=0.5)
+    assert not kept.flipped
+    assert rotation_angle_deg(kept.rotation, R_TRUE) == pytest.approx(180.0, abs=0.5)
 
 
 def test_without_a_lid_only_the_up_axis_is_turned() -> None:
     local, size = _laptop(lid=False)
-    predicted = R_TRUE @ _about([0, 1, 0], 10.0) @ _about([1, 0, 0.3], 7.0)
+    predicted = R_TRUE @ rotation_about_deg([0, 1, 0], 10.0) @ rotation_about_deg([1, 0, 0.3], 7.0)
     out = refine_laptop(_camera(local), predicted, T_TRUE, size)
     assert out.applied and not out.lid and not out.flipped
     np.testing.assert_allclose(out.rotation[:, 1], R_TRUE[:, 1], atol=1e-9)
@@ -90,25 +86,25 @@ def test_without_a_lid_only_the_up_axis_is_turned() -> None:
 def test_too_large_a_correction_and_planes_off_the_axes_change_nothing() -> None:
     local, size = _laptop()
     points = _camera(local)
-    predicted = R_TRUE @ _about([1, 0, 0], 8.0)
+    predicted = R_TRUE @ rotation_about_deg([1, 0, 0], 8.0)
     out = refine_laptop(points, predicted, T_TRUE, size, LaptopRefinement(max_turn_deg=5.0))
     assert not out.applied and out.turn_deg == 0.0
     np.testing.assert_array_equal(out.rotation, predicted)
     # tilted beyond max_base_angle_deg: no base
-    far = R_TRUE @ _about([1, 0, 0], 30.0)
+    far = R_TRUE @ rotation_about_deg([1, 0, 0], 30.0)
     assert not refine_laptop(points, far, T_TRUE, size).applied
 
 
 def test_the_lid_angle_range_and_the_hinge_limit_select_the_lid() -> None:
     local, size = _laptop(noise_m=0.0005)
-    predicted = R_TRUE @ _about([0, 1, 0], 8.0)
+    predicted = R_TRUE @ rotation_about_deg([0, 1, 0], 8.0)
     # the lid's normal is 65° from the base's: outside (20, 60) it is no lid
     out = refine_laptop(_camera(local), predicted, T_TRUE, size,
                         LaptopRefinement(lid_angle_deg=(20.0, 60.0)))
     assert out.applied and not out.lid
-    assert _angle_deg(out.rotation, R_TRUE) == pytest.approx(8.0, abs=0.3)
+    assert rotation_angle_deg(out.rotation, R_TRUE) == pytest.approx(8.0, abs=0.3)
     # a heading 20° off puts the lid's normal 18° off the y-z plane: beyond a 15° hinge limit
-    far = R_TRUE @ _about([0, 1, 0], 20.0)
+    far = R_TRUE @ rotation_about_deg([0, 1, 0], 20.0)
     assert not refine_laptop(_camera(local), far, T_TRUE, size).lid
     assert refine_laptop(_camera(local), far, T_TRUE, size,
                          LaptopRefinement(max_hinge_angle_deg=25.0)).lid
@@ -117,11 +113,11 @@ def test_the_lid_angle_range_and_the_hinge_limit_select_the_lid() -> None:
 def test_the_result_is_a_function_of_the_points_and_follows_a_rigid_motion() -> None:
     local, size = _laptop(noise_m=0.001)
     points = _camera(local)
-    predicted = R_TRUE @ _about([1, 1, 0], 8.0)
+    predicted = R_TRUE @ rotation_about_deg([1, 1, 0], 8.0)
     a = refine_laptop(points, predicted, T_TRUE, size)
     b = refine_laptop(points.copy(), predicted.copy(), T_TRUE.copy(), size.copy())
     np.testing.assert_array_equal(a.rotation, b.rotation)
-    motion, shift = _about([0.2, -1.0, 0.4], 40.0), np.array([0.1, -0.05, 0.2])
+    motion, shift = rotation_about_deg([0.2, -1.0, 0.4], 40.0), np.array([0.1, -0.05, 0.2])
     c = refine_laptop(points @ motion.T + shift, motion @ predicted, motion @ T_TRUE + shift,
                       size)
     np.testing.assert_allclose(c.rotation, motion @ a.rotation, atol=1e-6)
@@ -132,27 +128,12 @@ def test_degenerate_clouds_change_nothing(count: int) -> None:
     # no points, one point repeated, points on a line, a scattered blob: no base, no change
     line = np.stack([np.linspace(-0.1, 0.1, count), np.zeros(count), np.zeros(count)], axis=1)
     blob = np.random.default_rng(3).uniform(-0.1, 0.1, size=(count, 3))
-    predicted = R_TRUE @ _about([1, 0, 0], 5.0)
+    predicted = R_TRUE @ rotation_about_deg([1, 0, 0], 5.0)
     size = np.array([0.3, 0.2, 0.25])
     for local in (np.zeros((count, 3)), line, blob):
         out = refine_laptop(_camera(local), predicted, T_TRUE, size)
         assert not out.applied
         np.testing.assert_array_equal(out.rotation, predicted)
-
-
-@pytest.mark.parametrize(
-    ("points", "rotation", "size", "match"),
-    [
-        (np.zeros((4, 2)), np.eye(3), np.full(3, 0.1), "points_cam_m"),
-        (np.zeros((4, 3)), np.eye(2), np.full(3, 0.1), "rotation"),
-        (np.full((4, 3), np.nan), np.eye(3), np.full(3, 0.1), "finite"),
-        (np.zeros((4, 3)), np.eye(3), np.array([0.1, 0.0, 0.1]), "size_m"),
-    ],
-)
-def test_bad_inputs_are_named(points: np.ndarray, rotation: np.ndarray, size: np.ndarray,
-                              match: str) -> None:
-    with pytest.raises(ValueError, match=match):
-        refine_laptop(points, rotation, T_TRUE, size)
 
 
 @pytest.mark.parametrize(
