@@ -16,11 +16,18 @@ be read off the points themselves:
    radius outside ``1 +- max_radius_change`` times the predicted one (size z / 2), or a circle
    with fewer than ``min_body_fraction`` of the band's points on it, leaves the pose unchanged.
 3. **Handle.** The handle's points are those between ``handle_gap_m`` and ``max_reach_m``
-   beyond the body circle. With at least ``min_handle_points`` of them, whose azimuths about the
-   circle's centre have a mean resultant length of at least ``min_concentration`` (one compact
-   handle, not noise all round), the rotation turns about the object's y axis by their circular
-   mean azimuth: the object's x axis then points at the handle. Otherwise (the handle hidden or
-   unclear) the rotation is unchanged.
+   beyond the body circle, seen by their azimuths about the circle's centre. Every direction
+   within ``max_turn_deg`` of the predicted x axis (steps of 2°) counts the points within
+   ``window_deg`` of it; the direction with the most (the one nearest the prediction among
+   equals) wins if it holds at least ``min_handle_points`` and at least ``min_contrast`` times
+   the share a uniform spread all round would put there (one compact handle, not strays all
+   round). The rotation then turns about the object's y axis by the circular mean azimuth of
+   the points within ``mean_window_deg`` of that direction: the object's x axis points at the
+   handle. Otherwise (the handle hidden or unclear) the rotation is unchanged. The search stays
+   near the prediction because on noisy clouds the points beyond the body are mostly not the
+   handle (flying pixels along the silhouette, a mask leaking onto the table): searched all
+   round, the densest window was noise more often (hard validation split, visible handles
+   within 10° and 5 cm: 69.1 % all round against 76.4 % within 60°).
 4. **Centre.** With an accepted circle and ``move_centre``, the centre moves onto the circle's
    centre in the object's xz plane (the box of a mug is centred on its body's axis).
 
@@ -56,7 +63,10 @@ class HandleRefinement:
     handle_gap_m: float = 0.008
     max_reach_m: float = 0.05
     min_handle_points: int = 5
-    min_concentration: float = 0.85
+    max_turn_deg: float = 60.0
+    window_deg: float = 15.0
+    mean_window_deg: float = 20.0
+    min_contrast: float = 2.0
     move_centre: bool = True
     cloud_points: int = 1024
 
@@ -68,7 +78,10 @@ class HandleRefinement:
             ("min_body_fraction", self.min_body_fraction, 0.0, 1.0),
             ("handle_gap_m", self.handle_gap_m, 0.0, None),
             ("max_reach_m", self.max_reach_m, 0.0, None),
-            ("min_concentration", self.min_concentration, 0.0, 1.0),
+            ("max_turn_deg", self.max_turn_deg, 0.0, 180.0),
+            ("window_deg", self.window_deg, 0.0, 180.0),
+            ("mean_window_deg", self.mean_window_deg, 0.0, 180.0),
+            ("min_contrast", self.min_contrast, 0.0, None),
         )
         check_settings(self, checks, ("fit_iterations", "min_fit_points", "min_handle_points",
                                       "cloud_points"), least_int=1)
@@ -76,6 +89,10 @@ class HandleRefinement:
             raise ValueError(
                 f"HandleRefinement.max_reach_m ({self.max_reach_m}) must exceed handle_gap_m "
                 f"({self.handle_gap_m})")
+        if self.mean_window_deg < self.window_deg:
+            raise ValueError(
+                f"HandleRefinement.mean_window_deg ({self.mean_window_deg}) must be at least "
+                f"window_deg ({self.window_deg}): the mean takes the window's points")
         if self.min_fit_points < 3:
             raise ValueError(
                 f"HandleRefinement.min_fit_points must be >= 3 (a circle), got "
@@ -88,9 +105,9 @@ class RefinedHandle:
 
     ``rotation_applied``: the rotation was turned (step 3) by ``turn_deg`` about the object's y
     axis (right-handed: ``rotation = predicted @ R_y(turn_deg)``); ``centre_applied``: the
-    centre moved onto the body's axis (step 4); ``handle_points`` and ``concentration``: what
-    step 3 saw (0 when step 2 failed); ``body_radius_m``: the fitted radius (NaN when step 2
-    failed)."""
+    centre moved onto the body's axis (step 4); ``handle_points`` (all beyond the body) and
+    ``window_points`` (those in the winning direction's window): what step 3 saw (0 when step
+    2 failed); ``body_radius_m``: the fitted radius (NaN when step 2 failed)."""
 
     rotation: np.ndarray
     translation_m: np.ndarray
@@ -98,7 +115,7 @@ class RefinedHandle:
     centre_applied: bool
     turn_deg: float
     handle_points: int
-    concentration: float
+    window_points: int
     body_radius_m: float
 
 
@@ -106,6 +123,8 @@ class RefinedHandle:
 #: 0.25 for points all round a circle; a mug's body band gave 0.014 at least, median 0.21, on the
 #: four synthetic splits).
 _LINE_LIMIT = 1e-3
+#: Spacing of the directions step 3 tries, degrees.
+_DIRECTION_STEP_DEG = 2.0
 
 
 def fit_circle(x: np.ndarray, z: np.ndarray) -> tuple[float, float, float]:
@@ -156,10 +175,10 @@ def refine_handle(
     """
     points, rot, centre, size = object_arrays(points_cam_m, rotation, translation_m, size_m)
 
-    def unchanged(handle_points: int = 0, concentration: float = 0.0,
+    def unchanged(handle_points: int = 0, window_points: int = 0,
                   radius: float = float("nan"), moved: np.ndarray | None = None) -> RefinedHandle:
         return RefinedHandle(rot.copy(), centre.copy() if moved is None else moved, False,
-                             moved is not None, 0.0, handle_points, concentration, radius)
+                             moved is not None, 0.0, handle_points, window_points, radius)
 
     # (3, N) object-frame coordinates: rot.T @ (p - t)
     local = rot.T @ (points - centre).T
@@ -190,17 +209,24 @@ def refine_handle(
     handle = (beyond > settings.handle_gap_m) & (beyond < settings.max_reach_m)
     count = int(np.count_nonzero(handle))
     if count < settings.min_handle_points:
-        return unchanged(count, 0.0, radius, moved)
-    azimuth = np.arctan2(z[handle] - cz, x[handle] - cx)
-    mean_cos, mean_sin = float(np.cos(azimuth).mean()), float(np.sin(azimuth).mean())
-    concentration = float(np.hypot(mean_cos, mean_sin))
-    if concentration < settings.min_concentration:
-        return unchanged(count, concentration, radius, moved)
-    turn = np.arctan2(mean_sin, mean_cos)
+        return unchanged(count, 0, radius, moved)
+    azimuth_deg = np.degrees(np.arctan2(z[handle] - cz, x[handle] - cx))
+    steps = int(settings.max_turn_deg // _DIRECTION_STEP_DEG)
+    directions = _DIRECTION_STEP_DEG * np.arange(-steps, steps + 1)  # nearest 0 at index steps
+    # (D, H) angle between each candidate direction and each handle point, 0..180°
+    apart = np.abs((azimuth_deg[None, :] - directions[:, None] + 180.0) % 360.0 - 180.0)
+    in_window = (apart <= settings.window_deg).sum(axis=1)
+    most = int(in_window.max())
+    uniform_share = count * min(1.0, settings.window_deg / 180.0)
+    if most < settings.min_handle_points or most < settings.min_contrast * uniform_share:
+        return unchanged(count, most, radius, moved)
+    winners = np.flatnonzero(in_window == most)
+    best = int(winners[np.argmin(np.abs(directions[winners]))])
+    chosen = np.radians(azimuth_deg[apart[best] <= settings.mean_window_deg])
+    turn = np.arctan2(float(np.sin(chosen).mean()), float(np.cos(chosen).mean()))
     c, s = np.cos(turn), np.sin(turn)
     # Columns: the new x axis is the old frame's direction at azimuth `turn` (x toward z).
     about_y = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
     # (a right-handed turn about y by -turn)
     return RefinedHandle(rot @ about_y, centre.copy() if moved is None else moved, True,
-                         moved is not None, -float(np.degrees(turn)), count, concentration,
-                         radius)
+                         moved is not None, -float(np.degrees(turn)), count, most, radius)

@@ -65,7 +65,7 @@ def test_a_mug_turned_about_its_axis_is_turned_back_to_its_handle(error_deg: flo
     np.testing.assert_allclose(out.rotation[:, 1], predicted[:, 1], atol=1e-12)
     # the loop's roots touch the body, so the fit sees a few of its points: 0.02 mm
     assert out.body_radius_m == pytest.approx(RADIUS, abs=1e-4)
-    assert out.handle_points > 0 and out.concentration > 0.85
+    assert out.handle_points > 0 and out.window_points > 0
     np.testing.assert_allclose(out.translation_m, T_TRUE, atol=2e-4)
 
 
@@ -91,19 +91,49 @@ def test_a_hidden_handle_leaves_the_rotation_and_centres_the_box() -> None:
     np.testing.assert_allclose(out.translation_m, T_TRUE, atol=1e-6)
 
 
-def test_strays_all_round_are_not_a_handle() -> None:
-    rng = np.random.default_rng(3)
-    phi = rng.uniform(0, 2 * np.pi, 60)
-    ring = np.stack([(RADIUS + 0.02) * np.cos(phi), rng.uniform(-0.02, 0.02, 60),
+def _ring(count: int, seed: int, azimuth_deg: tuple[float, float] = (0.0, 360.0)) -> np.ndarray:
+    """(count, 3) object-frame strays 2 cm beyond the body, azimuths uniform in the range."""
+    rng = np.random.default_rng(seed)
+    phi = np.radians(rng.uniform(*azimuth_deg, count))
+    return np.stack([(RADIUS + 0.02) * np.cos(phi), rng.uniform(-0.02, 0.02, count),
                      (RADIUS + 0.02) * np.sin(phi)], axis=1)
-    points = _camera(np.concatenate([_mug_points(handle=False), ring]))
+
+
+def test_strays_all_round_are_not_a_handle() -> None:
+    points = _camera(np.concatenate([_mug_points(handle=False), _ring(60, 3)]))
     predicted = R_TRUE @ rotation_about([0, 1, 0], 0.3)
     out = refine_handle(points, predicted, T_TRUE, SIZE)
-    assert out.handle_points >= 50 and out.concentration < 0.85 and not out.rotation_applied
+    # a 30° window of 60 uniform strays holds ~5, under twice the uniform share (10)
+    assert out.handle_points >= 50 and out.window_points < 10 and not out.rotation_applied
     np.testing.assert_array_equal(out.rotation, predicted)
     few = refine_handle(_camera(_mug_points(count=1200)), predicted, T_TRUE, SIZE,
                         HandleRefinement(min_handle_points=10_000))
     assert not few.rotation_applied and few.centre_applied
+
+
+def test_the_handle_is_found_among_strays_all_round() -> None:
+    # 120 handle points against 60 strays all round (flying pixels, a leaking mask): the
+    # densest window is the handle's, and the mean over its points ignores the strays elsewhere
+    points = _camera(np.concatenate([_mug_points(), _ring(60, 4)]))
+    predicted = R_TRUE @ rotation_about([0, 1, 0], np.radians(25.0))
+    out = refine_handle(points, predicted, T_TRUE, SIZE)
+    assert out.rotation_applied
+    assert rotation_angle_deg(out.rotation, R_TRUE) < 3.0, rotation_angle_deg(out.rotation, R_TRUE)
+
+
+def test_the_handle_is_searched_near_the_prediction() -> None:
+    # the true handle 80° from the predicted x, beyond max_turn_deg (60°), and a cluster of
+    # strays 50° from the predicted x (30° from the handle, toward the prediction): the search
+    # within 60° finds the cluster; within 90° the handle, which has more points, wins
+    strays = _ring(40, 5, (-12.0, 12.0)) @ rotation_about([0, 1, 0], np.radians(30.0)).T
+    points = _camera(np.concatenate([_mug_points(), strays]))
+    predicted = R_TRUE @ rotation_about([0, 1, 0], np.radians(80.0))
+    near = refine_handle(points, predicted, T_TRUE, SIZE)
+    assert near.rotation_applied and abs(near.turn_deg + 50.0) < 5.0, near.turn_deg
+    wide = refine_handle(points, predicted, T_TRUE, SIZE, HandleRefinement(max_turn_deg=90.0))
+    assert wide.rotation_applied
+    # (the strays nearest the handle, 18-20° from it, pull its mean by 2°)
+    assert rotation_angle_deg(wide.rotation, R_TRUE) < 3.0, rotation_angle_deg(wide.rotation, R_TRUE)
 
 
 def test_a_body_far_from_the_predicted_size_changes_nothing() -> None:
@@ -146,7 +176,10 @@ def test_inputs_are_not_modified() -> None:
     ("kwargs", "match"),
     [
         ({"band_fraction": 0.7}, "band_fraction"),
-        ({"min_concentration": 1.5}, "min_concentration"),
+        ({"max_turn_deg": 200.0}, "max_turn_deg"),
+        ({"window_deg": -1.0}, "window_deg"),
+        ({"window_deg": 25.0}, "mean_window_deg"),
+        ({"min_contrast": float("inf")}, "min_contrast"),
         ({"handle_gap_m": float("nan")}, "handle_gap_m"),
         ({"max_reach_m": 0.005}, "max_reach_m"),
         ({"fit_iterations": 0}, "fit_iterations"),
