@@ -133,7 +133,8 @@ def test_the_handle_is_searched_near_the_prediction() -> None:
     wide = refine_handle(points, predicted, T_TRUE, SIZE, HandleRefinement(max_turn_deg=90.0))
     assert wide.rotation_applied
     # (the strays nearest the handle, 18-20° from it, pull its mean by 2°)
-    assert rotation_angle_deg(wide.rotation, R_TRUE) < 3.0, rotation_angle_deg(wide.rotation, R_TRUE)
+    off_deg = rotation_angle_deg(wide.rotation, R_TRUE)
+    assert off_deg < 3.0, off_deg
 
 
 def test_a_body_far_from_the_predicted_size_changes_nothing() -> None:
