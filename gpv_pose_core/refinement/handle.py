@@ -26,8 +26,8 @@ be read off the points themselves:
    handle. Otherwise (the handle hidden or unclear) the rotation is unchanged. The search stays
    near the prediction because on noisy clouds the points beyond the body are mostly not the
    handle (flying pixels along the silhouette, a mask leaking onto the table): searched all
-   round, the densest window was noise more often (hard validation split, visible handles
-   within 10° and 5 cm: 69.1 % all round against 76.4 % within 60°).
+   round, the densest window was noise more often (a prototype on the hard validation split's
+   network poses, visible handles within 10° and 5 cm: 69.1 % all round, 76.4 % within 60°).
 4. **Centre.** With an accepted circle and ``move_centre``, the centre moves onto the circle's
    centre in the object's xz plane (the box of a mug is centred on its body's axis).
 
