@@ -142,8 +142,12 @@ def test_quick_demo_run(tmp_path):
     save_checkpoint(checkpoint, net)
     lines: list[str] = []
     out = tmp_path / "demo"
+    # the steps after the network that turn rotations are off, so the node's output must be the
+    # network's identity (the handle step turns a mug whose handle the points show)
     summary = demo.run_demo(out_dir=out, frames=3, rate_hz=2.0, objects=2, checkpoint=checkpoint,
-                            overlays=2, node_params={"precision": "fp32"}, echo=lines.append)
+                            overlays=2, echo=lines.append,
+                            node_params={"precision": "fp32", "refine_handle": False,
+                                         "refine_faces": False, "refine_laptop": False})
     text = "\n".join(lines)
     assert summary["frames_sent"] == 3
     assert 1 <= summary["frames_answered"] <= 3
