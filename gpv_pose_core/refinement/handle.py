@@ -34,7 +34,11 @@ be read off the points themselves:
 Chosen on the validation splits (``--seed 93000``) with the ``default`` model and measured on
 the test splits in the model card. It is not part of GPV-Pose; it is on by default in
 :class:`~gpv_pose_core.PoseEstimator` (``refine_handle=False`` turns it off), which runs it on
-the same points as the box refinement (at least 1,024 per object), before it.
+the same points as the box refinement, before it: at least ``cloud_points`` (4,096) of a mug's,
+drawn from its mask after the network's draws (validation pair, ``default``: mug 10°5cm with
+1,024 / 2,048 / 4,096 / 8,192 points 69.7 / 74.3 / 74.3 / 70.5 on the hard split and 86.2 /
+87.7 / 89.5 / 93.4 on the standard one; a better body circle, so better centres, and more of
+the handle's points).
 """
 
 from __future__ import annotations
@@ -68,7 +72,7 @@ class HandleRefinement:
     mean_window_deg: float = 20.0
     min_contrast: float = 2.0
     move_centre: bool = True
-    cloud_points: int = 1024
+    cloud_points: int = 4096
 
     def __post_init__(self) -> None:
         checks = (

@@ -725,13 +725,17 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
 
 def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
     est = PoseEstimator(random_net, num_points=256, refine_box=False, refine_faces=False)
-    assert est._extra_sets(6) == 3 and est._extra_sets(3) == 0
+    # the handle step's 4,096 points: 16 draws of 256, the network's one and 15 more
+    assert HandleRefinement().cloud_points == 4096
+    assert est._extra_sets(6) == 15 and est._extra_sets(3) == 0
     est.handle_refinement = HandleRefinement(cloud_points=2048)
     assert est._extra_sets(6) == 7 and est._extra_sets(1) == 0
     est.handle_refinement = None
     assert est._extra_sets(6) == 0
     both = PoseEstimator(random_net, num_points=256)
-    assert both._extra_sets(6) == both._extra_sets(2) == both._refine_sets == 3
+    assert both._extra_sets(2) == both._refine_sets == 3 and both._extra_sets(6) == 15
+    default = PoseEstimator(random_net, num_points=1028)
+    assert default._extra_sets(6) == 3 and default._extra_sets(1) == 0
     # cameras: the face refinement's points, with the box refinement on or off
     faces = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False)
     assert faces._extra_sets(3) == 3 and faces._extra_sets(6) == 0
