@@ -126,9 +126,14 @@ _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 _MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
 _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
 _LAPTOP_ID = next(c.id for c in CATEGORIES if c.name == "laptop")
-# The estimator attribute of the step that turns a category's rotation (before the box step).
-_ROTATION_STEP = {_MUG_ID: "handle_refinement", _CAMERA_ID: "face_refinement",
-                  _LAPTOP_ID: "laptop_refinement"}
+# The step that turns a category's rotation (before the box step): the estimator attribute
+# holding its settings and its function (whose result has ``rotation`` and, for the handle
+# step, the ``translation_m`` it moved onto the mug's axis).
+_ROTATION_STEP: dict[int, tuple[str, Callable[..., Any]]] = {
+    _MUG_ID: ("handle_refinement", refine_handle),
+    _CAMERA_ID: ("face_refinement", refine_faces),
+    _LAPTOP_ID: ("laptop_refinement", refine_laptop),
+}
 
 
 _Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement, LaptopRefinement)
@@ -602,24 +607,9 @@ class PoseEstimator:
         camera, the face refinement's, for a laptop, the laptop refinement's."""
         steps = [self.box_refinement]
         if category_id in _ROTATION_STEP:
-            steps.append(getattr(self, _ROTATION_STEP[category_id]))
+            steps.append(getattr(self, _ROTATION_STEP[category_id][0]))
         wanted = max((step.cloud_points for step in steps if step is not None), default=0)
         return max(0, -(-wanted // self.num_points) - self.samples)
-
-    def _refined_handle(
-        self,
-        points_cam_m: np.ndarray,
-        rotation: np.ndarray,
-        translation_m: np.ndarray,
-        size_m: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """A mug's (rotation, translation) after the handle refinement, or unchanged when it is
-        off or the network's pose is unusable (non-finite, or a size not positive)."""
-        if self.handle_refinement is None or not _usable(rotation, translation_m, size_m):
-            return rotation, translation_m
-        refined = refine_handle(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
-                                self.handle_refinement)
-        return refined.rotation, refined.translation_m
 
     def refinements_text(self) -> str:
         """Which steps after the network are on, for logs: ``"box refinement on, mug handle
@@ -634,20 +624,19 @@ class PoseEstimator:
         rotation: np.ndarray,
         translation_m: np.ndarray,
         size_m: np.ndarray,
-    ) -> np.ndarray:
-        """A camera's rotation after the face refinement, a laptop's after the laptop
-        refinement; unchanged for other categories, when that step is off, or when the
-        network's pose is unusable (non-finite, or a size not positive)."""
-        if not _usable(rotation, translation_m, size_m):
-            return rotation
-        points = points_cam_m.reshape(-1, 3)
-        if category_id == _CAMERA_ID and self.face_refinement is not None:
-            return refine_faces(points, rotation, translation_m, size_m,
-                                self.face_refinement).rotation
-        if category_id == _LAPTOP_ID and self.laptop_refinement is not None:
-            return refine_laptop(points, rotation, translation_m, size_m,
-                                 self.laptop_refinement).rotation
-        return rotation
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(rotation, translation) after the category's rotation step (``_ROTATION_STEP``: a
+        mug's handle, which also centres it on its body, a camera's faces, a laptop's planes);
+        unchanged for other categories, when that step is off, or when the network's pose is
+        unusable (non-finite, or a size not positive)."""
+        if category_id not in _ROTATION_STEP or not _usable(rotation, translation_m, size_m):
+            return rotation, translation_m
+        name, step = _ROTATION_STEP[category_id]
+        settings = getattr(self, name)
+        if settings is None:
+            return rotation, translation_m
+        refined = step(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m, settings)
+        return refined.rotation, getattr(refined, "translation_m", translation_m)
 
     def _refined_box(
         self,
@@ -681,12 +670,8 @@ class PoseEstimator:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One object's (rotation, translation, size) after the steps that are on, in the order
         of ``REFINEMENT_ATTRIBUTES``: its category's rotation step, then the box."""
-        if category_id == _MUG_ID:
-            rotation, translation_m = self._refined_handle(
-                points_cam_m, rotation, translation_m, size_m)
-        else:
-            rotation = self._refined_rotation(
-                category_id, points_cam_m, rotation, translation_m, size_m)
+        rotation, translation_m = self._refined_rotation(
+            category_id, points_cam_m, rotation, translation_m, size_m)
         translation_m, size_m = self._refined_box(
             points_cam_m, rotation, translation_m, size_m, category_id)
         return rotation, translation_m, size_m

@@ -707,7 +707,8 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
         return real(*args, **kwargs)
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(estimator_module, "refine_laptop", spy)
+        patch.setitem(estimator_module._ROTATION_STEP, estimator_module._LAPTOP_ID,
+                      ("laptop_refinement", spy))
         [again] = on.estimate(one.depth_m, one.labels, K)
     if not seen[0]:
         pytest.skip("numpy's BLAS is not one threadpoolctl can see here")
@@ -761,7 +762,6 @@ def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPV
         out_t, out_s = est._refined_box(points, np.eye(3), t, s, 3)
         assert out_t is t and out_s is s
         rotation = np.eye(3)
-        out_r, out_t = est._refined_handle(points, rotation, t, s)
-        assert out_r is rotation and out_t is t
-        assert est._refined_rotation(3, points, rotation, t, s) is rotation  # camera
-        assert est._refined_rotation(5, points, rotation, t, s) is rotation  # laptop
+        for category_id in (6, 3, 5):  # mug, camera, laptop
+            out_r, out_t = est._refined_rotation(category_id, points, rotation, t, s)
+            assert out_r is rotation and out_t is t
