@@ -19,6 +19,7 @@
     refine_handle: true        # turn mugs toward the handle their points show, centre on the body
     refine_faces: true         # snap cameras' rotations to the flat faces their points show
     refine_laptop: true        # turn laptops' rotations onto their base and lid planes
+    refine_axis: true          # turn bottles' and cans' up axes onto their axis of revolution
     # Remap the segmenter's category ids to NOCS ids (1 bottle, 2 bowl, 3 camera, 4 can,
     # 5 laptop, 6 mug) as "from:to" strings; "to" = 0 ignores that category. Example:
     # category_id_map: ["7:1", "9:6", "3:0"]

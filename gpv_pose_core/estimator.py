@@ -37,7 +37,9 @@ Camera faces (``refine_faces``, on by default): likewise, a camera's rotation is
 flat faces its points show (:mod:`gpv_pose_core.refinement.faces`); ``refine_faces=False`` turns
 it off. Laptops (``refine_laptop``, on by default): a laptop's rotation is turned onto the planes
 of its base and lid (:mod:`gpv_pose_core.refinement.laptop`); ``refine_laptop=False`` turns it
-off.
+off. Bottles and cans (``refine_axis``, on by default): the up axis is turned onto the axis of
+revolution their points' normals meet (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False``
+turns it off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -83,6 +85,7 @@ from gpv_pose_core.model.hardware import (
 )
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.outputs import PoseOutput
+from gpv_pose_core.refinement.axis import AxisRefinement, refine_axis
 from gpv_pose_core.refinement.box import BoxRefinement, refine_box
 from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
 from gpv_pose_core.refinement.handle import HandleRefinement, refine_handle
@@ -126,6 +129,8 @@ _CATEGORY_BY_ID = {c.id: c for c in CATEGORIES}
 _MUG_ID = next(c.id for c in CATEGORIES if c.name == "mug")
 _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
 _LAPTOP_ID = next(c.id for c in CATEGORIES if c.name == "laptop")
+_BOTTLE_ID = next(c.id for c in CATEGORIES if c.name == "bottle")
+_CAN_ID = next(c.id for c in CATEGORIES if c.name == "can")
 # The step that turns a category's rotation (before the box step): the estimator attribute
 # holding its settings and its function (whose result has ``rotation`` and, for the handle
 # step, the ``translation_m`` it moved onto the mug's axis).
@@ -133,10 +138,13 @@ _ROTATION_STEP: dict[int, tuple[str, Callable[..., Any]]] = {
     _MUG_ID: ("handle_refinement", refine_handle),
     _CAMERA_ID: ("face_refinement", refine_faces),
     _LAPTOP_ID: ("laptop_refinement", refine_laptop),
+    _BOTTLE_ID: ("axis_refinement", refine_axis),
+    _CAN_ID: ("axis_refinement", refine_axis),
 }
 
 
-_Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement, LaptopRefinement)
+_Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement, LaptopRefinement,
+                    AxisRefinement)
 
 
 def _settings(argument: str, value: object, kind: type[_Settings]) -> _Settings | None:
@@ -314,17 +322,23 @@ class PoseEstimator:
             :class:`~gpv_pose_core.refinement.laptop.LaptopRefinement`; a
             ``LaptopRefinement``: with those settings; False: the network's laptop rotations
             unchanged.
+        refine_axis: True (default): :meth:`estimate_frame` turns each bottle's and can's up
+            axis onto the axis of revolution its points show (module docstring) with the
+            default :class:`~gpv_pose_core.refinement.axis.AxisRefinement`; an
+            ``AxisRefinement``: with those settings; False: the network's bottle and can
+            rotations unchanged.
     """
 
     #: The attributes holding the settings of the steps after the network (None = off), in
     #: the order they run: each may be set to None or to new settings between frames.
     REFINEMENT_ATTRIBUTES = ("handle_refinement", "face_refinement", "laptop_refinement",
-                             "box_refinement")
+                             "axis_refinement", "box_refinement")
     #: What :meth:`refinements_text` calls each of them, in the order it names them.
     REFINEMENT_LABELS = {"box_refinement": "box refinement",
                          "handle_refinement": "mug handle refinement",
                          "face_refinement": "camera face refinement",
-                         "laptop_refinement": "laptop refinement"}
+                         "laptop_refinement": "laptop refinement",
+                         "axis_refinement": "bottle and can axis refinement"}
 
     def __init__(
         self,
@@ -345,6 +359,7 @@ class PoseEstimator:
         refine_handle: bool | HandleRefinement = True,
         refine_faces: bool | FaceRefinement = True,
         refine_laptop: bool | LaptopRefinement = True,
+        refine_axis: bool | AxisRefinement = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -399,6 +414,7 @@ class PoseEstimator:
         self.handle_refinement = _settings("refine_handle", refine_handle, HandleRefinement)
         self.face_refinement = _settings("refine_faces", refine_faces, FaceRefinement)
         self.laptop_refinement = _settings("refine_laptop", refine_laptop, LaptopRefinement)
+        self.axis_refinement = _settings("refine_axis", refine_axis, AxisRefinement)
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -604,7 +620,8 @@ class PoseEstimator:
     def _extra_sets(self, category_id: int) -> int:
         """Draws of an object for the refinements alone, after the network's ``samples``: enough
         for the box refinement's ``cloud_points`` and, for a mug, the handle refinement's, for a
-        camera, the face refinement's, for a laptop, the laptop refinement's."""
+        camera, the face refinement's, for a laptop, the laptop refinement's, for a bottle or a
+        can, the axis refinement's."""
         steps = [self.box_refinement]
         if category_id in _ROTATION_STEP:
             steps.append(getattr(self, _ROTATION_STEP[category_id][0]))
@@ -626,7 +643,8 @@ class PoseEstimator:
         size_m: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(rotation, translation) after the category's rotation step (``_ROTATION_STEP``: a
-        mug's handle, which also centres it on its body, a camera's faces, a laptop's planes);
+        mug's handle, which also centres it on its body, a camera's faces, a laptop's planes,
+        a bottle's or can's axis of revolution);
         unchanged for other categories, when that step is off, or when the network's pose is
         unusable (non-finite, or a size not positive)."""
         if category_id not in _ROTATION_STEP or not _usable(rotation, translation_m, size_m):

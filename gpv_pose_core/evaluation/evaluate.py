@@ -390,6 +390,7 @@ def evaluate_dataset(
     refine_handle: bool = True,
     refine_faces: bool = True,
     refine_laptop: bool = True,
+    refine_axis: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -411,6 +412,8 @@ def evaluate_dataset(
             (``gpv_pose_core.refinement.faces``).
         refine_laptop: likewise for the laptops' refinement
             (``gpv_pose_core.refinement.laptop``).
+        refine_axis: likewise for the bottles' and cans' axis refinement
+            (``gpv_pose_core.refinement.axis``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -423,7 +426,7 @@ def evaluate_dataset(
         estimator = PoseEstimator.from_checkpoint(
             checkpoint, device=device, precision=precision, seed=seed, samples=samples,
             refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
-            refine_laptop=refine_laptop,
+            refine_laptop=refine_laptop, refine_axis=refine_axis,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress

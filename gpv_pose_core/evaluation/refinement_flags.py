@@ -1,8 +1,8 @@
 """The command-line switches of the estimator's steps after the network, shared by
 ``gpv-pose eval``, ``bench`` and ``replay``: ``--no-refine-box``, ``--no-refine-handle``,
-``--no-refine-faces`` and ``--no-refine-laptop`` set ``PoseEstimator``'s ``refine_box``,
-``refine_handle``, ``refine_faces`` and ``refine_laptop`` (and, with ``bench --node``, the node
-parameters of the same names)."""
+``--no-refine-faces``, ``--no-refine-laptop`` and ``--no-refine-axis`` set ``PoseEstimator``'s
+``refine_box``, ``refine_handle``, ``refine_faces``, ``refine_laptop`` and ``refine_axis`` (and,
+with ``bench --node``, the node parameters of the same names)."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ class RefinementOptions(TypedDict):
     refine_handle: bool
     refine_faces: bool
     refine_laptop: bool
+    refine_axis: bool
 
 #: (estimator argument / node parameter, flag, what turning it off leaves as regressed)
 REFINEMENTS: tuple[tuple[str, str, str], ...] = (
@@ -35,6 +36,9 @@ REFINEMENTS: tuple[tuple[str, str, str], ...] = (
     ("refine_laptop", "--no-refine-laptop",
      "the network's laptop rotations, without turning them onto the base and lid planes the "
      "points show (gpv_pose_core.refinement.laptop)"),
+    ("refine_axis", "--no-refine-axis",
+     "the network's bottle and can up axes, without turning them onto the axis of revolution "
+     "the points show (gpv_pose_core.refinement.axis)"),
 )
 
 

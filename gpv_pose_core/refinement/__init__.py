@@ -6,9 +6,10 @@ In the order :class:`~gpv_pose_core.PoseEstimator` runs them (``REFINEMENT_ATTRI
 - ``handle`` (mugs): turn about the up axis toward the handle, centre on the body's axis;
 - ``faces`` (cameras): snap the rotation to the flat faces;
 - ``laptop`` (laptops): turn the rotation onto the base's and the lid's planes;
+- ``axis`` (bottles, cans): turn the up axis onto the axis of revolution the normals meet;
 - ``box`` (every object): move the box's centre and size toward the points' extent.
 
 ``planes`` holds the plane fit and RANSAC search of ``faces`` and ``laptop``, ``checks`` the
-input and settings checks all four share. None of this is part of GPV-Pose; each step is on by
+input and settings checks all five share. None of this is part of GPV-Pose; each step is on by
 default and has its own ``refine_*`` switch.
 """

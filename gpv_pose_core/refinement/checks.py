@@ -1,5 +1,5 @@
 """Input and settings checks shared by the refinement steps (``box``, ``handle``, ``faces``,
-``laptop``)."""
+``laptop``, ``axis``)."""
 
 from __future__ import annotations
 

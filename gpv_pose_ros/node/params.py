@@ -47,6 +47,7 @@ class NodeParams:
     refine_handle: bool = True
     refine_faces: bool = True
     refine_laptop: bool = True
+    refine_axis: bool = True
     category_id_map: tuple[str, ...] = ()
     label_8bit_mode: str = "category"
     sync_slop_s: float = 0.02
@@ -146,6 +147,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "refine_laptop": "turn each laptop's rotation onto the planes of its base and lid that its "
                      "depth points show (before refine_box); false = the network's laptop "
                      "rotations as regressed",
+    "refine_axis": "turn each bottle's and can's up axis onto the axis of revolution its depth "
+                   "points show (before refine_box); false = the network's bottle and can "
+                   "rotations as regressed",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
                        "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "

@@ -296,6 +296,7 @@ class _PoseServing(_NodeBase):
             refine_handle=p.refine_handle,
             refine_faces=p.refine_faces,
             refine_laptop=p.refine_laptop,
+            refine_axis=p.refine_axis,
         )
 
     def _model_description(self) -> str:

@@ -30,6 +30,7 @@ from gpv_pose_core.estimator import (  # noqa: E402
 )
 from gpv_pose_core.model.checkpoints import CheckpointError, save_checkpoint  # noqa: E402
 from gpv_pose_core.model.network import GPVNet  # noqa: E402
+from gpv_pose_core.refinement.axis import AxisRefinement  # noqa: E402
 from gpv_pose_core.refinement.box import BoxRefinement, refine_box  # noqa: E402
 from gpv_pose_core.refinement.faces import FaceRefinement  # noqa: E402
 from gpv_pose_core.refinement.handle import HandleRefinement  # noqa: E402
@@ -538,12 +539,13 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
     # points, then more from the same generator up to cloud_points.
     settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0, max_change=1.0,
                              cloud_points=cloud_points)
-    # (the camera's face and the laptop's refinements off: their rotations stay the network's,
-    # their draws the box's)
+    # (the camera's face, the laptop's and the bottle's and can's axis refinements off: their
+    # rotations stay the network's, their draws the box's)
     on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
-                       refine_box=settings, refine_faces=False, refine_laptop=False)
+                       refine_box=settings, refine_faces=False, refine_laptop=False,
+                       refine_axis=False)
     off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False,
-                        refine_faces=False, refine_laptop=False)
+                        refine_faces=False, refine_laptop=False, refine_axis=False)
     assert off.box_refinement is None and on.box_refinement == settings
     groups = label_pixel_groups(scene.labels)
     raw = off.estimate(scene.depth_m, scene.labels, K)
@@ -647,10 +649,11 @@ def test_a_mug_is_turned_to_its_handle_and_the_rest_left_alone() -> None:
 
 
 def _box_seen_off(label: int, truth_r: np.ndarray, truth_t: np.ndarray,
-                  size: np.ndarray, predicted: np.ndarray):
-    """A one-box scene labelled ``label`` and a fixed network that gives it the rotation
-    ``predicted`` (its translation right on average, its size the category's mean)."""
-    one = render_scene([AnalyticObject("box", label, truth_r, truth_t, size)], K, HEIGHT, WIDTH)
+                  size: np.ndarray, predicted: np.ndarray, shape: str = "box"):
+    """A one-object scene (a box, or a ``shape="cylinder"``) labelled ``label`` and a fixed
+    network that gives it the rotation ``predicted`` (its translation right on average, its
+    size the category's mean)."""
+    one = render_scene([AnalyticObject(shape, label, truth_r, truth_t, size)], K, HEIGHT, WIDTH)
     visible = _visible_points(one.depth_m, one.labels == label)
     net = _fixed_network(predicted[:, 1], predicted[:, 0], truth_t - visible.mean(axis=0),
                          np.zeros(3))
@@ -715,13 +718,38 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
     assert len(seen) == 1 and all(n == 1 for n in seen[0])
     np.testing.assert_array_equal(again.rotation, turned.rotation)
     np.testing.assert_array_equal(turned.translation, raw.translation)
-    # other categories keep the network's rotation: the same box labelled a can
-    as_can = render_scene([AnalyticObject("box", 4001, truth_r, truth_t, truth_size)], K,
-                          HEIGHT, WIDTH)
-    [can] = on.estimate(as_can.depth_m, as_can.labels, K)
-    np.testing.assert_allclose(can.rotation[:, 1], raw.rotation[:, 1], atol=1e-9)
+    # categories without a rotation step keep the network's rotation: the same box as a bowl
+    as_bowl = render_scene([AnalyticObject("box", 2001, truth_r, truth_t, truth_size)], K,
+                           HEIGHT, WIDTH)
+    [bowl] = on.estimate(as_bowl.depth_m, as_bowl.labels, K)
+    np.testing.assert_allclose(bowl.rotation[:, 1], raw.rotation[:, 1], atol=1e-9)
     with pytest.raises(EstimatorInputError, match="refine_laptop"):
         PoseEstimator(net, refine_laptop="on")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("label", [1001, 4001])
+def test_a_bottle_or_can_is_turned_onto_its_axis_of_revolution(label: int) -> None:
+    # A cylinder whose up axis the fixed network tilts 8° off: the axis step turns it back;
+    # refine_axis=False keeps the network's.
+    truth_r = rotation_about([1.0, 0.0, 0.0], -2.4) @ rotation_about([0.0, 1.0, 0.0], 0.5)
+    truth_t = np.array([0.02, 0.03, 0.55])
+    size = np.array([0.07, 0.16, 0.07])
+    predicted = truth_r @ rotation_about([1.0, 0.0, -0.5], np.radians(8.0))
+    one, net = _box_seen_off(label, truth_r, truth_t, size, predicted, shape="cylinder")
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_axis=False)
+    assert off.axis_refinement is None and on.axis_refinement == AxisRefinement()
+    [raw] = off.estimate(one.depth_m, one.labels, K)
+    [turned] = on.estimate(one.depth_m, one.labels, K)
+
+    def up_error(rotation: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(np.clip(rotation[:, 1] @ truth_r[:, 1], -1, 1))))
+
+    assert up_error(raw.rotation) == pytest.approx(8.0, abs=0.1)
+    assert up_error(turned.rotation) < 2.0
+    np.testing.assert_array_equal(turned.translation, raw.translation)
+    with pytest.raises(EstimatorInputError, match="refine_axis"):
+        PoseEstimator(net, refine_axis="on")  # type: ignore[arg-type]
 
 
 def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
@@ -730,7 +758,9 @@ def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GP
     assert HandleRefinement().cloud_points == 4096
     assert est._extra_sets(6) == 15 and est._extra_sets(3) == 0
     est.handle_refinement = HandleRefinement(cloud_points=2048)
-    assert est._extra_sets(6) == 7 and est._extra_sets(1) == 0
+    assert est._extra_sets(6) == 7 and est._extra_sets(2) == 0
+    # a bottle's and a can's axis step: 1,024 points, the network's draw and 3 more
+    assert est._extra_sets(1) == est._extra_sets(4) == 3
     est.handle_refinement = None
     assert est._extra_sets(6) == 0
     both = PoseEstimator(random_net, num_points=256)

@@ -91,11 +91,12 @@ def _bag_frames(bag):
 def test_offline_replay_json_and_output_bag(small_bag, capsys):
     root, bag, checkpoint = small_bag
     out_json, out_bag = root / "poses.jsonl", root / "out_bag"
-    # the known network's poses exactly: --no-refine-box / -handle / -faces / -laptop (the
-    # refinements have their own tests)
+    # the known network's poses exactly: --no-refine-box / -handle / -faces / -laptop / -axis
+    # (the refinements have their own tests)
     args = _parse([bag, "--checkpoint", checkpoint, "--precision", "fp32", "--samples", "2",
                    "--no-refine-box", "--no-refine-handle", "--no-refine-faces",
-                   "--no-refine-laptop", "--json", out_json, "--output", out_bag])
+                   "--no-refine-laptop", "--no-refine-axis", "--json", out_json,
+                   "--output", out_bag])
     assert replay.run(args) == 0
     printed = capsys.readouterr().out
     assert "2 synchronised frames" in printed
@@ -232,7 +233,7 @@ def live_node(small_bag):
     root, _, checkpoint = small_bag
     node = NodeProcess({"checkpoint": str(checkpoint), "precision": "fp32", "refine_box": False,
                         "refine_handle": False, "refine_faces": False,
-                        "refine_laptop": False},
+                        "refine_laptop": False, "refine_axis": False},
                        log_path=root / "node.log").start()
     yield node
     code = node.stop()

@@ -56,6 +56,7 @@ def node(checkpoint, tmp_path_factory):
             "refine_handle": False,
             "refine_faces": False,
             "refine_laptop": False,
+            "refine_axis": False,
             **rh.RELIABLE_PARAMS,
         },
         log_path=tmp_path_factory.mktemp("log") / "node.log",

@@ -147,7 +147,8 @@ def test_quick_demo_run(tmp_path):
     summary = demo.run_demo(out_dir=out, frames=3, rate_hz=2.0, objects=2, checkpoint=checkpoint,
                             overlays=2, echo=lines.append,
                             node_params={"precision": "fp32", "refine_handle": False,
-                                         "refine_faces": False, "refine_laptop": False})
+                                         "refine_faces": False, "refine_laptop": False,
+                                         "refine_axis": False})
     text = "\n".join(lines)
     assert summary["frames_sent"] == 3
     assert 1 <= summary["frames_answered"] <= 3
