@@ -51,8 +51,9 @@ __all__ = ["AxisRefinement", "RefinedAxis", "refine_axis", "normal_lines", "fit_
 
 #: The two grids' offsets, in cubes (step 2).
 _GRID_OFFSETS = (0.0, 0.5)
-#: The covariance's upper-triangle entries, in the order the bins sum their products.
-_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+#: The covariance's upper-triangle entries (row, column), in the order the cubes sum products.
+_ROWS = np.array([0, 0, 0, 1, 1, 2])
+_COLUMNS = np.array([0, 1, 2, 1, 2, 2])
 
 
 @dataclass(frozen=True)
@@ -111,35 +112,36 @@ def normal_lines(points_m: np.ndarray, voxel_m: float, min_points: int) -> np.nd
         shifted grid's, each in the lexicographic order of their integer coordinates.
     """
     points = np.asarray(points_m, dtype=np.float64)
-    if len(points) == 0:
+    count = len(points)
+    if count == 0:
         return np.zeros((0, 6))
     # One integer per cube of either grid (the second grid's after the first's), so that one
-    # sort and one summation serve both.
-    keys = []
-    first_free = 0
-    for offset in _GRID_OFFSETS:
-        cells = np.floor(points / voxel_m + offset).astype(np.int64)
-        cells -= cells.min(axis=0)
-        spans = cells.max(axis=0) + 1
-        grid_keys = (cells[:, 0] * spans[1] + cells[:, 1]) * spans[2] + cells[:, 2]
-        keys.append(grid_keys + first_free)
-        first_free += int(spans.prod())
-    all_keys = np.concatenate(keys)
-    order = np.argsort(all_keys, kind="stable")
-    sorted_keys = all_keys[order]
+    # sort and one summation serve both. The cubes' integer coordinates start at 0 in each
+    # grid: floor is monotonic, so the least one is that of the points' least coordinates
+    # (column by column: numpy's (N, 3) reductions along axis 0 are several times slower).
+    low = np.array([points[:, 0].min(), points[:, 1].min(), points[:, 2].min()])
+    high = np.array([points[:, 0].max(), points[:, 1].max(), points[:, 2].max()])
+    offsets = np.array(_GRID_OFFSETS)[:, None]
+    first = np.floor(low / voxel_m + offsets).astype(np.int64)  # (grids, 3)
+    spans = np.floor(high / voxel_m + offsets).astype(np.int64) - first + 1
+    cells = np.floor(points / voxel_m + offsets[:, None]).astype(np.int64) - first[:, None]
+    keys = (cells[..., 0] * spans[:, 1:2] + cells[..., 1]) * spans[:, 2:3] + cells[..., 2]
+    keys[1:] += np.cumsum(spans.prod(axis=1))[:-1, None]
+    keys = keys.reshape(-1)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
     starts = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
     counts = np.diff(np.r_[starts, sorted_keys.size])
     full = counts >= min_points
     if not np.any(full):
         return np.zeros((0, 6))
-    both = np.concatenate((points, points))[order]
-    products = np.stack([both[:, i] * both[:, j] for i, j in _PAIRS], axis=1)
-    sums = np.add.reduceat(np.concatenate((both, products), axis=1), starts, axis=0)[full]
-    weight = counts[full].astype(np.float64)[:, None]
-    mean, second = sums[:, :3] / weight, sums[:, 3:] / weight
+    rows = points[order % count]
+    features = np.concatenate((rows, rows[:, _ROWS] * rows[:, _COLUMNS]), axis=1)
+    sums = np.add.reduceat(features, starts, axis=0)[full] / counts[full, None]
+    mean = sums[:, :3]
     cov = np.empty((mean.shape[0], 3, 3))
-    for (i, j), column in zip(_PAIRS, second.T, strict=True):
-        cov[:, i, j] = cov[:, j, i] = column - mean[:, i] * mean[:, j]
+    cov[:, _ROWS, _COLUMNS] = sums[:, 3:] - mean[:, _ROWS] * mean[:, _COLUMNS]
+    cov[:, _COLUMNS, _ROWS] = cov[:, _ROWS, _COLUMNS]
     normal = np.linalg.eigh(cov)[1][:, :, 0]  # eigenvalues ascending: the least spread
     return np.concatenate((normal, _cross(mean, normal)), axis=1)
 
