@@ -187,19 +187,24 @@ def test_normal_lines_are_the_cubes_least_spread_directions_through_their_means(
     assert lines.shape[1] == 6 and len(lines) > 10
     np.testing.assert_allclose(np.abs(lines[:, :3] @ normal), 1.0, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(lines[:, :3], axis=1), 1.0, atol=1e-12)
-    # the moment is q x n for a point q on the plane: q . n = 0.01 for the plane's points
-    cells = np.floor(plane / 0.02).astype(int)
-    keys, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    # per grid (cubes of 2 cm, the second shifted by half a cube), in the cubes' order
     expected = []
-    for k in np.flatnonzero(counts >= 6):
-        members = plane[inverse.reshape(-1) == k]
-        mean = members.mean(axis=0)
-        n = np.linalg.svd(members - mean)[2][-1]
-        expected.append(np.concatenate([n, np.cross(mean, n)]))
+    for offset in (0.0, 0.5):
+        cells = np.floor(plane / 0.02 + offset).astype(int)
+        _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+        for k in np.flatnonzero(counts >= 6):
+            members = plane[inverse.reshape(-1) == k]
+            mean = members.mean(axis=0)
+            n = np.linalg.svd(members - mean)[2][-1]
+            expected.append(np.concatenate([n, np.cross(mean, n)]))
     expected = np.array(expected)
-    first = lines[: len(expected)]
-    signs = np.sign(np.sum(first[:, :3] * expected[:, :3], axis=1))
-    np.testing.assert_allclose(first, expected * signs[:, None], atol=1e-9)
+    assert lines.shape == expected.shape
+    signs = np.sign(np.sum(lines[:, :3] * expected[:, :3], axis=1))
+    np.testing.assert_allclose(lines, expected * signs[:, None], atol=1e-9)
+    # far from the origin (the cubes' integer coordinates are shifted to start at 0): the same
+    shift = np.array([3.01, -2.0, 7.5])
+    moved = normal_lines(plane + shift, 0.02, 6)
+    assert len(moved) > 10 and np.all(np.abs(np.abs(moved[:, :3] @ normal) - 1.0) < 1e-9)
 
 
 def test_fit_axis_finds_the_axis_that_exact_lines_meet() -> None:
