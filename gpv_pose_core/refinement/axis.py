@@ -31,9 +31,10 @@ the normal lines fixes most of that:
    disagree with the network too much to trust either, and nothing changes). The centre is left
    to the box refinement that follows.
 
-Chosen on the validation splits (``--seed 93000``, the ``default`` model's poses): the hard
-split's bottles within 5° and 5 cm 68.4 -> 88.6 %, cans 81.5 -> 88.0 %, the standard split's
-93.8 -> 95.0 % and 97.8 -> 97.8 %. Bowls (near-spherical inside, so their normals' lines nearly
+Chosen on the validation splits (``--seed 93000``, on dumps of the ``default`` model's network
+poses; docs/model_card.md has the choice and the ``gpv-pose eval`` figures): the hard split's
+bottles within 5° and 5 cm 68.4 -> 88.6 %, cans 81.5 -> 88.0 %, the standard split's 93.8 ->
+95.0 % and 97.8 -> 97.8 %. Bowls (near-spherical inside, so their normals' lines nearly
 meet in a point, which fixes no axis) and mugs (the handle) came out worse and are left to the
 network. Not part of GPV-Pose; :class:`~gpv_pose_core.PoseEstimator` runs it for bottles and cans
 before the box refinement, on the same points (``refine_axis=False`` turns it off).
