@@ -38,8 +38,8 @@ flat faces its points show (:mod:`gpv_pose_core.refinement.faces`); ``refine_fac
 it off. Laptops (``refine_laptop``, on by default): a laptop's rotation is turned onto the planes
 of its base and lid (:mod:`gpv_pose_core.refinement.laptop`); ``refine_laptop=False`` turns it
 off. Bottles and cans (``refine_axis``, on by default): the up axis is turned onto the axis of
-revolution their points' normals meet (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False``
-turns it off.
+revolution their points' normals meet, and after the box refinement the centre is put on that
+axis (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False`` turns it off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -85,7 +85,7 @@ from gpv_pose_core.model.hardware import (
 )
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.outputs import PoseOutput
-from gpv_pose_core.refinement.axis import AxisRefinement, refine_axis
+from gpv_pose_core.refinement.axis import AxisRefinement, RefinedAxis, centre_on_axis, refine_axis
 from gpv_pose_core.refinement.box import BoxRefinement, refine_box
 from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
 from gpv_pose_core.refinement.handle import HandleRefinement, refine_handle
@@ -641,20 +641,20 @@ class PoseEstimator:
         rotation: np.ndarray,
         translation_m: np.ndarray,
         size_m: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(rotation, translation) after the category's rotation step (``_ROTATION_STEP``: a
-        mug's handle, which also centres it on its body, a camera's faces, a laptop's planes,
-        a bottle's or can's axis of revolution);
-        unchanged for other categories, when that step is off, or when the network's pose is
+    ) -> tuple[np.ndarray, np.ndarray, Any]:
+        """(rotation, translation, the step's result) after the category's rotation step
+        (``_ROTATION_STEP``: a mug's handle, which also centres it on its body, a camera's faces,
+        a laptop's planes, a bottle's or can's axis of revolution); unchanged, and None for the
+        result, for other categories, when that step is off, or when the network's pose is
         unusable (non-finite, or a size not positive)."""
         if category_id not in _ROTATION_STEP or not _usable(rotation, translation_m, size_m):
-            return rotation, translation_m
+            return rotation, translation_m, None
         name, step = _ROTATION_STEP[category_id]
         settings = getattr(self, name)
         if settings is None:
-            return rotation, translation_m
+            return rotation, translation_m, None
         refined = step(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m, settings)
-        return refined.rotation, getattr(refined, "translation_m", translation_m)
+        return refined.rotation, getattr(refined, "translation_m", translation_m), refined
 
     def _refined_box(
         self,
@@ -687,11 +687,15 @@ class PoseEstimator:
         size_m: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One object's (rotation, translation, size) after the steps that are on, in the order
-        of ``REFINEMENT_ATTRIBUTES``: its category's rotation step, then the box."""
-        rotation, translation_m = self._refined_rotation(
+        of ``REFINEMENT_ATTRIBUTES``: its category's rotation step, then the box; a bottle's or
+        can's centre then goes onto the axis its rotation step fitted (``centre_on_axis``)."""
+        rotation, translation_m, step_result = self._refined_rotation(
             category_id, points_cam_m, rotation, translation_m, size_m)
         translation_m, size_m = self._refined_box(
             points_cam_m, rotation, translation_m, size_m, category_id)
+        if isinstance(step_result, RefinedAxis) and self.axis_refinement is not None:
+            translation_m = centre_on_axis(translation_m, size_m, step_result,
+                                           self.axis_refinement)
         return rotation, translation_m, size_m
 
     def estimate_frame(

@@ -28,8 +28,14 @@ the normal lines fixes most of that:
    residuals ``r`` make it robust to lines from edges, noise and strays.
 4. **Turn.** The rotation turns by the least rotation that takes its y axis onto ``a``
    (``a`` signed as the prediction), unless that is more than ``max_turn_deg`` (then the points
-   disagree with the network too much to trust either, and nothing changes). The centre is left
-   to the box refinement that follows.
+   disagree with the network too much to trust either, and nothing changes).
+5. **Centre.** The fit also gives where the axis runs (its moment ``m``: the line's point
+   nearest the predicted centre is ``a x m``). A bottle's or can's box is centred on its axis,
+   so after the box refinement (which sets the centre's height and the size from the points'
+   extent) :func:`centre_on_axis` moves the centre across the axis onto it, with
+   ``move_centre``, unless that is more than ``max_centre_move`` times the box's x extent (its
+   diameter). The points' extent across the axis cannot give the centre there: the camera sees
+   the near half of the body only.
 
 Chosen on the validation splits (``--seed 93000``, on dumps of the ``default`` model's network
 poses; docs/model_card.md has the choice and the ``gpv-pose eval`` figures): the hard split's
@@ -48,7 +54,8 @@ import numpy as np
 
 from gpv_pose_core.refinement.checks import check_settings, object_arrays
 
-__all__ = ["AxisRefinement", "RefinedAxis", "refine_axis", "normal_lines", "fit_axis"]
+__all__ = ["AxisRefinement", "RefinedAxis", "refine_axis", "centre_on_axis", "normal_lines",
+           "fit_axis", "fit_axis_line"]
 
 #: The two grids' offsets, in cubes (step 2).
 _GRID_OFFSETS = (0.0, 0.5)
@@ -59,7 +66,8 @@ _COLUMNS = np.array([0, 1, 2, 1, 2, 2])
 
 @dataclass(frozen=True)
 class AxisRefinement:
-    """Settings of :func:`refine_axis` (module docstring, steps 1-4; lengths in metres), and
+    """Settings of :func:`refine_axis` and :func:`centre_on_axis` (module docstring, steps 1-5;
+    lengths in metres), and
     ``cloud_points``: the least number of an object's points the estimator refines from (drawn
     as for :class:`~gpv_pose_core.refinement.box.BoxRefinement`)."""
 
@@ -71,6 +79,8 @@ class AxisRefinement:
     robust_scale_m: float = 0.003
     iterations: int = 3
     max_turn_deg: float = 15.0
+    move_centre: bool = True
+    max_centre_move: float = 0.5
     cloud_points: int = 1024
 
     def __post_init__(self) -> None:
@@ -80,6 +90,7 @@ class AxisRefinement:
             ("prior_m", self.prior_m, 0.0, None),
             ("robust_scale_m", self.robust_scale_m, 1e-6, None),
             ("max_turn_deg", self.max_turn_deg, 0.0, 180.0),
+            ("max_centre_move", self.max_centre_move, 0.0, None),
         )
         check_settings(self, checks, ("min_lines", "iterations", "cloud_points"), least_int=1)
         check_settings(self, (), ("min_voxel_points",), least_int=3)
@@ -91,12 +102,16 @@ class RefinedAxis:
 
     ``applied``: the rotation was turned by ``turn_deg`` (the angle between the predicted and
     the fitted y axes; also reported when the turn was refused as too large, 0 when no fit was
-    made); ``lines``: the normal lines the fit used (0 when there were too few points)."""
+    made); ``lines``: the normal lines the fit used (0 when there were too few points);
+    ``axis_point_m``: ``(3,)`` a point of the fitted axis, metres (the one nearest the
+    predicted centre; NaN unless ``applied``): the axis is the line through it along
+    ``rotation[:, 1]``."""
 
     rotation: np.ndarray
     applied: bool
     turn_deg: float
     lines: int
+    axis_point_m: np.ndarray
 
 
 def normal_lines(points_m: np.ndarray, voxel_m: float, min_points: int) -> np.ndarray:
@@ -154,21 +169,22 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), axis=1)
 
 
-def fit_axis(
+def fit_axis_line(
     lines: np.ndarray,
     prior_axis: np.ndarray,
     prior_m: float = 0.01,
     robust_scale_m: float = 0.003,
     iterations: int = 3,
-) -> np.ndarray:
-    """The unit direction of the axis that the normal lines ``(L, 6)`` (:func:`normal_lines`)
-    meet best (module docstring, step 3), signed as ``prior_axis`` (``(3,)``, unit), in the
-    lines' frame. ``prior_m`` (metres) holds it toward ``prior_axis``; 0 fits the lines alone."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """The axis that the normal lines ``(L, 6)`` (:func:`normal_lines`) meet best (module
+    docstring, step 3), in the lines' frame: ``(direction, point)``, the unit direction signed as
+    ``prior_axis`` (``(3,)``, unit) and the axis's point nearest the frame's origin (metres).
+    ``prior_m`` (metres) holds the direction toward ``prior_axis``; 0 fits the lines alone."""
     lines = np.asarray(lines, dtype=np.float64)
     prior = np.asarray(prior_axis, dtype=np.float64)
     across = np.eye(3) - np.outer(prior, prior)
     weights = np.ones(len(lines))
-    axis = prior
+    axis, moment = prior, np.zeros(3)
     for _ in range(iterations):
         moments = (lines * weights[:, None]).T @ lines / weights.sum()
         m_aa, m_am, m_mm = moments[3:, 3:], moments[3:, :3], moments[:3, :3]
@@ -180,9 +196,21 @@ def fit_axis(
         if axis @ prior < 0:
             axis = -axis
         moment = -solve_m @ axis
-        residual = lines[:, 3:] @ axis + lines[:, :3] @ moment
+        residual = lines @ np.concatenate((moment, axis))
         weights = 1.0 / (1.0 + (residual / robust_scale_m) ** 2)
-    return axis / np.linalg.norm(axis)
+    axis = axis / np.linalg.norm(axis)
+    return axis, np.cross(axis, moment)  # a x (c x a) = c - a (a . c): the nearest point
+
+
+def fit_axis(
+    lines: np.ndarray,
+    prior_axis: np.ndarray,
+    prior_m: float = 0.01,
+    robust_scale_m: float = 0.003,
+    iterations: int = 3,
+) -> np.ndarray:
+    """The unit direction of :func:`fit_axis_line`'s axis, ``(3,)``."""
+    return fit_axis_line(lines, prior_axis, prior_m, robust_scale_m, iterations)[0]
 
 
 def _turn_onto(axis: np.ndarray) -> np.ndarray:
@@ -221,19 +249,42 @@ def refine_axis(
         ValueError: wrong shapes, non-finite values or a non-positive size.
     """
     points, rot, centre, size = object_arrays(points_cam_m, rotation, translation_m, size_m)
-    unchanged = RefinedAxis(rotation=rot.copy(), applied=False, turn_deg=0.0, lines=0)
+    nowhere = np.full(3, np.nan)
     local = (points - centre) @ rot
     local = local[np.all(np.abs(local) <= settings.box_margin * size / 2, axis=1)]
     if len(local) < settings.min_voxel_points:
-        return unchanged
+        return RefinedAxis(rotation=rot.copy(), applied=False, turn_deg=0.0, lines=0,
+                           axis_point_m=nowhere)
     lines = normal_lines(local, settings.voxel_m, settings.min_voxel_points)
     if len(lines) < settings.min_lines:
-        return RefinedAxis(rotation=rot.copy(), applied=False, turn_deg=0.0, lines=len(lines))
-    axis = fit_axis(lines, np.array([0.0, 1.0, 0.0]), settings.prior_m,
-                    settings.robust_scale_m, settings.iterations)
+        return RefinedAxis(rotation=rot.copy(), applied=False, turn_deg=0.0, lines=len(lines),
+                           axis_point_m=nowhere)
+    axis, point = fit_axis_line(lines, np.array([0.0, 1.0, 0.0]), settings.prior_m,
+                                settings.robust_scale_m, settings.iterations)
     turn_deg = float(np.degrees(np.arccos(np.clip(axis[1], -1.0, 1.0))))
     if turn_deg > settings.max_turn_deg:
         return RefinedAxis(rotation=rot.copy(), applied=False, turn_deg=turn_deg,
-                           lines=len(lines))
+                           lines=len(lines), axis_point_m=nowhere)
     return RefinedAxis(rotation=rot @ _turn_onto(axis), applied=True, turn_deg=turn_deg,
-                       lines=len(lines))
+                       lines=len(lines), axis_point_m=centre + rot @ point)
+
+
+def centre_on_axis(
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+    refined: RefinedAxis,
+    settings: AxisRefinement = AxisRefinement(),
+) -> np.ndarray:
+    """A box centre ``(3,)`` (camera frame, metres) moved across the fitted axis onto it
+    (module docstring, step 5): its position along the axis is kept. Unchanged (as float64)
+    unless ``refined.applied`` and ``settings.move_centre``, or when the move would exceed
+    ``settings.max_centre_move`` times ``size_m[0]`` (the box's x extent, metres)."""
+    centre = np.asarray(translation_m, dtype=np.float64).reshape(3)
+    if not (refined.applied and settings.move_centre):
+        return centre.copy()
+    direction = refined.rotation[:, 1]
+    onto = refined.axis_point_m + ((centre - refined.axis_point_m) @ direction) * direction
+    if not np.all(np.isfinite(onto)) or np.linalg.norm(onto - centre) > (
+            settings.max_centre_move * float(np.asarray(size_m).reshape(3)[0])):
+        return centre.copy()
+    return onto

@@ -747,9 +747,39 @@ def test_a_bottle_or_can_is_turned_onto_its_axis_of_revolution(label: int) -> No
 
     assert up_error(raw.rotation) == pytest.approx(8.0, abs=0.1)
     assert up_error(turned.rotation) < 2.0
-    np.testing.assert_array_equal(turned.translation, raw.translation)
     with pytest.raises(EstimatorInputError, match="refine_axis"):
         PoseEstimator(net, refine_axis="on")  # type: ignore[arg-type]
+
+
+def _off_axis_m(centre: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:
+    offset = centre - point
+    return float(np.linalg.norm(offset - (offset @ direction) * direction))
+
+
+@pytest.mark.parametrize("refine_box", [False, True])
+def test_a_bottle_centre_off_its_axis_is_put_on_it(refine_box: bool) -> None:
+    # The fixed network puts the centre 1.5 cm beside a bottle's axis (its rotation right): the
+    # axis step moves the centre across the axis onto it, after the box step when that is on,
+    # keeping its height; AxisRefinement(move_centre=False) leaves it where the box step put it.
+    truth_r = rotation_about([1.0, 0.0, 0.0], -2.3) @ rotation_about([0.0, 1.0, 0.0], 0.2)
+    truth_t = np.array([-0.03, 0.02, 0.6])
+    size = np.array([0.08, 0.2, 0.08])
+    one = render_scene([AnalyticObject("cylinder", 1001, truth_r, truth_t, size)], K, HEIGHT,
+                       WIDTH)
+    visible = _visible_points(one.depth_m, one.labels == 1001)
+    beside = truth_r @ np.array([0.015, 0.01, 0.0])  # across the axis and 1 cm up it
+    net = _fixed_network(truth_r[:, 1], truth_r[:, 0], truth_t + beside - visible.mean(axis=0),
+                         np.zeros(3))
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=refine_box)
+    kept = PoseEstimator(net, precision="fp32", seed=0, refine_box=refine_box,
+                         refine_axis=AxisRefinement(move_centre=False))
+    [raw] = kept.estimate(one.depth_m, one.labels, K)
+    [moved] = on.estimate(one.depth_m, one.labels, K)
+    axis = truth_r[:, 1]
+    assert _off_axis_m(raw.translation, truth_t, axis) > 0.01
+    assert _off_axis_m(moved.translation, truth_t, axis) < 0.003
+    # its height along the axis is the one before the move
+    assert (moved.translation - raw.translation) @ axis == pytest.approx(0.0, abs=1e-3)
 
 
 def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
@@ -792,6 +822,6 @@ def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPV
         out_t, out_s = est._refined_box(points, np.eye(3), t, s, 3)
         assert out_t is t and out_s is s
         rotation = np.eye(3)
-        for category_id in (6, 3, 5):  # mug, camera, laptop
-            out_r, out_t = est._refined_rotation(category_id, points, rotation, t, s)
-            assert out_r is rotation and out_t is t
+        for category_id in (6, 3, 5, 1, 4):  # mug, camera, laptop, bottle, can
+            out_r, out_t, result = est._refined_rotation(category_id, points, rotation, t, s)
+            assert out_r is rotation and out_t is t and result is None

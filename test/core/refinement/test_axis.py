@@ -15,7 +15,10 @@ from analytic_scene import rotation_about  # noqa: E402
 
 from gpv_pose_core.refinement.axis import (  # noqa: E402
     AxisRefinement,
+    RefinedAxis,
+    centre_on_axis,
     fit_axis,
+    fit_axis_line,
     normal_lines,
     refine_axis,
 )
@@ -125,12 +128,64 @@ def test_noise_and_strays_still_give_the_axis() -> None:
     assert _up_error_deg(lines_alone.rotation) < 1.5
 
 
+def _off_axis_m(point: np.ndarray) -> float:
+    offset = point - T_TRUE
+    along = R_TRUE[:, 1]
+    return float(np.linalg.norm(offset - (offset @ along) * along))
+
+
+@pytest.mark.parametrize("shape", [_can, _bottle])
+def test_the_fit_says_where_the_axis_runs(shape) -> None:
+    points, size = shape()
+    # a prediction 1.5 cm beside the axis and tilted: the fitted axis still runs through the
+    # true centre's line
+    predicted = R_TRUE @ rotation_about([1, 0, 1], np.radians(6.0))
+    out = refine_axis(points, predicted, T_TRUE + R_TRUE @ [0.015, 0.0, -0.005], size)
+    assert out.applied and _off_axis_m(out.axis_point_m) < 0.002
+
+
+def test_the_centre_is_put_on_the_axis_at_its_own_height() -> None:
+    points, size = _can()
+    out = refine_axis(points, R_TRUE, T_TRUE, size)
+    beside = T_TRUE + R_TRUE @ np.array([0.01, 0.02, -0.008])  # 2 cm up, 1.3 cm across
+    moved = centre_on_axis(beside, size, out)
+    assert _off_axis_m(moved) < 0.001
+    assert (moved - beside) @ out.rotation[:, 1] == pytest.approx(0.0, abs=1e-12)
+    # off, not applied, or a move beyond max_centre_move x the diameter: unchanged
+    np.testing.assert_array_equal(
+        centre_on_axis(beside, size, out, AxisRefinement(move_centre=False)), beside)
+    refused = RefinedAxis(rotation=R_TRUE, applied=False, turn_deg=20.0, lines=50,
+                          axis_point_m=np.full(3, np.nan))
+    np.testing.assert_array_equal(centre_on_axis(beside, size, refused), beside)
+    far = T_TRUE + R_TRUE @ np.array([0.05, 0.0, 0.0])  # 5 cm across: > 0.5 x 6.6 cm
+    np.testing.assert_array_equal(centre_on_axis(far, size, out), far)
+    assert _off_axis_m(centre_on_axis(far, size, out, AxisRefinement(max_centre_move=1.0))) < 1e-3
+
+
+def test_fit_axis_line_gives_the_nearest_point_of_the_axis() -> None:
+    rng = np.random.default_rng(8)
+    axis = np.array([0.1, 1.0, -0.2]) / np.linalg.norm([0.1, 1.0, -0.2])
+    through = np.array([0.03, 0.05, -0.02])
+    lines = []
+    for _ in range(50):
+        on_axis = through + rng.uniform(-0.1, 0.1) * axis
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        q = on_axis + rng.uniform(-0.05, 0.05) * n
+        lines.append(np.concatenate([n, np.cross(q, n)]))
+    direction, point = fit_axis_line(np.array(lines), np.array([0.0, 1.0, 0.0]), prior_m=0.0)
+    np.testing.assert_allclose(direction, axis, atol=1e-9)
+    nearest = through - (through @ axis) * axis  # the axis's point nearest the origin
+    np.testing.assert_allclose(point, nearest, atol=1e-9)
+
+
 def test_too_large_a_turn_changes_nothing() -> None:
     points, size = _can()
     predicted = R_TRUE @ rotation_about([1, 0, 0], np.radians(10.0))
     out = refine_axis(points, predicted, T_TRUE, size, AxisRefinement(max_turn_deg=5.0))
     assert not out.applied and out.turn_deg > 5.0 and out.lines > 0
     np.testing.assert_array_equal(out.rotation, predicted)
+    assert np.all(np.isnan(out.axis_point_m))
 
 
 def test_the_points_outside_the_grown_box_are_not_used() -> None:
@@ -154,6 +209,7 @@ def test_the_result_follows_a_rigid_motion_of_the_scene() -> None:
     moved = refine_axis(points @ motion.T + shift, motion @ predicted, motion @ T_TRUE + shift,
                         size)
     np.testing.assert_allclose(moved.rotation, motion @ out.rotation, atol=1e-9)
+    np.testing.assert_allclose(moved.axis_point_m, motion @ out.axis_point_m + shift, atol=1e-9)
     assert moved.turn_deg == pytest.approx(out.turn_deg, abs=1e-9)
 
 
@@ -233,6 +289,7 @@ def test_fit_axis_finds_the_axis_that_exact_lines_meet() -> None:
     ({"prior_m": -1.0}, "prior_m"),
     ({"robust_scale_m": float("nan")}, "robust_scale_m"),
     ({"max_turn_deg": 200.0}, "max_turn_deg"),
+    ({"max_centre_move": -0.1}, "max_centre_move"),
     ({"min_voxel_points": 2}, "min_voxel_points"),
     ({"iterations": 0}, "iterations"),
     ({"cloud_points": 1.5}, "cloud_points"),
