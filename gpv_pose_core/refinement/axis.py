@@ -67,7 +67,7 @@ _COLUMNS = np.array([0, 1, 2, 1, 2, 2])
 @dataclass(frozen=True)
 class AxisRefinement:
     """Settings of :func:`refine_axis` and :func:`centre_on_axis` (module docstring, steps 1-5;
-    lengths in metres), and
+    lengths in metres; ``max_centre_move`` a fraction of the box's x extent), and
     ``cloud_points``: the least number of an object's points the estimator refines from (drawn
     as for :class:`~gpv_pose_core.refinement.box.BoxRefinement`)."""
 
@@ -277,8 +277,8 @@ def centre_on_axis(
 ) -> np.ndarray:
     """A box centre ``(3,)`` (camera frame, metres) moved across the fitted axis onto it
     (module docstring, step 5): its position along the axis is kept. Unchanged (as float64)
-    unless ``refined.applied`` and ``settings.move_centre``, or when the move would exceed
-    ``settings.max_centre_move`` times ``size_m[0]`` (the box's x extent, metres)."""
+    when the turn was not ``refined.applied``, without ``settings.move_centre``, or when the move
+    would exceed ``settings.max_centre_move`` times ``size_m[0]`` (the box's x extent)."""
     centre = np.asarray(translation_m, dtype=np.float64).reshape(3)
     if not (refined.applied and settings.move_centre):
         return centre.copy()
