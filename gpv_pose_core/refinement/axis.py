@@ -55,7 +55,7 @@ import numpy as np
 from gpv_pose_core.refinement.checks import check_settings, object_arrays
 
 __all__ = ["AxisRefinement", "RefinedAxis", "refine_axis", "centre_on_axis", "normal_lines",
-           "fit_axis", "fit_axis_line"]
+           "fit_axis_line"]
 
 #: The two grids' offsets, in cubes (step 2).
 _GRID_OFFSETS = (0.0, 0.5)
@@ -200,17 +200,6 @@ def fit_axis_line(
         weights = 1.0 / (1.0 + (residual / robust_scale_m) ** 2)
     axis = axis / np.linalg.norm(axis)
     return axis, np.cross(axis, moment)  # a x (c x a) = c - a (a . c): the nearest point
-
-
-def fit_axis(
-    lines: np.ndarray,
-    prior_axis: np.ndarray,
-    prior_m: float = 0.01,
-    robust_scale_m: float = 0.003,
-    iterations: int = 3,
-) -> np.ndarray:
-    """The unit direction of :func:`fit_axis_line`'s axis, ``(3,)``."""
-    return fit_axis_line(lines, prior_axis, prior_m, robust_scale_m, iterations)[0]
 
 
 def _turn_onto(axis: np.ndarray) -> np.ndarray:

@@ -17,7 +17,6 @@ from gpv_pose_core.refinement.axis import (  # noqa: E402
     AxisRefinement,
     RefinedAxis,
     centre_on_axis,
-    fit_axis,
     fit_axis_line,
     normal_lines,
     refine_axis,
@@ -275,11 +274,11 @@ def test_fit_axis_finds_the_axis_that_exact_lines_meet() -> None:
         q = on_axis + rng.uniform(-0.05, 0.05) * n
         lines.append(np.concatenate([n, np.cross(q, n)]))
     prior = np.array([0.0, 1.0, 0.0])
-    got = fit_axis(np.array(lines), prior, prior_m=0.0)
+    got = fit_axis_line(np.array(lines), prior, prior_m=0.0)[0]
     np.testing.assert_allclose(got, axis, atol=1e-9)
-    assert fit_axis(np.array(lines), -prior, prior_m=0.0) @ prior < 0  # signed as the prior
+    assert fit_axis_line(np.array(lines), -prior, prior_m=0.0)[0] @ prior < 0  # signed as it
     # a strong prior holds the prediction
-    held = fit_axis(np.array(lines), prior, prior_m=10.0)
+    held = fit_axis_line(np.array(lines), prior, prior_m=10.0)[0]
     assert np.degrees(np.arccos(held @ prior)) < 0.1
 
 
