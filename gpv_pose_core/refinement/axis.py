@@ -40,10 +40,12 @@ the normal lines fixes most of that:
 Chosen on the validation splits (``--seed 93000``, on dumps of the ``default`` model's network
 poses; docs/model_card.md has the choice and the ``gpv-pose eval`` figures): the hard split's
 bottles within 5° and 5 cm 68.4 -> 88.6 %, cans 81.5 -> 88.0 %, the standard split's 93.8 ->
-95.0 % and 97.8 -> 97.8 %. Bowls (near-spherical inside, so their normals' lines nearly
-meet in a point, which fixes no axis) and mugs (the handle) came out worse and are left to the
-network. Not part of GPV-Pose; :class:`~gpv_pose_core.PoseEstimator` runs it for bottles and cans
-before the box refinement, on the same points (``refine_axis=False`` turns it off).
+95.0 % and 97.8 -> 97.8 %; the centre's move then lifted the validation pair's 3D75 67.5 ->
+69.3 (hard) and 78.5 -> 80.0 (standard). Bowls (near-spherical inside, so their normals'
+lines nearly meet in a point, which fixes no axis) and mugs (the handle) came out worse and are
+left to the network. Not part of GPV-Pose; :class:`~gpv_pose_core.PoseEstimator` runs it for
+bottles and cans before the box refinement, on the same points, and moves the centre after it
+(``refine_axis=False`` turns both off).
 """
 
 from __future__ import annotations
