@@ -85,7 +85,7 @@ from gpv_pose_core.model.hardware import (
 )
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.outputs import PoseOutput
-from gpv_pose_core.refinement.axis import AxisRefinement, RefinedAxis, centre_on_axis, refine_axis
+from gpv_pose_core.refinement.axis import AxisRefinement, centre_on_axis, refine_axis
 from gpv_pose_core.refinement.box import BoxRefinement, refine_box
 from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
 from gpv_pose_core.refinement.handle import HandleRefinement, refine_handle
@@ -131,15 +131,27 @@ _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
 _LAPTOP_ID = next(c.id for c in CATEGORIES if c.name == "laptop")
 _BOTTLE_ID = next(c.id for c in CATEGORIES if c.name == "bottle")
 _CAN_ID = next(c.id for c in CATEGORIES if c.name == "can")
-# The step that turns a category's rotation (before the box step): the estimator attribute
-# holding its settings and its function (whose result has ``rotation`` and, for the handle
-# step, the ``translation_m`` it moved onto the mug's axis).
-_ROTATION_STEP: dict[int, tuple[str, Callable[..., Any]]] = {
-    _MUG_ID: ("handle_refinement", refine_handle),
-    _CAMERA_ID: ("face_refinement", refine_faces),
-    _LAPTOP_ID: ("laptop_refinement", refine_laptop),
-    _BOTTLE_ID: ("axis_refinement", refine_axis),
-    _CAN_ID: ("axis_refinement", refine_axis),
+
+
+class _RotationStep(NamedTuple):
+    """The step that turns a category's rotation, before the box step: the estimator attribute
+    holding its settings, its function (whose result has ``rotation`` and, for the handle step,
+    the ``translation_m`` it moved onto the mug's axis) and, where the step also places the
+    centre after the box step, ``after_box(translation_m, size_m, result, settings) ->
+    translation_m``."""
+
+    attribute: str
+    refine: Callable[..., Any]
+    after_box: Callable[..., np.ndarray] | None = None
+
+
+_AXIS_STEP = _RotationStep("axis_refinement", refine_axis, centre_on_axis)
+_ROTATION_STEP: dict[int, _RotationStep] = {
+    _MUG_ID: _RotationStep("handle_refinement", refine_handle),
+    _CAMERA_ID: _RotationStep("face_refinement", refine_faces),
+    _LAPTOP_ID: _RotationStep("laptop_refinement", refine_laptop),
+    _BOTTLE_ID: _AXIS_STEP,
+    _CAN_ID: _AXIS_STEP,
 }
 
 
@@ -624,7 +636,7 @@ class PoseEstimator:
         can, the axis refinement's."""
         steps = [self.box_refinement]
         if category_id in _ROTATION_STEP:
-            steps.append(getattr(self, _ROTATION_STEP[category_id][0]))
+            steps.append(getattr(self, _ROTATION_STEP[category_id].attribute))
         wanted = max((step.cloud_points for step in steps if step is not None), default=0)
         return max(0, -(-wanted // self.num_points) - self.samples)
 
@@ -649,11 +661,12 @@ class PoseEstimator:
         unusable (non-finite, or a size not positive)."""
         if category_id not in _ROTATION_STEP or not _usable(rotation, translation_m, size_m):
             return rotation, translation_m, None
-        name, step = _ROTATION_STEP[category_id]
-        settings = getattr(self, name)
+        step = _ROTATION_STEP[category_id]
+        settings = getattr(self, step.attribute)
         if settings is None:
             return rotation, translation_m, None
-        refined = step(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m, settings)
+        refined = step.refine(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
+                              settings)
         return refined.rotation, getattr(refined, "translation_m", translation_m), refined
 
     def _refined_box(
@@ -687,15 +700,18 @@ class PoseEstimator:
         size_m: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One object's (rotation, translation, size) after the steps that are on, in the order
-        of ``REFINEMENT_ATTRIBUTES``: its category's rotation step, then the box; a bottle's or
-        can's centre then goes onto the axis its rotation step fitted (``centre_on_axis``)."""
+        of ``REFINEMENT_ATTRIBUTES``: its category's rotation step, then the box, then the
+        rotation step's ``after_box`` where it has one (a bottle's or can's centre onto the axis
+        it fitted)."""
         rotation, translation_m, step_result = self._refined_rotation(
             category_id, points_cam_m, rotation, translation_m, size_m)
         translation_m, size_m = self._refined_box(
             points_cam_m, rotation, translation_m, size_m, category_id)
-        if isinstance(step_result, RefinedAxis) and self.axis_refinement is not None:
-            translation_m = centre_on_axis(translation_m, size_m, step_result,
-                                           self.axis_refinement)
+        if step_result is not None:
+            step = _ROTATION_STEP[category_id]
+            if step.after_box is not None:
+                translation_m = step.after_box(translation_m, size_m, step_result,
+                                               getattr(self, step.attribute))
         return rotation, translation_m, size_m
 
     def estimate_frame(

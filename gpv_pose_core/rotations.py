@@ -1,4 +1,5 @@
-"""Rotation-matrix <-> quaternion conversions in numpy.
+"""Rotation-matrix <-> quaternion conversions, and the least rotation between two directions, in
+numpy.
 
 Conventions: rotation matrices act on column vectors (``p_cam = R @ p_obj + t``); quaternions are
 ``(x, y, z, w)`` with the real part last, as in ROS ``geometry_msgs/Quaternion``, and are returned
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["matrix_to_quaternion_xyzw", "quaternion_xyzw_to_matrix"]
+__all__ = ["matrix_to_quaternion_xyzw", "quaternion_xyzw_to_matrix", "rotation_between"]
 
 
 def matrix_to_quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
@@ -85,3 +86,25 @@ def quaternion_xyzw_to_matrix(quaternion: np.ndarray) -> np.ndarray:
         ],
         -2,
     )
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The least rotation ``(3, 3)`` taking unit vector ``a`` onto unit vector ``b`` (``(3,)``
+    each): about ``a x b`` by their angle (Rodrigues). Equal vectors give the identity; opposite
+    ones a half turn about an axis perpendicular to ``a`` (any such turn is a least one)."""
+    a = np.asarray(a, dtype=np.float64).reshape(3)
+    b = np.asarray(b, dtype=np.float64).reshape(3)
+    axis = np.cross(a, b)
+    sine, cosine = float(np.linalg.norm(axis)), float(a @ b)
+    if sine < 1e-12:
+        if cosine > 0:
+            return np.eye(3)
+        # opposite: turn half round the axis perpendicular to a that is farthest from a's
+        # largest component (well conditioned)
+        helper = np.eye(3)[int(np.argmin(np.abs(a)))]
+        k = np.cross(a, helper)
+        k /= np.linalg.norm(k)
+        return 2.0 * np.outer(k, k) - np.eye(3)
+    k = axis / sine
+    skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + sine * skew + (1.0 - cosine) * skew @ skew

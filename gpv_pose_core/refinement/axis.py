@@ -55,10 +55,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from gpv_pose_core.refinement.checks import check_settings, object_arrays
+from gpv_pose_core.rotations import rotation_between
 
 __all__ = ["AxisRefinement", "RefinedAxis", "refine_axis", "centre_on_axis", "normal_lines",
            "fit_axis_line"]
 
+#: The object's up axis, in its own frame.
+_UP = np.array([0.0, 1.0, 0.0])
 #: The two grids' offsets, in cubes (step 2).
 _GRID_OFFSETS = (0.0, 0.5)
 #: The covariance's upper-triangle entries (row, column), in the order the cubes sum products.
@@ -204,18 +207,6 @@ def fit_axis_line(
     return axis, np.cross(axis, moment)  # a x (c x a) = c - a (a . c): the nearest point
 
 
-def _turn_onto(axis: np.ndarray) -> np.ndarray:
-    """The least rotation ``(3, 3)`` taking the y axis ``(0, 1, 0)`` onto the unit ``axis``."""
-    y = np.array([0.0, 1.0, 0.0])
-    cross = np.cross(y, axis)
-    sine, cosine = float(np.linalg.norm(cross)), float(axis @ y)
-    if sine < 1e-12:
-        return np.eye(3)
-    k = cross / sine
-    skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + sine * skew + (1.0 - cosine) * skew @ skew
-
-
 def refine_axis(
     points_cam_m: np.ndarray,
     rotation: np.ndarray,
@@ -250,14 +241,14 @@ def refine_axis(
     if len(lines) < settings.min_lines:
         return RefinedAxis(rotation=rot.copy(), applied=False, turn_deg=0.0, lines=len(lines),
                            axis_point_m=nowhere)
-    axis, point = fit_axis_line(lines, np.array([0.0, 1.0, 0.0]), settings.prior_m,
+    axis, point = fit_axis_line(lines, _UP, settings.prior_m,
                                 settings.robust_scale_m, settings.iterations)
     turn_deg = float(np.degrees(np.arccos(np.clip(axis[1], -1.0, 1.0))))
     if turn_deg > settings.max_turn_deg:
         return RefinedAxis(rotation=rot.copy(), applied=False, turn_deg=turn_deg,
                            lines=len(lines), axis_point_m=nowhere)
-    return RefinedAxis(rotation=rot @ _turn_onto(axis), applied=True, turn_deg=turn_deg,
-                       lines=len(lines), axis_point_m=centre + rot @ point)
+    return RefinedAxis(rotation=rot @ rotation_between(_UP, axis), applied=True,
+                       turn_deg=turn_deg, lines=len(lines), axis_point_m=centre + rot @ point)
 
 
 def centre_on_axis(

@@ -39,6 +39,7 @@ import numpy as np
 
 from gpv_pose_core.refinement.checks import check_settings, object_arrays
 from gpv_pose_core.refinement.planes import find_planes
+from gpv_pose_core.rotations import rotation_between
 
 __all__ = ["FaceRefinement", "RefinedFaces", "refine_faces"]
 
@@ -87,19 +88,6 @@ class RefinedFaces:
     turn_deg: float
 
 
-def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The least rotation taking unit vector ``a`` onto unit vector ``b`` (Rodrigues)."""
-    axis = np.cross(a, b)
-    sin = float(np.linalg.norm(axis))
-    cos = float(a @ b)
-    if sin < 1e-12:
-        return np.eye(3)  # b == a here (faces are within max_angle_deg of their axis)
-    k = axis / sin
-    skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    angle = np.arctan2(sin, cos)
-    return np.eye(3) + np.sin(angle) * skew + (1.0 - np.cos(angle)) * skew @ skew
-
-
 def refine_faces(
     points_cam_m: np.ndarray,
     rotation: np.ndarray,
@@ -145,7 +133,7 @@ def refine_faces(
     axes = tuple(sorted(faces))
     if len(axes) == 1:
         (axis,) = axes
-        correction = _rotation_taking(np.eye(3)[axis], faces[axis][0])
+        correction = rotation_between(np.eye(3)[axis], faces[axis][0])
     else:
         # Wahba: the rotation Q maximising sum w_k n_k . (Q e_k)
         attitude = sum(faces[k][1] * np.outer(faces[k][0], np.eye(3)[k]) for k in axes)

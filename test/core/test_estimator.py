@@ -711,7 +711,7 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(estimator_module._ROTATION_STEP, estimator_module._LAPTOP_ID,
-                      ("laptop_refinement", spy))
+                      estimator_module._RotationStep("laptop_refinement", spy))
         [again] = on.estimate(one.depth_m, one.labels, K)
     if not seen[0]:
         pytest.skip("numpy's BLAS is not one threadpoolctl can see here")
