@@ -15,6 +15,10 @@
 #
 # Settings (environment variables; defaults in brackets):
 #   MODEL [default]   packaged model to start from (default: 1028 points, fast: 256)
+#   WIDTH [unset]     pose heads' hidden width: below the model's 1024 its heads are pruned to
+#                     their most important channels first (gpv_pose_core.model.pruning; a
+#                     multiple of 32; 512 makes the 256-point frame ~1.4x (int8) to ~1.7x
+#                     (fp32) faster)
 #   SCENES [3000]     training scenes: the first of the mixed split (seed 1000, half with the
 #                     hard effects; 4,000 trained the packaged models)
 #   BUDGET_MIN [4]    training wall time; the step count and the schedule fit it
@@ -30,6 +34,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 MODEL=${MODEL:-default}
+WIDTH=${WIDTH:-}
 SCENES=${SCENES:-3000}
 BUDGET_MIN=${BUDGET_MIN:-4}
 STEPS=${STEPS:-100000}
@@ -67,7 +72,7 @@ fi
 gpv() { "$PY" -m gpv_pose_ros.cli "$@"; }
 stamp() { echo "[device_train $(date +%T) +${SECONDS}s] $*"; }
 
-stamp "model=$MODEL points=$POINTS scenes=$SCENES budget=${BUDGET_MIN}min batch=$BATCH lr=$LR" \
+stamp "model=$MODEL width=${WIDTH:-as the model} points=$POINTS scenes=$SCENES budget=${BUDGET_MIN}min batch=$BATCH lr=$LR" \
   "seed=$SEED device=$DEVICE workers=$WORKERS"
 "$PY" - <<'EOF'
 import platform, torch
@@ -89,11 +94,13 @@ stamp "train"
 rm -rf "$WORK/run"
 budget=()
 [ "$BUDGET_MIN" != 0 ] && budget=(--time-budget-min "$BUDGET_MIN")
+width=()
+[ -n "$WIDTH" ] && width=(--head-width "$WIDTH")
 gpv train --data "$WORK/MIX" --out "$WORK/run" --init "$MODEL" --num-points "$POINTS" \
   --steps "$STEPS" "${budget[@]}" --batch-size "$BATCH" --lr "$LR" --seed "$SEED" \
   --device "$DEVICE" --workers "$(( WORKERS < 8 ? WORKERS : 8 ))" --checkpoint-every 200 \
   --no-progress --set cache_points=2048 --set anneal_point=0.5 \
-  --set "category_weights={camera: 2.5, laptop: 3, mug: 4}"
+  --set "category_weights={camera: 2.5, laptop: 3, mug: 4}" "${width[@]}"
 
 stamp "export"
 model="$WORK/run/latest.safetensors"

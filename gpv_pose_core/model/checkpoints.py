@@ -470,12 +470,40 @@ def load_state_dict(
         CheckpointError: for every unreadable or mismatching file.
     """
     path = Path(path)
-    state = _read_torch(path) if _kind(path) == "torch" else _read_safetensors(path)
+    return _checked(path, _read_state(path), reference)
+
+
+def _read_state(path: Path) -> dict[str, Tensor]:
+    return _read_torch(path) if _kind(path) == "torch" else _read_safetensors(path)
+
+
+def _checked(
+    path: Path, state: dict[str, Tensor], reference: Mapping[str, Tensor]
+) -> dict[str, Tensor]:
     _validate(path, state, reference)
-    return {
-        k: (v.to(reference[k].dtype) if v.is_floating_point() else v.to(reference[k].dtype))
-        for k, v in state.items()
+    return {k: v.to(reference[k].dtype) for k, v in state.items()}
+
+
+def _head_width(path: Path, state: Mapping[str, Tensor]) -> int:
+    """The pose heads' hidden width a state dict was saved with (the authors' 1024 unless the
+    heads were pruned, ``gpv_pose_core.model.pruning``); the three heads must agree."""
+    from gpv_pose_core.model.network import HEAD_WIDTH, HEAD_WIDTH_STEP
+
+    widths = {
+        head: int(state[key].shape[0])
+        for head in ("rot_green", "rot_red", "ts")
+        if (key := f"posenet.{head}.conv1.weight") in state and state[key].dim() >= 1
     }
+    if not widths:
+        return HEAD_WIDTH  # _validate names the missing keys
+    if len(set(widths.values())) > 1 or any(
+            w < HEAD_WIDTH_STEP or w % HEAD_WIDTH_STEP for w in widths.values()):
+        listed = ", ".join(f"{head} {width}" for head, width in widths.items())
+        raise CheckpointError(
+            f"checkpoint {path} has pose heads of unusable hidden widths ({listed}): the three "
+            f"must be equal and a multiple of {HEAD_WIDTH_STEP}; {_HINT}"
+        )
+    return next(iter(widths.values()))
 
 
 def load_network(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> GPVNet:
@@ -490,7 +518,8 @@ def load_network(path: str | os.PathLike[str], device: str | torch.device = "cpu
     """
     from gpv_pose_core.model.network import GPVNet
 
-    network = GPVNet()
-    state = load_state_dict(path, network.state_dict())
-    network.load_state_dict(state, strict=True)
+    path = Path(path)
+    raw = _read_state(path)
+    network = GPVNet(_head_width(path, raw))
+    network.load_state_dict(_checked(path, raw, network.state_dict()), strict=True)
     return network.to(torch.device(device)).eval()

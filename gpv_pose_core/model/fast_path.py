@@ -84,7 +84,6 @@ __all__ = ["fast_pose"]
 # activations are quantised per row and frame (no calibration data), weights per column. kNN,
 # directions, the neighbour maxima and sums, and the tail layers stay fp32.
 
-_HEAD_WIDTH = 1024
 #: int8: reorder the heads' rows by their nearest pooled vertices (see ``fast_pose``).
 _GROUP_HEAD_ROWS = True
 #: Rows per chunk of the heads' per-point layers. fp32: the (rows, 3072) activations stay in
@@ -119,9 +118,9 @@ _LOW_CONV = 6  # index of conv_1's weights in _FastWeights.low
 
 
 class _FoldedHead(NamedTuple):
-    w2: Tensor  # (1024, 256) x @ w2 + b2, BN folded
+    w2: Tensor  # (H, 256) x @ w2 + b2, BN folded (H: the head's hidden width, 1024 unpruned)
     b2: Tensor
-    w2t: Tensor  # (256, 1024) w2 transposed, contiguous (rows for ``gcn3d_kernels.pair_dots``)
+    w2t: Tensor  # (256, H) w2 transposed, contiguous (rows for ``gcn3d_kernels.pair_dots``)
     w3: Tensor  # (256, 256)
     b3: Tensor
     w4: Tensor  # (256, k)
@@ -135,10 +134,10 @@ class _FastWeights(NamedTuple):
     conv_b: tuple[Tensor, ...]
     bn_scale: tuple[Tensor, ...]  # face_recon bn1 .. bn3 as y = x * scale + shift
     bn_shift: tuple[Tensor, ...]
-    w01p: Tensor  # (128 + 128 + 3, 3072) first layers on f0, f1, centred points
-    w23: Tensor  # (512, 3072) on f2, f3
-    w4: Tensor  # (512, 3072) on f4
-    onehot_bias: Tensor  # (6, 3072) one-hot column + folded bias, per category
+    w01p: Tensor  # (128 + 128 + 3, 3 H) first layers on f0, f1, centred points (3072 unpruned)
+    w23: Tensor  # (512, 3 H) on f2, f3
+    w4: Tensor  # (512, 3 H) on f4
+    onehot_bias: Tensor  # (6, 3 H) one-hot column + folded bias, per category
     heads: tuple[_FoldedHead, ...]  # rot_green, rot_red, ts
     # bf16 copies: w01p, w23, w4, w2 of each head, then conv_1..4 weights and biases
     low: tuple[Tensor, ...] | None
@@ -200,18 +199,19 @@ def _build_fast_weights(
     bn = [_bn_affine(b) for b in (enc.bn1, enc.bn2, enc.bn3)]
     heads_mod = (net.posenet.rot_green, net.posenet.rot_red, net.posenet.ts)
     first = [_fold(h.conv1, h.bn1) for h in heads_mod]
-    # Stack the first layers: (1289, 3072); rot heads see no point coordinates.
+    # Stack the first layers: (1289, 3 H); rot heads see no point coordinates.
     w_rows = []
     for w, _ in first:
         if w.shape[0] == FEATURE_CHANNELS:
             w = torch.cat([w, w.new_zeros(3, w.shape[1])], dim=0)
         w_rows.append(w)
-    w_all = torch.cat(w_rows, dim=1)  # (1289, 3072)
+    w_all = torch.cat(w_rows, dim=1)  # (1289, 3 H)
     b_all = torch.cat([b for _, b in first])
     w01p = torch.cat([w_all[0:256], w_all[FEATURE_CHANNELS:]], dim=0).contiguous()
     w23 = w_all[256:768].contiguous()
     w4 = w_all[768:1280].contiguous()
     onehot_bias = (w_all[1280:FEATURE_CHANNELS] + b_all).contiguous()
+    hidden = int(heads_mod[0].conv1.out_channels)  # each head's columns of the stacked layers
     heads = []
     for h in heads_mod:
         w2, b2 = _fold(h.conv2, h.bn2)
@@ -262,7 +262,7 @@ def _build_fast_weights(
         heads=tuple(heads),
         low=low_copies,
         low_w01p_heads=None if low_copies is None or amx_heads is not None else tuple(
-            low_copies[0][:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH].contiguous()
+            low_copies[0][:, j * hidden : (j + 1) * hidden].contiguous()
             for j in range(len(heads))
         ),
         amx_conv=amx_conv,
@@ -380,7 +380,7 @@ def _refined_max(
     about 2 per channel and 15 % of the points in all with trained weights). At those points
     the hidden activation is recomputed with its three first-layer terms summed in fp32 (bf16
     products, no bf16 rounding of the sum), each candidate channel's value is one fp32 dot
-    product with its row of ``w2t (C, 1024)`` (the second layer's weights, transposed), and
+    product with its row of ``w2t (C, H)`` (the second layer's weights, transposed), and
     the largest candidate value kept. Rounding the second layer's
     output before the max, and picking the point from it alone, were the largest bf16 errors
     with trained weights (several mm of translation: many points tie at bf16 resolution).
@@ -389,7 +389,8 @@ def _refined_max(
     # Candidate (point, channel) pairs, row-major; rows (U,) the candidate points of any channel.
     pair_row, pair_col = gcn3d_kernels.max_candidate_pairs(second, batch, _REFINE_RELATIVE)
     rows, local = torch.unique_consecutive(pair_row, return_inverse=True)
-    cols = slice(head * _HEAD_WIDTH, (head + 1) * _HEAD_WIDTH)
+    hidden_width = w2t.shape[1]
+    cols = slice(head * hidden_width, (head + 1) * hidden_width)
     # The candidate count U changes every call; oneDNN keeps a primitive (and the allocator a
     # block) per product shape, so the bf16 product runs on U rounded up to a bucket of rows
     # (repeating the first row) to keep the number of shapes, and the memory, bounded.
@@ -420,7 +421,7 @@ def _head_second_layers(
 ) -> list[Tensor]:
     """Each head's second-layer products ``(R, C)`` in ``w01p``'s dtype (the max over points is
     exact in any dtype), from the first layer ``ReLU(x01p @ w01p + a1[up1] + a2[up2])`` (its
-    columns ``_HEAD_WIDTH`` per head), in chunks of rows."""
+    columns ``H`` per head, ``w2s``' rows), in chunks of rows."""
     cdtype = w01p.dtype
     rows_total = x01p.shape[0]
     second = [torch.empty(rows_total, w2.shape[1], dtype=cdtype, device=x01p.device)
@@ -434,7 +435,8 @@ def _head_second_layers(
         a0 = torch.mm(x01p[start:stop], w01p)
         gcn3d_kernels.gather_add_relu(a0, a1, up1[start:stop], a2, up2[start:stop], out=h)
         for j, w2 in enumerate(w2s):
-            torch.mm(h[:, j * _HEAD_WIDTH : (j + 1) * _HEAD_WIDTH], w2, out=second[j][start:stop])
+            width = w2.shape[0]
+            torch.mm(h[:, j * width : (j + 1) * width], w2, out=second[j][start:stop])
     return second
 
 
@@ -499,7 +501,7 @@ def fast_pose(
         point_rows = point_rows.index_select(0, order)
 
     x23 = torch.cat([f2, f3], dim=1)
-    onehot_bias = fw.onehot_bias.index_select(0, category_index.long())  # (B, 3072)
+    onehot_bias = fw.onehot_bias.index_select(0, category_index.long())  # (B, 3 H)
     if low and fw.low is not None:
         bf = torch.bfloat16
         w01p, w23, w4 = fw.low[0], fw.low[1], fw.low[2]
@@ -527,7 +529,7 @@ def fast_pose(
     if int8 and fw.i8_w23 is not None:
         a1 = gcn3d_kernels.i8_matmul(*gcn3d_kernels.i8_quantize_rows(x23), fw.i8_w23)
     else:
-        a1 = x23 @ w23  # (B * N1, 3072)
+        a1 = x23 @ w23  # (B * N1, 3 H)
     if int8 and fw.i8_w4 is not None and fw.i8_w4_sums is not None:
         q4, s4, low4 = gcn3d_kernels.i8_quantize_affine_rows(f4)
         a2 = gcn3d_kernels.i8_matmul_affine(q4, s4, low4, fw.i8_w4, fw.i8_w4_sums)

@@ -45,6 +45,8 @@ from gpv_pose_core.model.outputs import (
 )
 
 __all__ = [
+    "HEAD_WIDTH",
+    "HEAD_WIDTH_STEP",
     "NUM_CATEGORIES",
     "NUM_POINTS",
     "MIN_POINTS",
@@ -58,21 +60,29 @@ __all__ = [
 ]
 
 
+#: Hidden channels of each pose head's first per-point layer in the authors' network.
+HEAD_WIDTH = 1024
+#: A pruned head's width is a multiple of this (the int8 and AMX kernels' column blocks).
+HEAD_WIDTH_STEP = 32
+
+
 class PoseHead(nn.Module):
     """Per-point MLP, max over points, MLP: ``(B, in_channels, N) -> (B, out_channels)``.
 
-    Conv1d->1024 BN ReLU, Conv1d->256 BN ReLU, max over points, Conv1d->256 BN ReLU,
-    Dropout(0.2), Conv1d->out_channels (the authors' ``Rot_green``/``Rot_red``/``Pose_Ts``).
+    Conv1d->``hidden`` BN ReLU, Conv1d->256 BN ReLU, max over points, Conv1d->256 BN ReLU,
+    Dropout(0.2), Conv1d->out_channels (the authors' ``Rot_green``/``Rot_red``/``Pose_Ts``,
+    whose ``hidden`` is :data:`HEAD_WIDTH`; a narrower head is a pruned one, see
+    ``gpv_pose_core.model.pruning``).
     """
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, hidden: int = HEAD_WIDTH) -> None:
         super().__init__()
-        self.conv1 = nn.Conv1d(in_channels, 1024, 1)
-        self.conv2 = nn.Conv1d(1024, 256, 1)
+        self.conv1 = nn.Conv1d(in_channels, hidden, 1)
+        self.conv2 = nn.Conv1d(hidden, 256, 1)
         self.conv3 = nn.Conv1d(256, 256, 1)
         self.conv4 = nn.Conv1d(256, out_channels, 1)
         self.drop1 = nn.Dropout(0.2)
-        self.bn1 = nn.BatchNorm1d(1024)
+        self.bn1 = nn.BatchNorm1d(hidden)
         self.bn2 = nn.BatchNorm1d(256)
         self.bn3 = nn.BatchNorm1d(256)
 
@@ -89,7 +99,7 @@ class PoseHead(nn.Module):
         """The head from ``conv1``'s output on, in row layout.
 
         Args:
-            first: ``(B, N, 1024)`` the first 1x1 convolution's output (before ``bn1``).
+            first: ``(B, N, hidden)`` the first 1x1 convolution's output (before ``bn1``).
 
         Returns ``(B, out_channels)``, what ``forward`` returns for the same input: BatchNorm
         over the ``B * N`` rows takes the same statistics as over ``(B, C, N)``.
@@ -359,14 +369,15 @@ class FaceRecon(nn.Module):
 
 
 class PoseNet(nn.Module):
-    """The authors' ``PoseNet9D``: children ``rot_green``, ``rot_red``, ``face_recon``, ``ts``."""
+    """The authors' ``PoseNet9D``: children ``rot_green``, ``rot_red``, ``face_recon``, ``ts``
+    (the three pose heads ``head_width`` hidden channels wide)."""
 
-    def __init__(self) -> None:
+    def __init__(self, head_width: int = HEAD_WIDTH) -> None:
         super().__init__()
-        self.rot_green = PoseHead(FEATURE_CHANNELS, 4)
-        self.rot_red = PoseHead(FEATURE_CHANNELS, 4)
+        self.rot_green = PoseHead(FEATURE_CHANNELS, 4, head_width)
+        self.rot_red = PoseHead(FEATURE_CHANNELS, 4, head_width)
         self.face_recon = FaceRecon()
-        self.ts = PoseHead(FEATURE_CHANNELS + 3, 6)
+        self.ts = PoseHead(FEATURE_CHANNELS + 3, 6, head_width)
 
     def pose_heads(
         self, enc: EncoderFeatures, centred: Tensor, category_index: Tensor
@@ -408,7 +419,9 @@ class GPVNet(nn.Module):
     """GPV-Pose: points ``(B, N, 3)`` m camera frame + category index ``(B,)`` -> pose and more.
 
     The only child is ``posenet`` (``PoseNet``), so ``state_dict()`` keys are exactly the
-    ``posenet.*`` keys of the authors' checkpoints.
+    ``posenet.*`` keys of the authors' checkpoints. ``head_width``: hidden channels of the
+    three pose heads (the authors' 1024; a pruned network has fewer, same keys, narrower
+    tensors).
 
     ``forward_pose`` keeps a cache of fused, BN-folded weights. It is built lazily on the first
     ``forward_pose`` call in eval mode and dropped whenever ``train()``/``eval()`` is called,
@@ -418,10 +431,19 @@ class GPVNet(nn.Module):
     them, and without a C compiler the torch implementation runs).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, head_width: int = HEAD_WIDTH) -> None:
         super().__init__()
-        self.posenet = PoseNet()
+        if int(head_width) < HEAD_WIDTH_STEP or int(head_width) % HEAD_WIDTH_STEP:
+            raise ValueError(f"head_width must be a positive multiple of {HEAD_WIDTH_STEP} "
+                             f"(the fast path's kernels take columns in blocks), got {head_width}")
+        self.posenet = PoseNet(int(head_width))
         self._fast_cache: object | None = None
+
+    @property
+    def head_width(self) -> int:
+        """Hidden channels of each pose head's first per-point layer (:data:`HEAD_WIDTH` in the
+        authors' network; fewer in a pruned one)."""
+        return int(self.posenet.rot_green.conv1.out_channels)
 
     def forward(self, points: Tensor, category_index: Tensor) -> GPVOutput:
         """The authors' full forward.

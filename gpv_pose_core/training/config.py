@@ -61,6 +61,10 @@ class TrainConfig:
         init_checkpoint: start from the weights of this model file (ours or the authors') or
             packaged model (``"default"``, ``"fast"``), with a fresh optimiser and schedule
             (fine-tuning); ignored on ``--resume``.
+        head_width: hidden channels of the three pose heads (None: those of
+            ``init_checkpoint``, else the authors' 1024); below the init checkpoint's, its heads
+            are pruned to their most important channels first
+            (``gpv_pose_core.model.pruning.prune_heads``), a multiple of 32.
         lr: base learning rate.
         anneal_point: fraction of the steps after which the cosine anneal starts.
         warmup_steps, warmup_factor: linear warm-up from ``warmup_factor * lr``.
@@ -100,6 +104,7 @@ class TrainConfig:
     cache_path: str | None = None
     max_frames: int | None = None
     init_checkpoint: str | None = None
+    head_width: int | None = None
     lr: float = 1e-4
     anneal_point: float = 0.72
     warmup_steps: int = 0
@@ -135,6 +140,9 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise TrainConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.head_width is not None and (self.head_width < 32 or self.head_width % 32):
+            raise TrainConfigError(
+                f"head_width must be a positive multiple of 32 (or unset), got {self.head_width}")
         if self.num_points < 128:
             raise TrainConfigError(
                 f"num_points must be >= 128 (the network's two poolings need N // 16 >= 8), "

@@ -99,6 +99,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", dest="init_checkpoint", metavar="CKPT",
                         help="start from these weights, a packaged model's name (default, fast) "
                         "or a model file (fresh optimiser and schedule)")
+    parser.add_argument("--head-width", type=int, metavar="H",
+                        help="hidden channels of the three pose heads (a multiple of 32; "
+                        "default: the --init model's, else 1024); below the --init model's, its "
+                        "heads are pruned to their most important channels first")
     parser.add_argument("--cache-path", help="sample cache .npz (default: OUT/cache/...)")
     parser.add_argument("--no-cache", action="store_true",
                         help="re-read and re-sample frames for every batch")
@@ -126,6 +130,7 @@ _FLAG_TO_OPTION = {
     "precision": "precision",
     "max_frames": "max_frames",
     "init_checkpoint": "init_checkpoint",
+    "head_width": "head_width",
     "cache_path": "cache_path",
     "checkpoint_every": "checkpoint_every",
     "log_every": "log_every",
@@ -274,11 +279,40 @@ def _set_rng_state(state: dict[str, torch.Tensor], device: torch.device) -> None
         torch.cuda.set_rng_state(state["torch_cuda"], device)
 
 
+def _initial_network(config: TrainConfig, saved_state: dict[str, Any] | None) -> Any:
+    """The network a run starts from (the random state seeded): fresh, the init checkpoint's
+    (pruned to ``config.head_width`` where that is narrower), or, on resume, one of the saved
+    model's head width (its weights are loaded by the caller)."""
+    from gpv_pose_core.model.checkpoints import load_network, resolve_checkpoint
+    from gpv_pose_core.model.network import GPVNet
+    from gpv_pose_core.model.pruning import prune_heads
+
+    # Drawn first in every case, as before head_width existed: earlier recipes' random states
+    # (and so their runs) are reproduced.
+    net = GPVNet()
+    if saved_state is not None:
+        width = int(saved_state["model"]["posenet.rot_green.conv1.weight"].shape[0])
+        return net if width == net.head_width else GPVNet(width)
+    if config.init_checkpoint:
+        # a packaged model's name (``default``, ``fast``) as in the other tools, or a file
+        initial = load_network(resolve_checkpoint(config.init_checkpoint))
+        if config.head_width is None or config.head_width == initial.head_width:
+            return initial
+        if config.head_width > initial.head_width:
+            raise TrainError(
+                f"head_width {config.head_width} is wider than {config.init_checkpoint}'s "
+                f"{initial.head_width}: an init checkpoint's heads can only be pruned")
+        return prune_heads(initial, config.head_width)
+    if config.head_width is not None and config.head_width != net.head_width:
+        return GPVNet(config.head_width)
+    return net
+
+
 def _resume_compatible(saved: dict[str, Any], config: TrainConfig) -> None:
     keys = ("seed", "batch_size", "num_points", "steps", "lr", "split", "cache_points",
-            "category_weights")
+            "category_weights", "head_width")
     # States written before an option existed hold its default.
-    saved = {"category_weights": {}, **saved}
+    saved = {"category_weights": {}, "head_width": None, **saved}
     mismatched = [k for k in keys if saved.get(k) != config.to_dict()[k]]
     if mismatched:
         detail = ", ".join(f"{k}: saved {saved.get(k)!r}, now {config.to_dict()[k]!r}"
@@ -355,8 +389,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
         TrainError: missing data, incompatible or missing resume state, bad device.
         NocsDataError / TrainDataError: unreadable dataset.
     """
-    from gpv_pose_core.model.checkpoints import load_network, resolve_checkpoint, save_checkpoint
-    from gpv_pose_core.model.network import GPVNet
+    from gpv_pose_core.model.checkpoints import save_checkpoint
     from gpv_pose_core.training.data import (
         FrameObjectSource,
         StepBatchDataset,
@@ -424,10 +457,7 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
                                config.category_weights)
 
     torch.manual_seed(config.seed)
-    net = network if network is not None else GPVNet()
-    if config.init_checkpoint and saved_state is None and network is None:
-        # a packaged model's name (``default``, ``fast``) as in the other tools, or a file
-        net.load_state_dict(load_network(resolve_checkpoint(config.init_checkpoint)).state_dict())
+    net = network if network is not None else _initial_network(config, saved_state)
     net = net.to(device).train()
     model: torch.nn.Module = net
     if dist_info.world_size > 1:

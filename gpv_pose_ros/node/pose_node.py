@@ -75,6 +75,7 @@ from gpv_pose_core.model.checkpoints import (
     packaged_model_path,
     packaged_name,
 )
+from gpv_pose_core.model.network import HEAD_WIDTH
 from gpv_pose_ros.node.diagnostics import NodeStats, WarningThrottle, snapshot_to_diagnostics
 from gpv_pose_ros.node.input_monitor import InputMonitor
 from gpv_pose_ros.node.params import NodeParams, ParameterError, declare_node_parameters
@@ -303,9 +304,10 @@ class _PoseServing(_NodeBase):
         if self._given_estimator is not None:
             return "(estimator given by the caller)"
         name = packaged_name(self.params.checkpoint)
-        if name is not None:
-            return f"{name} (packaged, {packaged_model_path(name).name})"
-        return self.params.checkpoint
+        text = (f"{name} (packaged, {packaged_model_path(name).name})" if name is not None
+                else self.params.checkpoint)
+        width = getattr(getattr(self.estimator, "network", None), "head_width", HEAD_WIDTH)
+        return text if width == HEAD_WIDTH else f"{text}, pose heads pruned to {width} channels"
 
     def _input_qos(self) -> QoSProfile:
         reliability = (

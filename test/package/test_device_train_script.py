@@ -49,3 +49,16 @@ def test_an_unknown_model_name_is_refused(tmp_path: Path) -> None:
     done = _run(tmp_path, MODEL="huge")
     assert done.returncode == 2
     assert "MODEL must be default or fast" in done.stderr
+
+
+def test_width_prunes_the_heads_before_training(tmp_path: Path) -> None:
+    """``WIDTH=512``: the model brought back has 512-channel pose heads (pruned from the
+    packaged model's 1024, then trained; no evaluation, to keep the run short)."""
+    done = _run(tmp_path, MODEL="fast", WIDTH="512", EVAL="0")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    out = tmp_path / "out"
+    joined = out / "model.safetensors"
+    parts = sorted(out.glob("model.safetensors.part-*"))
+    joined.write_bytes(b"".join(p.read_bytes() for p in parts))
+    assert load_network(joined).head_width == 512
+    assert "width=512" in (out / "log.txt").read_text()

@@ -531,3 +531,60 @@ def test_sigterm_stops_the_cli_run_with_a_checkpoint_to_resume(tmp_path):
     with open(log) as f:
         steps = [int(row["step"]) for row in csv.DictReader(f)]
     assert steps == list(range(1, 31))
+
+
+def test_head_width_prunes_the_init_checkpoint_and_resumes_exactly(tmp_path):
+    """``head_width`` below the init checkpoint's: the run starts from its pruned heads
+    (``prune_heads``), writes checkpoints of that width, and a run stopped half-way resumes to
+    the same weights as one run through."""
+    from gpv_pose_core.model.checkpoints import load_network, save_checkpoint
+    from gpv_pose_core.model.network import GPVNet
+    from gpv_pose_core.model.pruning import prune_heads
+    from gpv_pose_core.training.loop import train
+
+    _dataset(tmp_path / "data")
+    torch.manual_seed(7)
+    start = GPVNet()
+    init = save_checkpoint(tmp_path / "init.safetensors", start)
+    pruned = prune_heads(start, 64).state_dict()
+    settings = dict(init_checkpoint=str(init), head_width=64, save_half="false")
+    config = _tiny_config(tmp_path / "data", tmp_path / "first", 1, lr=1e-12, **settings)
+    train(config, progress=False)
+    first = load_network(tmp_path / "first" / "latest.safetensors")
+    assert first.head_width == 64
+    for key, value in pruned.items():
+        if "running_" not in key and "num_batches" not in key:
+            torch.testing.assert_close(first.state_dict()[key], value, msg=key)
+
+    full = train(_tiny_config(tmp_path / "data", tmp_path / "full", 4, **settings),
+                 progress=False)
+    half = train(_tiny_config(tmp_path / "data", tmp_path / "split", 4, **settings),
+                 progress=False, stop_after=2)
+    assert (full.step, half.step) == (4, 2)
+    train(_tiny_config(tmp_path / "data", tmp_path / "split", 4, **settings), resume=True,
+          progress=False)
+    a = load_network(tmp_path / "full" / "latest.safetensors").state_dict()
+    b = load_network(tmp_path / "split" / "latest.safetensors").state_dict()
+    assert a["posenet.ts.conv1.weight"].shape[0] == 64
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+
+def test_head_width_without_init_and_its_errors(tmp_path):
+    from gpv_pose_core.model.checkpoints import load_network, save_checkpoint
+    from gpv_pose_core.model.network import GPVNet
+    from gpv_pose_core.training.loop import TrainError, train
+
+    _dataset(tmp_path / "data")
+    train(_tiny_config(tmp_path / "data", tmp_path / "fresh", 1, head_width=96), progress=False)
+    assert load_network(tmp_path / "fresh" / "latest.safetensors").head_width == 96
+    with pytest.raises(TrainConfigError, match="head_width must be a positive multiple of 32"):
+        _tiny_config(tmp_path / "data", tmp_path / "bad", 1, head_width=100)
+    narrow = save_checkpoint(tmp_path / "narrow.safetensors", GPVNet(64))
+    with pytest.raises(TrainError, match="can only be pruned"):
+        train(_tiny_config(tmp_path / "data", tmp_path / "wide", 1, head_width=128,
+                           init_checkpoint=str(narrow)), progress=False)
+    # resuming with another head width is refused, naming it
+    with pytest.raises(TrainError, match="head_width"):
+        train(_tiny_config(tmp_path / "data", tmp_path / "fresh", 2, head_width=64),
+              resume=True, progress=False)

@@ -93,3 +93,44 @@ def test_packaged_model_in_live_node_against_ground_truth(tmp_path, name, param)
     assert np.median(t_err) < MAX_MEDIAN_TRANSLATION_ERROR_M, t_err
     assert np.median(r_err) < MAX_MEDIAN_ROTATION_ERROR_DEG, r_err
     assert np.median(s_err) < MAX_MEDIAN_SIZE_ERROR, s_err
+
+
+def test_a_pruned_model_file_in_the_live_node(tmp_path):
+    """A model file whose pose heads were pruned (``gpv-pose train --head-width``) loads by
+    path in the node, which says so at start-up and gives the estimator's poses."""
+    from gpv_pose_core.data.synth import SceneConfig, generate_scene
+    from gpv_pose_core.estimator import PoseEstimator
+    from gpv_pose_core.model.checkpoints import load_network, save_checkpoint
+    from gpv_pose_core.model.pruning import prune_heads
+
+    source = packaged_model_path("fast")
+    if not source.is_file():
+        pytest.skip(f"no packaged model 'fast' at {source}")
+    metadata = {k: v for k, v in read_metadata(source).items()
+                if k in ("num_points_train", "model")}
+    path = save_checkpoint(tmp_path / "pruned.safetensors",
+                           prune_heads(load_network(source), 512), metadata, half=True)
+    scene = generate_scene(101, SceneConfig(split="test"))
+    labels = scene.instances.astype(np.uint16)
+    node = rh.NodeProcess(
+        params={"checkpoint": str(path), "precision": "fp32", "seed": 5, **rh.RELIABLE_PARAMS},
+        log_path=tmp_path / "node.log").start()
+    client = rh.RosTestClient()
+    estimator = PoseEstimator.from_checkpoint(path, precision="fp32", seed=5)
+    assert estimator.network.head_width == 512
+    try:
+        client.wait_for_node(120.0, node)
+        assert f"model {path}, pose heads pruned to 512 channels, 256 points per object" in \
+            node.log_text(), node.log_text()[-2000:]
+        client.request(scene.depth_mm, labels, scene.K, timeout_s=60.0)  # camera info first
+        out = client.request(scene.depth_mm, labels, scene.K, timeout_s=60.0)
+        assert out is not None, node.log_text()[-3000:]
+    finally:
+        client.close()
+        node.stop()
+    got = {o.instance_label: o for o in marker_array_to_objects(out.markers)}
+    offline = {p.instance_label: p for p in estimator.estimate(scene.depth_mm, labels, scene.K)}
+    assert got and set(got) == set(offline)
+    for label, pose in offline.items():
+        np.testing.assert_allclose(got[label].translation, pose.translation, atol=1e-4)
+        np.testing.assert_allclose(got[label].rotation, pose.rotation, atol=1e-4)
