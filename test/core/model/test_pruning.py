@@ -154,3 +154,28 @@ def test_bad_widths_are_named():
         prune_heads(net, 100)
     with pytest.raises(ValueError, match="multiple of 32"):
         GPVNet(head_width=0)
+
+
+@pytest.mark.parametrize("amx", [False, True])
+def test_bf16_runs_a_pruned_network(amx, monkeypatch):
+    """bf16 on 256-wide heads: torch bf16 products (any CPU), and the AMX tile kernels where
+    the CPU has them; within the bf16 bounds of the unpruned tests (0.5 degrees, 2 mm)."""
+    from gpv_pose_core.model import hardware
+    from gpv_pose_core.model.ops import gcn3d_kernels
+
+    if amx and not (hardware.cpu_supports_amx_bf16() and gcn3d_kernels.amx_available()):
+        pytest.skip("no AMX-BF16 products here")
+    if not amx:
+        monkeypatch.setattr(gcn3d_kernels, "amx_pack", lambda weights: None)
+    net = prune_heads(_trained_like_network(), 256)
+    points, category = _points(batch=2)
+    with torch.inference_mode():
+        torch.manual_seed(4)
+        ref = net.forward_pose(points, category)
+        torch.manual_seed(4)
+        low = net.forward_pose(points, category, precision="bf16")
+    for a, b in ((ref.rot_y, low.rot_y), (ref.rot_x, low.rot_x)):
+        a64, b64 = a.double(), b.double()
+        angle = torch.atan2(torch.linalg.cross(a64, b64).norm(dim=1), (a64 * b64).sum(dim=1))
+        assert float(torch.rad2deg(angle).max()) < 0.5
+    torch.testing.assert_close(low.translation, ref.translation, rtol=0, atol=2e-3)
