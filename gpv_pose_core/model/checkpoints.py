@@ -50,6 +50,7 @@ __all__ = [
     "load_state_dict",
     "load_network",
     "read_metadata",
+    "head_width_of",
     "default_checkpoint_path",
     "PACKAGED_MODELS",
     "packaged_model_path",
@@ -484,9 +485,13 @@ def _checked(
     return {k: v.to(reference[k].dtype) for k, v in state.items()}
 
 
-def _head_width(path: Path, state: Mapping[str, Tensor]) -> int:
-    """The pose heads' hidden width a state dict was saved with (the authors' 1024 unless the
-    heads were pruned, ``gpv_pose_core.model.pruning``); the three heads must agree."""
+def head_width_of(state: Mapping[str, Tensor], path: str | os.PathLike[str] = "state dict") -> int:
+    """The pose heads' hidden width a ``GPVNet`` state dict was saved with (the authors' 1024
+    unless the heads were pruned, ``gpv_pose_core.model.pruning``); ``path`` names it in errors.
+
+    Raises:
+        CheckpointError: the three heads differ, or a width is not a multiple of 32.
+    """
     from gpv_pose_core.model.network import HEAD_WIDTH, HEAD_WIDTH_STEP
 
     widths = {
@@ -520,6 +525,6 @@ def load_network(path: str | os.PathLike[str], device: str | torch.device = "cpu
 
     path = Path(path)
     raw = _read_state(path)
-    network = GPVNet(_head_width(path, raw))
+    network = GPVNet(head_width_of(raw, path))
     network.load_state_dict(_checked(path, raw, network.state_dict()), strict=True)
     return network.to(torch.device(device)).eval()

@@ -283,7 +283,7 @@ def _initial_network(config: TrainConfig, saved_state: dict[str, Any] | None) ->
     """The network a run starts from (the random state seeded): fresh, the init checkpoint's
     (pruned to ``config.head_width`` where that is narrower), or, on resume, one of the saved
     model's head width (its weights are loaded by the caller)."""
-    from gpv_pose_core.model.checkpoints import load_network, resolve_checkpoint
+    from gpv_pose_core.model.checkpoints import head_width_of, load_network, resolve_checkpoint
     from gpv_pose_core.model.network import GPVNet
     from gpv_pose_core.model.pruning import prune_heads
 
@@ -291,7 +291,7 @@ def _initial_network(config: TrainConfig, saved_state: dict[str, Any] | None) ->
     # (and so their runs) are reproduced.
     net = GPVNet()
     if saved_state is not None:
-        width = int(saved_state["model"]["posenet.rot_green.conv1.weight"].shape[0])
+        width = head_width_of(saved_state["model"])
         return net if width == net.head_width else GPVNet(width)
     if config.init_checkpoint:
         # a packaged model's name (``default``, ``fast``) as in the other tools, or a file
