@@ -23,6 +23,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "benchmark the estimator (or, with --node, the ROS node)",
     ),
     "train": ("gpv_pose_core.training.loop", "train the network"),
+    "prune": (
+        "gpv_pose_core.training.prune",
+        "narrower pose heads without training (least-squares reconstruction)",
+    ),
     "eval": (
         "gpv_pose_core.evaluation.evaluate",
         "NOCS metrics of a result pickle or of a model on data",
