@@ -45,6 +45,7 @@ __all__ = [
     "CheckpointError",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "RESERVED_METADATA_KEYS",
     "DEFAULT_CHECKPOINT_NAME",
     "save_checkpoint",
     "load_state_dict",
@@ -68,7 +69,8 @@ PACKAGED_MODELS: dict[str, str] = {
     "default": DEFAULT_CHECKPOINT_NAME,
     "fast": "gpv_pose_fast.safetensors",
 }
-_RESERVED_KEYS = ("format", "format_version", "categories", "mean_sizes_m", "dtype")
+#: Metadata keys ``save_checkpoint`` writes itself; a caller's metadata may not set them.
+RESERVED_METADATA_KEYS = ("format", "format_version", "categories", "mean_sizes_m", "dtype")
 _WRAPPER_KEYS = ("state_dict", "model_state_dict", "model")
 _MAX_LISTED = 5
 _HINT = (
@@ -186,10 +188,10 @@ def save_checkpoint(
     path = Path(path)
     meta: dict[str, str] = {}
     for key, value in (metadata or {}).items():
-        if key in _RESERVED_KEYS:
+        if key in RESERVED_METADATA_KEYS:
             raise CheckpointError(
-                f"checkpoint metadata key {key!r} is reserved ({', '.join(_RESERVED_KEYS)}); "
-                "choose another name"
+                f"checkpoint metadata key {key!r} is reserved "
+                f"({', '.join(RESERVED_METADATA_KEYS)}); choose another name"
             )
         meta[str(key)] = _json_value(str(key), value)
     meta["format"] = FORMAT_NAME

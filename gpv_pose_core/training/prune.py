@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from gpv_pose_core.model.checkpoints import (
+    RESERVED_METADATA_KEYS,
     CheckpointError,
     load_network,
     read_metadata,
@@ -41,10 +42,6 @@ from gpv_pose_core.model.pruning import (
 from gpv_pose_core.training.data import ObjectSamples, TrainDataError, load_or_extract_samples
 
 __all__ = ["PruneResult", "calibration_batches", "prune_checkpoint", "add_arguments", "run"]
-
-#: Metadata keys ``save_checkpoint`` writes itself (not copied from the source model).
-_RESERVED = ("format", "format_version", "categories", "mean_sizes_m", "dtype")
-
 
 def calibration_batches(
     samples: ObjectSamples,
@@ -132,7 +129,7 @@ def prune_checkpoint(
                        unit="batch", file=sys.stderr)
     statistics = collect_head_statistics(network, batches, seed)
     pruned, heads = prune_heads_reconstructed(network, width, statistics, ridge)
-    kept = {key: value for key, value in metadata.items() if key not in _RESERVED}
+    kept = {key: value for key, value in metadata.items() if key not in RESERVED_METADATA_KEYS}
     kept["pruning"] = {
         "from": str(checkpoint),
         "from_head_width": network.head_width,
