@@ -172,8 +172,17 @@ def save_results(path: str | Path, results: Sequence[Mapping[str, Any]]) -> Path
     try:
         with os.fdopen(fd, "wb") as handle:
             pickle.dump([dict(entry) for entry in results], handle, protocol=4)
+        _ordinary_permissions(tmp_name)
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
     return path
+
+
+def _ordinary_permissions(path: str) -> None:
+    """Give a file made by ``tempfile.mkstemp`` (mode 0600) the mode a plain ``open`` would have
+    given it (0666 less the umask), so that other users (e.g. a node's) can read it."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)

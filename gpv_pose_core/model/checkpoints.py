@@ -214,6 +214,7 @@ def save_checkpoint(
     os.close(fd)
     try:
         save_file(tensors, tmp_name, metadata=meta)
+        _ordinary_permissions(tmp_name)
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
@@ -530,3 +531,11 @@ def load_network(path: str | os.PathLike[str], device: str | torch.device = "cpu
     network = GPVNet(head_width_of(raw, path))
     network.load_state_dict(_checked(path, raw, network.state_dict()), strict=True)
     return network.to(torch.device(device)).eval()
+
+
+def _ordinary_permissions(path: str) -> None:
+    """Give a file made by ``tempfile.mkstemp`` (mode 0600) the mode a plain ``open`` would have
+    given it (0666 less the umask), so that other users (e.g. a node's) can read it."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)

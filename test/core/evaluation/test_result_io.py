@@ -151,3 +151,12 @@ def test_numpy1_module_names_are_accepted(tmp_path):
     path = tmp_path / "old.pkl"
     path.write_bytes(old)
     _assert_same(entry, load_results(path)[0])
+
+
+def test_saved_results_have_the_permissions_of_a_plain_open(tmp_path):
+    old = os.umask(0o022)
+    try:
+        path = save_results(tmp_path / "r.pkl", [_entry(0)])
+        assert path.stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(old)

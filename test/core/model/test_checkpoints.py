@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import struct
 from pathlib import Path
 
@@ -290,3 +291,17 @@ def test_safetensors_whose_header_length_looks_like_a_pickle(tmp_path: Path, net
     loaded = load_network(path).state_dict()
     torch.testing.assert_close(loaded["posenet.ts.conv1.weight"],
                                net.state_dict()["posenet.ts.conv1.weight"])
+
+
+def test_written_files_have_the_permissions_of_a_plain_open(tmp_path):
+    """The atomic write goes through ``mkstemp`` (mode 0600); the file a user trains or prunes
+    must be readable by other users (a node running as another account) as ``open`` makes it."""
+    old = os.umask(0o022)
+    try:
+        path = save_checkpoint(tmp_path / "m.safetensors", GPVNet(32))
+        assert path.stat().st_mode & 0o777 == 0o644
+        os.umask(0o077)
+        private = save_checkpoint(tmp_path / "p.safetensors", GPVNet(32))
+        assert private.stat().st_mode & 0o777 == 0o600
+    finally:
+        os.umask(old)
