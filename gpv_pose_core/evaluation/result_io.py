@@ -16,7 +16,7 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import tempfile
+import secrets
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -168,11 +168,10 @@ def save_results(path: str | Path, results: Sequence[Mapping[str, Any]]) -> Path
         except ResultFormatError as err:
             raise ResultFormatError(f"cannot save results: entry {k}: {err}") from None
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    fd, tmp_name = _temporary_beside(path)
     try:
         with os.fdopen(fd, "wb") as handle:
             pickle.dump([dict(entry) for entry in results], handle, protocol=4)
-        _ordinary_permissions(tmp_name)
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
@@ -180,9 +179,13 @@ def save_results(path: str | Path, results: Sequence[Mapping[str, Any]]) -> Path
     return path
 
 
-def _ordinary_permissions(path: str) -> None:
-    """Give a file made by ``tempfile.mkstemp`` (mode 0600) the mode a plain ``open`` would have
-    given it (0666 less the umask), so that other users (e.g. a node's) can read it."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
+def _temporary_beside(path: Path) -> tuple[int, str]:
+    """A new file beside ``path`` for an atomic write, opened for writing: ``(fd, name)``. Made
+    with mode 0666 less the umask, as a plain ``open`` makes files (``tempfile.mkstemp``'s 0600
+    would keep a trained model from other users, e.g. a node's account)."""
+    while True:
+        name = str(path.parent / f"{path.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            return os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), name
+        except FileExistsError:
+            continue

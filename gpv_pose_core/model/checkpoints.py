@@ -24,8 +24,8 @@ import json
 import os
 import pickle
 import re
+import secrets
 import struct
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -210,11 +210,12 @@ def save_checkpoint(
             tensor = tensor.to(torch.float16 if half and fits else torch.float32)
         tensors[key] = tensor.contiguous().clone()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    fd, tmp_name = _temporary_beside(path)
+    mode = os.fstat(fd).st_mode & 0o777  # 0666 less the umask
     os.close(fd)
     try:
         save_file(tensors, tmp_name, metadata=meta)
-        _ordinary_permissions(tmp_name)
+        os.chmod(tmp_name, mode)  # safetensors writes its file with mode 0600
         os.replace(tmp_name, path)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
@@ -533,9 +534,13 @@ def load_network(path: str | os.PathLike[str], device: str | torch.device = "cpu
     return network.to(torch.device(device)).eval()
 
 
-def _ordinary_permissions(path: str) -> None:
-    """Give a file made by ``tempfile.mkstemp`` (mode 0600) the mode a plain ``open`` would have
-    given it (0666 less the umask), so that other users (e.g. a node's) can read it."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
+def _temporary_beside(path: Path) -> tuple[int, str]:
+    """A new file beside ``path`` for an atomic write, opened for writing: ``(fd, name)``. Made
+    with mode 0666 less the umask, as a plain ``open`` makes files (``tempfile.mkstemp``'s 0600
+    would keep a trained model from other users, e.g. a node's account)."""
+    while True:
+        name = str(path.parent / f"{path.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            return os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), name
+        except FileExistsError:
+            continue
