@@ -16,12 +16,12 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import secrets
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from gpv_pose_core.evaluation.nocs_metrics import ResultFormatError, normalize_result_entry
+from gpv_pose_core.model.checkpoints import temporary_beside
 
 __all__ = [
     "UnsafePickleError",
@@ -168,7 +168,7 @@ def save_results(path: str | Path, results: Sequence[Mapping[str, Any]]) -> Path
         except ResultFormatError as err:
             raise ResultFormatError(f"cannot save results: entry {k}: {err}") from None
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = _temporary_beside(path)
+    fd, tmp_name = temporary_beside(path)
     try:
         with os.fdopen(fd, "wb") as handle:
             pickle.dump([dict(entry) for entry in results], handle, protocol=4)
@@ -177,15 +177,3 @@ def save_results(path: str | Path, results: Sequence[Mapping[str, Any]]) -> Path
         Path(tmp_name).unlink(missing_ok=True)
         raise
     return path
-
-
-def _temporary_beside(path: Path) -> tuple[int, str]:
-    """A new file beside ``path`` for an atomic write, opened for writing: ``(fd, name)``. Made
-    with mode 0666 less the umask, as a plain ``open`` makes files (``tempfile.mkstemp``'s 0600
-    would keep a trained model from other users, e.g. a node's account)."""
-    while True:
-        name = str(path.parent / f"{path.name}.{secrets.token_hex(6)}.tmp")
-        try:
-            return os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), name
-        except FileExistsError:
-            continue

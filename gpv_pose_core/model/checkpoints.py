@@ -52,6 +52,7 @@ __all__ = [
     "load_network",
     "read_metadata",
     "head_width_of",
+    "temporary_beside",
     "default_checkpoint_path",
     "PACKAGED_MODELS",
     "packaged_model_path",
@@ -210,7 +211,7 @@ def save_checkpoint(
             tensor = tensor.to(torch.float16 if half and fits else torch.float32)
         tensors[key] = tensor.contiguous().clone()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = _temporary_beside(path)
+    fd, tmp_name = temporary_beside(path)
     mode = os.fstat(fd).st_mode & 0o777  # 0666 less the umask
     os.close(fd)
     try:
@@ -534,7 +535,7 @@ def load_network(path: str | os.PathLike[str], device: str | torch.device = "cpu
     return network.to(torch.device(device)).eval()
 
 
-def _temporary_beside(path: Path) -> tuple[int, str]:
+def temporary_beside(path: Path) -> tuple[int, str]:
     """A new file beside ``path`` for an atomic write, opened for writing: ``(fd, name)``. Made
     with mode 0666 less the umask, as a plain ``open`` makes files (``tempfile.mkstemp``'s 0600
     would keep a trained model from other users, e.g. a node's account)."""
