@@ -379,23 +379,27 @@ class PoseNet(nn.Module):
         self.face_recon = FaceRecon()
         self.ts = PoseHead(FEATURE_CHANNELS + 3, 6, head_width)
 
+    def head_first_layer(
+        self, name: str, enc: EncoderFeatures, centred: Tensor, category_index: Tensor
+    ) -> Tensor:
+        """``(B, N, hidden)`` the first 1x1 convolution of pose head ``name`` (``rot_green``,
+        ``rot_red``, ``ts``) on the per-point feature of ``enc`` (``ts`` also sees the centred
+        points ``(B, N, 3)``), from the feature's parts (``factored_first_layer``)."""
+        head: PoseHead = getattr(self, name)
+        return factored_first_layer(head.conv1, enc, category_index,
+                                    centred if name == "ts" else None)
+
     def pose_heads(
         self, enc: EncoderFeatures, centred: Tensor, category_index: Tensor
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """Raw outputs ``(B, 4), (B, 4), (B, 6)`` of ``rot_green``, ``rot_red`` and ``ts`` on the
-        per-point feature of ``enc`` (``ts`` also sees the centred points ``(B, N, 3)``), with
-        their first layers from the feature's parts (``factored_first_layer``)."""
-        return (
-            self.rot_green.forward_after_conv1(
-                factored_first_layer(self.rot_green.conv1, enc, category_index)
-            ),
-            self.rot_red.forward_after_conv1(
-                factored_first_layer(self.rot_red.conv1, enc, category_index)
-            ),
-            self.ts.forward_after_conv1(
-                factored_first_layer(self.ts.conv1, enc, category_index, centred)
-            ),
+        """Raw outputs ``(B, 4), (B, 4), (B, 6)`` of ``rot_green``, ``rot_red`` and ``ts``
+        (:meth:`head_first_layer`, then the rest of each head)."""
+        green, red, ts = (
+            getattr(self, name).forward_after_conv1(
+                self.head_first_layer(name, enc, centred, category_index))
+            for name in ("rot_green", "rot_red", "ts")
         )
+        return green, red, ts
 
     def forward(self, points: Tensor, category_index: Tensor) -> GPVOutput:
         """Full forward; see ``GPVNet.forward``."""

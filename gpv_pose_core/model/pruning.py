@@ -28,12 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gpv_pose_core.model.network import (
-    HEAD_WIDTH_STEP,
-    GPVNet,
-    PoseHead,
-    factored_first_layer,
-)
+from gpv_pose_core.model.network import HEAD_WIDTH_STEP, GPVNet, PoseHead
 from gpv_pose_core.model.ops.batch_norm_relu import batch_norm_relu
 from gpv_pose_core.model.outputs import validate_inputs
 
@@ -193,8 +188,7 @@ def collect_head_statistics(
                 enc = posenet.face_recon.encode(centred)
                 for name in _HEADS:
                     head: PoseHead = getattr(posenet, name)
-                    first = factored_first_layer(head.conv1, enc, category_index,
-                                                 centred if name == "ts" else None)
+                    first = posenet.head_first_layer(name, enc, centred, category_index)
                     hidden = batch_norm_relu(first.reshape(-1, first.shape[-1]), head.bn1)
                     output = F.linear(hidden, head.conv2.weight[:, :, 0], head.conv2.bias)
                     stats[name].add(hidden, output)

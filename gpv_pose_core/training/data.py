@@ -49,6 +49,7 @@ __all__ = [
     "TrainDataError",
     "ObjectSamples",
     "extract_object_samples",
+    "draw_cached_points",
     "load_or_extract_samples",
     "FrameObjectSource",
     "StepBatchDataset",
@@ -378,6 +379,18 @@ def sample_draw_probability(category_index: np.ndarray,
     return per_sample / total
 
 
+def draw_cached_points(cached: np.ndarray, num_points: int,
+                       rng: np.random.Generator) -> np.ndarray:
+    """``(B, num_points, 3)`` of each object's cached points ``cached`` ``(B, P, 3)``: without
+    repeats where ``num_points <= P`` (a random order per object), else drawn with repeats."""
+    count = cached.shape[1]
+    if num_points <= count:
+        choice = np.argsort(rng.random((cached.shape[0], count)), axis=1)[:, :num_points]
+    else:
+        choice = rng.integers(0, count, (cached.shape[0], num_points))
+    return np.take_along_axis(cached, choice[:, :, None], axis=1)
+
+
 class StepBatchDataset(Dataset):
     """Map-style dataset whose item ``step`` is the whole (augmented) batch of that step.
 
@@ -450,14 +463,7 @@ class StepBatchDataset(Dataset):
         rng = np.random.default_rng([self.seed, int(step), self.rank, 1])
         s = self.samples
         if self.source is None:
-            cached = s.points[index]  # (B, P, 3)
-            count = cached.shape[1]
-            if self.num_points <= count:
-                keys = rng.random((len(index), count))
-                choice = np.argsort(keys, axis=1)[:, : self.num_points]
-            else:
-                choice = rng.integers(0, count, (len(index), self.num_points))
-            points = np.take_along_axis(cached, choice[:, :, None], axis=1)
+            points = draw_cached_points(s.points[index], self.num_points, rng)
         else:
             points = np.stack([self.source.points(int(i), self.num_points, rng) for i in index])
         generator = torch.Generator().manual_seed(

@@ -39,7 +39,12 @@ from gpv_pose_core.model.pruning import (
     collect_head_statistics,
     prune_heads_reconstructed,
 )
-from gpv_pose_core.training.data import ObjectSamples, TrainDataError, load_or_extract_samples
+from gpv_pose_core.training.data import (
+    ObjectSamples,
+    TrainDataError,
+    draw_cached_points,
+    load_or_extract_samples,
+)
 
 __all__ = ["PruneResult", "calibration_batches", "prune_checkpoint", "add_arguments", "run"]
 
@@ -56,14 +61,9 @@ def calibration_batches(
     rng = np.random.default_rng(seed)
     count = min(int(objects), len(samples))
     chosen = np.sort(rng.choice(len(samples), count, replace=False))
-    cached = samples.points.shape[1]
     for start in range(0, count, batch_size):
         index = chosen[start : start + batch_size]
-        if num_points <= cached:
-            draw = np.argsort(rng.random((len(index), cached)), axis=1)[:, :num_points]
-        else:
-            draw = rng.integers(0, cached, (len(index), num_points))
-        points = np.take_along_axis(samples.points[index], draw[:, :, None], axis=1)
+        points = draw_cached_points(samples.points[index], num_points, rng)
         yield (torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
                torch.from_numpy(samples.category_index[index]))
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -9,21 +12,11 @@ from gpv_pose_core.model.checkpoints import CheckpointError, load_network, save_
 from gpv_pose_core.model.network import HEAD_WIDTH, GPVNet
 from gpv_pose_core.model.pruning import head_channel_importance, prune_heads
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # test/core/model: trained_like
+
+from trained_like import trained_like_network  # noqa: E402
+
 HEADS = ("rot_green", "rot_red", "ts")
-
-
-def _trained_like_network(seed: int = 0) -> GPVNet:
-    """A random network whose BatchNorm layers have non-trivial statistics and affine terms,
-    so that pruning by importance has something to choose between."""
-    torch.manual_seed(seed)
-    net = GPVNet()
-    for module in net.modules():
-        if isinstance(module, torch.nn.BatchNorm1d):
-            module.weight.data.uniform_(0.2, 1.5)
-            module.bias.data.uniform_(-0.2, 0.2)
-            module.running_mean.uniform_(-0.1, 0.1)
-            module.running_var.uniform_(0.5, 2.0)
-    return net.eval()
 
 
 def _points(batch: int = 3, count: int = 256, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
@@ -33,7 +26,7 @@ def _points(batch: int = 3, count: int = 256, seed: int = 1) -> tuple[torch.Tens
 
 
 def test_importance_is_the_bn_scale_times_the_second_layers_column_norm():
-    head = _trained_like_network().posenet.rot_red
+    head = trained_like_network().posenet.rot_red
     got = head_channel_importance(head)
     bn, w2 = head.bn1, head.conv2.weight.detach()[:, :, 0]
     gamma = bn.weight.detach()
@@ -44,7 +37,7 @@ def test_importance_is_the_bn_scale_times_the_second_layers_column_norm():
 
 
 def test_pruned_heads_keep_the_most_important_channels_in_order():
-    net = _trained_like_network()
+    net = trained_like_network()
     pruned = prune_heads(net, 128)
     assert pruned.head_width == 128
     for name in HEADS:
@@ -67,9 +60,9 @@ def test_pruned_heads_keep_the_most_important_channels_in_order():
 def test_a_pruned_network_computes_the_full_one_without_the_dropped_channels():
     """Independent check: zeroing the dropped channels' second-layer weights in the full
     network gives the pruned network's outputs (every output, full forward)."""
-    net = _trained_like_network()
+    net = trained_like_network()
     pruned = prune_heads(net, 256)
-    masked = _trained_like_network()
+    masked = trained_like_network()
     for name in HEADS:
         head = getattr(masked.posenet, name)
         importance = head_channel_importance(head)
@@ -88,7 +81,7 @@ def test_a_pruned_network_computes_the_full_one_without_the_dropped_channels():
 
 
 def test_pruning_to_the_same_width_is_an_exact_copy():
-    net = _trained_like_network()
+    net = trained_like_network()
     copy = prune_heads(net, HEAD_WIDTH)
     for key, value in net.state_dict().items():
         torch.testing.assert_close(copy.state_dict()[key], value, rtol=0, atol=0, msg=key)
@@ -99,7 +92,7 @@ def test_pruning_to_the_same_width_is_an_exact_copy():
 def test_the_fast_path_runs_a_pruned_network(precision):
     """forward_pose on 512-wide heads equals the full forward (fp32 to float rounding; int8
     within its usual bounds)."""
-    net = prune_heads(_trained_like_network(), 512)
+    net = prune_heads(trained_like_network(), 512)
     points, category = _points()
     with torch.inference_mode():
         torch.manual_seed(3)
@@ -113,7 +106,7 @@ def test_the_fast_path_runs_a_pruned_network(precision):
 
 
 def test_a_pruned_checkpoint_loads_with_its_width(tmp_path):
-    net = prune_heads(_trained_like_network(), 320)
+    net = prune_heads(trained_like_network(), 320)
     path = save_checkpoint(tmp_path / "pruned.safetensors", net, half=True)
     loaded = load_network(path)
     assert loaded.head_width == 320
@@ -127,7 +120,7 @@ def test_a_pruned_checkpoint_loads_with_its_width(tmp_path):
 
 
 def test_heads_of_different_widths_are_refused(tmp_path):
-    net = _trained_like_network()
+    net = trained_like_network()
     state = prune_heads(net, 64).state_dict()
     for key in ("conv1.weight", "conv1.bias", "bn1.weight", "bn1.bias", "bn1.running_mean",
                 "bn1.running_var"):
@@ -147,7 +140,7 @@ def test_heads_of_different_widths_are_refused(tmp_path):
 
 
 def test_bad_widths_are_named():
-    net = _trained_like_network()
+    net = trained_like_network()
     with pytest.raises(ValueError, match="exceeds the network's head width 1024"):
         prune_heads(net, 2048)
     with pytest.raises(ValueError, match="multiple of 32"):
@@ -167,7 +160,7 @@ def test_bf16_runs_a_pruned_network(amx, monkeypatch):
         pytest.skip("no AMX-BF16 products here")
     if not amx:
         monkeypatch.setattr(gcn3d_kernels, "amx_pack", lambda weights: None)
-    net = prune_heads(_trained_like_network(), 256)
+    net = prune_heads(trained_like_network(), 256)
     points, category = _points(batch=2)
     with torch.inference_mode():
         torch.manual_seed(4)

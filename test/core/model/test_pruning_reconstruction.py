@@ -4,6 +4,8 @@ the channel choice and the refitted second layer, each against an independent co
 from __future__ import annotations
 
 import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,21 +22,11 @@ from gpv_pose_core.model.pruning import (
     reconstruct_head,
 )
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # test/core/model: trained_like
+
+from trained_like import trained_like_network  # noqa: E402
+
 HEADS = ("rot_green", "rot_red", "ts")
-
-
-def _trained_like_network(width: int = 64, seed: int = 0) -> GPVNet:
-    """A random network of ``width``-channel heads whose BatchNorm layers have non-trivial
-    statistics and affine terms (eval mode)."""
-    torch.manual_seed(seed)
-    net = GPVNet(width)
-    for module in net.modules():
-        if isinstance(module, torch.nn.BatchNorm1d):
-            module.weight.data.uniform_(0.2, 1.5)
-            module.bias.data.uniform_(-0.2, 0.2)
-            module.running_mean.uniform_(-0.1, 0.1)
-            module.running_var.uniform_(0.5, 2.0)
-    return net.eval()
 
 
 def _batches(count: int = 2, batch: int = 2, points: int = 128, seed: int = 1):
@@ -81,7 +73,7 @@ def _statistics(a: np.ndarray, y: np.ndarray) -> HeadStatistics:
 
 
 def test_statistics_are_the_sums_of_the_full_forwards_rows():
-    net = _trained_like_network()
+    net = trained_like_network(64)
     batches = _batches()
     stats = collect_head_statistics(net, batches, seed=3)
     explicit = _explicit_rows(net, batches, seed=3)
@@ -96,7 +88,7 @@ def test_statistics_are_the_sums_of_the_full_forwards_rows():
 
 
 def test_collecting_leaves_the_callers_random_state_and_mode():
-    net = _trained_like_network().train()
+    net = trained_like_network(64).train()
     torch.manual_seed(11)
     expected = torch.rand(3)
     torch.manual_seed(11)
@@ -153,7 +145,7 @@ def _duplicated_network(width: int = 64) -> GPVNet:
     """Heads whose channels ``width/2 ..`` repeat channels ``0 .. width/2`` exactly (conv1 and
     bn1), with the second layer's weights on each pair split at random: pruning to ``width/2``
     loses nothing when the pairs' columns are summed."""
-    net = _trained_like_network(width)
+    net = trained_like_network(width)
     half = width // 2
     g = torch.Generator().manual_seed(9)
     for name in HEADS:
@@ -198,7 +190,7 @@ def test_pruning_duplicated_channels_reproduces_the_full_network():
 def test_reconstruction_is_closer_to_the_full_network_than_plain_pruning():
     """On points it was not calibrated on, the pose outputs of the reconstructed heads are
     nearer the full network's than those of importance pruning."""
-    net = _trained_like_network(128)
+    net = trained_like_network(128)
     stats = collect_head_statistics(net, _batches(count=4, batch=4, seed=6))
     rebuilt, _ = prune_heads_reconstructed(net, 64, stats)
     plain = prune_heads(net, 64)
@@ -215,7 +207,7 @@ def test_reconstruction_is_closer_to_the_full_network_than_plain_pruning():
 
 
 def test_errors_name_what_is_wrong():
-    net = _trained_like_network()
+    net = trained_like_network(64)
     stats = collect_head_statistics(net, _batches(count=1))
     with pytest.raises(ValueError, match="exceeds"):
         prune_heads_reconstructed(net, 96, stats)
@@ -223,7 +215,7 @@ def test_errors_name_what_is_wrong():
         prune_heads_reconstructed(net, 40, stats)
     with pytest.raises(ValueError, match="no statistics for head 'ts'"):
         prune_heads_reconstructed(net, 32, {k: v for k, v in stats.items() if k != "ts"})
-    wide = collect_head_statistics(_trained_like_network(96), _batches(count=1))
+    wide = collect_head_statistics(trained_like_network(96), _batches(count=1))
     with pytest.raises(ValueError, match="96 hidden channels"):
         prune_heads_reconstructed(net, 32, wide)
     with pytest.raises(ValueError, match="fewer than 2"):
