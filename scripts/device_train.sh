@@ -6,7 +6,8 @@
 # training data there (the same scenes as the README's mixed split: synth is deterministic per
 # seed, whatever the worker count), fine-tunes, scores the result on the README's two 300-scene
 # test splits and writes, under OUT (default $OUT, else ./device_out):
-#   model.safetensors.part-aa, -ab  the fp16 checkpoint cut below 16 MiB per file; join with
+#   model.safetensors.part-aa, ...  the fp16 checkpoint cut below 16 MiB per file (one file for
+#                                   release 8's 12.5 MB models); join with
 #                                   `cat model.safetensors.part-* > model.safetensors`
 #   model.sha256                    its checksum (`sha256sum -c model.sha256` after joining)
 #   train_log.csv, config.yaml      the run's loss log and resolved config
@@ -15,10 +16,9 @@
 #
 # Settings (environment variables; defaults in brackets):
 #   MODEL [default]   packaged model to start from (default: 1028 points, fast: 256)
-#   WIDTH [unset]     pose heads' hidden width: below the model's 1024 its heads are pruned to
-#                     their most important channels first (gpv_pose_core.model.pruning; a
-#                     multiple of 32; 512 makes the 256-point frame ~1.4x (int8) to ~1.7x
-#                     (fp32) faster)
+#   WIDTH [unset]     pose heads' hidden width: below the model's own (512 since release 8)
+#                     its heads are pruned to their most important channels first
+#                     (gpv_pose_core.model.pruning; a multiple of 32)
 #   SCENES [3000]     training scenes: the first of the mixed split (seed 1000, half with the
 #                     hard effects; 4,000 trained the packaged models)
 #   BUDGET_MIN [4]    training wall time; the step count and the schedule fit it

@@ -29,7 +29,7 @@ def test_dry_run_brings_back_a_model_that_joins_and_the_scores(tmp_path: Path) -
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     out = tmp_path / "out"
     parts = sorted(out.glob("model.safetensors.part-*"))
-    assert len(parts) >= 2 and all(p.stat().st_size <= 16 * 2**20 for p in parts)
+    assert parts and all(p.stat().st_size <= 16 * 2**20 for p in parts)  # 12.5 MB: one part
     joined = out / "model.safetensors"
     joined.write_bytes(b"".join(p.read_bytes() for p in parts))
     check = subprocess.run(["sha256sum", "-c", "model.sha256"], cwd=out, capture_output=True,
@@ -52,13 +52,13 @@ def test_an_unknown_model_name_is_refused(tmp_path: Path) -> None:
 
 
 def test_width_prunes_the_heads_before_training(tmp_path: Path) -> None:
-    """``WIDTH=512``: the model brought back has 512-channel pose heads (pruned from the
-    packaged model's 1024, then trained; no evaluation, to keep the run short)."""
-    done = _run(tmp_path, MODEL="fast", WIDTH="512", EVAL="0")
+    """``WIDTH=384``: the model brought back has 384-channel pose heads (pruned from the
+    packaged model's 512, then trained; no evaluation, to keep the run short)."""
+    done = _run(tmp_path, MODEL="fast", WIDTH="384", EVAL="0")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     out = tmp_path / "out"
     joined = out / "model.safetensors"
     parts = sorted(out.glob("model.safetensors.part-*"))
     joined.write_bytes(b"".join(p.read_bytes() for p in parts))
-    assert load_network(joined).head_width == 512
-    assert "width=512" in (out / "log.txt").read_text()
+    assert load_network(joined).head_width == 384
+    assert "width=384" in (out / "log.txt").read_text()

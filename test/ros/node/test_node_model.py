@@ -19,6 +19,7 @@ import ros_helpers as rh  # noqa: E402
 
 from gpv_pose_core.categories import is_rotationally_symmetric  # noqa: E402
 from gpv_pose_core.model.checkpoints import packaged_model_path, read_metadata  # noqa: E402
+from gpv_pose_core.model.network import HEAD_WIDTH  # noqa: E402
 from msg_adapters import marker_array_to_objects  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -57,10 +58,12 @@ def test_packaged_model_in_live_node_against_ground_truth(tmp_path, name, param)
     client = rh.RosTestClient()
     estimator = PoseEstimator.from_checkpoint(param or None, precision="fp32", seed=5)
     assert estimator.num_points == points
+    width = estimator.network.head_width  # release 8's heads: 512 of the design's 1,024
+    heads = "" if width == HEAD_WIDTH else f", pose heads pruned to {width} channels"
     t_err, r_err, s_err = [], [], []
     try:
         client.wait_for_node(120.0, node)
-        assert (f"model {name} (packaged, {path.name}), {points} points per object"
+        assert (f"model {name} (packaged, {path.name}){heads}, {points} points per object"
                 in node.log_text()), node.log_text()[-2000:]
         assert "precision fp32, box refinement on" in node.log_text()
         client.request(scenes[0].depth_mm, scenes[0].instances.astype(np.uint16),
@@ -96,8 +99,8 @@ def test_packaged_model_in_live_node_against_ground_truth(tmp_path, name, param)
 
 
 def test_a_pruned_model_file_in_the_live_node(tmp_path):
-    """A model file whose pose heads were pruned (``gpv-pose train --head-width``) loads by
-    path in the node, which says so at start-up and gives the estimator's poses."""
+    """A model file whose pose heads were pruned (``gpv-pose prune``, ``train --head-width``)
+    loads by path in the node, which says so at start-up and gives the estimator's poses."""
     from gpv_pose_core.data.synth import SceneConfig, generate_scene
     from gpv_pose_core.estimator import PoseEstimator
     from gpv_pose_core.model.checkpoints import load_network, save_checkpoint
@@ -109,7 +112,7 @@ def test_a_pruned_model_file_in_the_live_node(tmp_path):
     metadata = {k: v for k, v in read_metadata(source).items()
                 if k in ("num_points_train", "model")}
     path = save_checkpoint(tmp_path / "pruned.safetensors",
-                           prune_heads(load_network(source), 512), metadata, half=True)
+                           prune_heads(load_network(source), 256), metadata, half=True)
     scene = generate_scene(101, SceneConfig(split="test"))
     labels = scene.instances.astype(np.uint16)
     node = rh.NodeProcess(
@@ -117,10 +120,10 @@ def test_a_pruned_model_file_in_the_live_node(tmp_path):
         log_path=tmp_path / "node.log").start()
     client = rh.RosTestClient()
     estimator = PoseEstimator.from_checkpoint(path, precision="fp32", seed=5)
-    assert estimator.network.head_width == 512
+    assert estimator.network.head_width == 256
     try:
         client.wait_for_node(120.0, node)
-        assert f"model {path}, pose heads pruned to 512 channels, 256 points per object" in \
+        assert f"model {path}, pose heads pruned to 256 channels, 256 points per object" in \
             node.log_text(), node.log_text()[-2000:]
         client.request(scene.depth_mm, labels, scene.K, timeout_s=60.0)  # camera info first
         out = client.request(scene.depth_mm, labels, scene.K, timeout_s=60.0)
