@@ -17,9 +17,9 @@ All valid objects of a frame go through ``network.forward_pose`` as one batch un
 ``torch.inference_mode()``. With ``samples = S > 1`` each object's points are drawn S times
 independently (the batch has S clouds per object) and its S estimates are averaged
 (:func:`gpv_pose_core.geometry.average_pose_samples`): S times the network's work per object,
-for steadier poses (the NOCS metrics per S: docs/refinements.md). Per-object problems (empty or tiny mask,
-no valid depth, unknown category) skip that object with a reason (``FrameResult.skipped``);
-frame-level problems raise :class:`EstimatorInputError`.
+for steadier poses (the NOCS metrics per S: docs/refinements.md). Per-object problems (empty
+or tiny mask, no valid depth, unknown category) skip that object with a reason
+(``FrameResult.skipped``); frame-level problems raise :class:`EstimatorInputError`.
 
 Box refinement (``refine_box``, on by default): after the network, :meth:`estimate_frame` moves
 each object's box centre and size toward the extent of the object's own sampled points, where
