@@ -68,13 +68,15 @@ def prune_heads(network: GPVNet, width: int) -> GPVNet:
         ValueError: ``width`` above ``network.head_width``, or not a positive multiple of
             ``HEAD_WIDTH_STEP``.
     """
-    _check_width(network, width, "prune_heads")
+    check_prune_width(network, width, "prune_heads")
     keeps = {name: torch.sort(torch.topk(head_channel_importance(getattr(network.posenet, name)),
                                          int(width)).indices).values for name in _HEADS}
     return _pruned_network(network, int(width), keeps, {})
 
 
-def _check_width(network: GPVNet, width: int, caller: str) -> None:
+def check_prune_width(network: GPVNet, width: int, caller: str) -> None:
+    """Raise ``ValueError`` (naming ``caller``) unless ``width`` is a positive multiple of
+    ``HEAD_WIDTH_STEP`` no wider than ``network``'s pose heads."""
     width = int(width)
     if width > network.head_width:
         raise ValueError(f"{caller}: width {width} exceeds the network's head width "
@@ -291,7 +293,7 @@ def prune_heads_reconstructed(
         ValueError: ``width`` above ``network.head_width`` or not a positive multiple of
             ``HEAD_WIDTH_STEP``; statistics missing a head or of another width.
     """
-    _check_width(network, width, "prune_heads_reconstructed")
+    check_prune_width(network, width, "prune_heads_reconstructed")
     results: dict[str, HeadReconstruction] = {}
     for name in _HEADS:
         if name not in statistics:

@@ -34,8 +34,10 @@ from gpv_pose_core.model.checkpoints import (
     resolve_checkpoint,
     save_checkpoint,
 )
+from gpv_pose_core.model.network import HEAD_WIDTH_STEP, GPVNet
 from gpv_pose_core.model.pruning import (
     HeadReconstruction,
+    check_prune_width,
     collect_head_statistics,
     prune_heads_reconstructed,
 )
@@ -80,6 +82,24 @@ class PruneResult:
     heads: dict[str, HeadReconstruction]
 
 
+def prunable_network(checkpoint: str | Path, width: int) -> GPVNet:
+    """The network of ``checkpoint`` (a packaged model's name or a file), after checking that
+    its pose heads can be narrowed to ``width`` channels: a positive multiple of
+    ``HEAD_WIDTH_STEP`` below their own width.
+
+    Raises:
+        CheckpointError: the model cannot be read.
+        ValueError: a width that is not such a multiple, or not below the heads' own.
+    """
+    network = load_network(resolve_checkpoint(checkpoint))
+    check_prune_width(network, width, "prune")
+    if int(width) == network.head_width:
+        raise ValueError(
+            f"prune: {checkpoint}'s pose heads already have {network.head_width} channels "
+            f"(nothing to prune); choose a smaller --width, a multiple of {HEAD_WIDTH_STEP}")
+    return network
+
+
 def prune_checkpoint(
     checkpoint: str | Path,
     samples: ObjectSamples,
@@ -114,9 +134,8 @@ def prune_checkpoint(
     """
     from gpv_pose_core.estimator import checkpoint_num_points
 
-    path = resolve_checkpoint(checkpoint)
-    metadata = read_metadata(path)
-    network = load_network(path)
+    metadata = read_metadata(resolve_checkpoint(checkpoint))
+    network = prunable_network(checkpoint, width)
     if len(samples) == 0:
         raise ValueError("prune: the calibration data holds no objects")
     points = int(num_points) if num_points else checkpoint_num_points(metadata)
@@ -191,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     progress = not args.no_progress and sys.stderr.isatty()
     try:
+        prunable_network(args.checkpoint, args.width)  # before the data: reading it takes minutes
         samples = load_or_extract_samples(
             args.data, args.split, args.cache_path, args.cache_points, args.min_points,
             args.seed, max_frames=args.max_frames, progress=progress)

@@ -122,6 +122,12 @@ def test_cli_errors_say_what_was_wrong(tmp_path, dataset, model, capsys):
     assert "multiple of 32" in capsys.readouterr().err
     assert main([*common, "--checkpoint", str(model), "--width", "256"]) == 1
     assert "exceeds the network's head width 128" in capsys.readouterr().err
+    # the model's own width: refused before the data is read (that takes minutes)
+    assert main(["prune", "--data", str(tmp_path / "nowhere"), "--checkpoint", str(model),
+                 "--width", "128", "--out", str(tmp_path / "z.safetensors")]) == 1
+    err = capsys.readouterr().err
+    assert "already have 128 channels (nothing to prune)" in err and "nowhere" not in err
+    assert not (tmp_path / "z.safetensors").exists()
     assert main([*common, "--checkpoint", str(tmp_path / "missing.safetensors"),
                  "--width", "32"]) == 1
     assert "missing.safetensors" in capsys.readouterr().err
