@@ -120,7 +120,7 @@ def prune_checkpoint(
     Args:
         checkpoint: a packaged model's name or a checkpoint file.
         samples: calibration objects (``load_or_extract_samples`` of a training set).
-        width: hidden channels to keep (a multiple of 32, at most the model's).
+        width: hidden channels to keep (a multiple of 32, below the model's own).
         out: the new checkpoint (``.safetensors``).
         objects, num_points, batch_size, seed: see :func:`calibration_batches`; ``num_points``
             None: the model's own (``num_points_train``, else 1028).
@@ -175,7 +175,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "`gpv-pose synth DIR --train N --test 0`)")
     parser.add_argument("--split", default="train", help="split list of --data (default train)")
     parser.add_argument("--width", type=int, required=True, metavar="H",
-                        help="hidden channels each pose head keeps (a multiple of 32)")
+                        help="hidden channels each pose head keeps (a multiple of 32, below "
+                             "the model's own: 512 for the packaged models)")
     parser.add_argument("--out", required=True, help="the new checkpoint (.safetensors)")
     parser.add_argument("--objects", type=int, default=1000,
                         help="calibration objects (default 1000)")
