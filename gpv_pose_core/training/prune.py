@@ -48,7 +48,8 @@ from gpv_pose_core.training.data import (
     load_or_extract_samples,
 )
 
-__all__ = ["PruneResult", "calibration_batches", "prune_checkpoint", "add_arguments", "run"]
+__all__ = ["PruneResult", "add_arguments", "calibration_batches", "prunable_network",
+           "prune_checkpoint", "run"]
 
 def calibration_batches(
     samples: ObjectSamples,
