@@ -516,6 +516,17 @@ def head_width_of(state: Mapping[str, Tensor], path: str | os.PathLike[str] = "s
     return next(iter(widths.values()))
 
 
+def checkpoint_head_width(path: str | os.PathLike[str]) -> int:
+    """The pose heads' hidden width of the network a checkpoint file holds, read without
+    building a network (so without drawing from torch's random state).
+
+    Raises:
+        CheckpointError: the file cannot be read, or its heads' widths are unusable.
+    """
+    path = Path(path)
+    return head_width_of(_read_state(path), path)
+
+
 def load_network(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> GPVNet:
     """Build a :class:`~gpv_pose_core.model.network.GPVNet`, load a checkpoint strictly, eval mode.
 

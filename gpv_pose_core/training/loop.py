@@ -279,6 +279,22 @@ def _set_rng_state(state: dict[str, torch.Tensor], device: torch.device) -> None
         torch.cuda.set_rng_state(state["torch_cuda"], device)
 
 
+def _check_init_width(config: TrainConfig) -> None:
+    """Refuse a ``head_width`` wider than the init checkpoint's before the samples are read
+    (minutes on a first run), reading the file's shapes only: no network is built, so the
+    random state the run draws from is untouched."""
+    if not config.init_checkpoint or config.head_width is None:
+        return
+    from gpv_pose_core.model.checkpoints import checkpoint_head_width, resolve_checkpoint
+
+    width = checkpoint_head_width(resolve_checkpoint(config.init_checkpoint))
+    if config.head_width > width:
+        raise TrainError(
+            f"head_width {config.head_width} is wider than {config.init_checkpoint}'s "
+            f"{width}: an init checkpoint's heads can only be pruned (choose a width of at "
+            f"most {width}, or leave --head-width out to keep {width})")
+
+
 def _initial_network(config: TrainConfig, saved_state: dict[str, Any] | None) -> Any:
     """The network a run starts from (the random state seeded): fresh, the init checkpoint's
     (pruned to ``config.head_width`` where that is narrower), or, on resume, one of the saved
@@ -298,11 +314,7 @@ def _initial_network(config: TrainConfig, saved_state: dict[str, Any] | None) ->
         initial = load_network(resolve_checkpoint(config.init_checkpoint))
         if config.head_width is None or config.head_width == initial.head_width:
             return initial
-        if config.head_width > initial.head_width:
-            raise TrainError(
-                f"head_width {config.head_width} is wider than {config.init_checkpoint}'s "
-                f"{initial.head_width}: an init checkpoint's heads can only be pruned")
-        return prune_heads(initial, config.head_width)
+        return prune_heads(initial, config.head_width)  # wider: _check_init_width refused
     if config.head_width is not None and config.head_width != net.head_width:
         return GPVNet(config.head_width)
     return net
@@ -430,6 +442,9 @@ def train(config: TrainConfig, resume: bool | str = False, progress: bool = True
         out.mkdir(parents=True, exist_ok=True)
         (out / "checkpoints").mkdir(exist_ok=True)
         (out / "config.yaml").write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+
+    if saved_state is None and network is None:
+        _check_init_width(config)
 
     # Samples: rank 0 extracts (and caches) first; the other ranks then read the cache.
     cache_path = config.resolved_cache_path()

@@ -588,3 +588,32 @@ def test_head_width_without_init_and_its_errors(tmp_path):
     with pytest.raises(TrainError, match="head_width"):
         train(_tiny_config(tmp_path / "data", tmp_path / "fresh", 2, head_width=64),
               resume=True, progress=False)
+
+
+def test_a_wider_head_width_than_the_init_is_refused_before_the_samples_are_read(
+        tmp_path, monkeypatch):
+    """The refusal comes from the file's shapes, before minutes of sample extraction, and
+    leaves torch's random state as it was."""
+    import gpv_pose_core.training.data as training_data
+    from gpv_pose_core.model.checkpoints import checkpoint_head_width, save_checkpoint
+    from gpv_pose_core.model.network import GPVNet
+    from gpv_pose_core.training.loop import TrainError, train
+
+    _dataset(tmp_path / "data")
+    narrow = save_checkpoint(tmp_path / "narrow.safetensors", GPVNet(64))
+    assert checkpoint_head_width(narrow) == 64
+
+    def no_samples(*args, **kwargs):
+        raise AssertionError("the samples were read before the width was checked")
+
+    monkeypatch.setattr(training_data, "load_or_extract_samples", no_samples)
+    torch.manual_seed(5)
+    before = torch.get_rng_state()
+    with pytest.raises(TrainError, match="wider than .*64.*at most 64"):
+        train(_tiny_config(tmp_path / "data", tmp_path / "wide", 1, head_width=128,
+                           init_checkpoint=str(narrow)), progress=False)
+    assert torch.equal(torch.get_rng_state(), before)
+    # a width it can be pruned to gets past the check (to the samples)
+    with pytest.raises(AssertionError, match="samples were read"):
+        train(_tiny_config(tmp_path / "data", tmp_path / "ok", 1, head_width=32,
+                           init_checkpoint=str(narrow)), progress=False)
