@@ -39,7 +39,11 @@ it off. Laptops (``refine_laptop``, on by default): a laptop's rotation is turne
 of its base and lid (:mod:`gpv_pose_core.refinement.laptop`); ``refine_laptop=False`` turns it
 off. Bottles and cans (``refine_axis``, on by default): the up axis is turned onto the axis of
 revolution their points' normals meet, and after the box refinement the centre is put on that
-axis (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False`` turns it off.
+axis (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False`` turns it off. Cameras and
+mugs (``refine_heading``, on by default): before their face / handle step, a small network of
+our own reads from the points which turn about the predicted up axis the predicted frame needs,
+and a confident large turn is applied (:mod:`gpv_pose_core.refinement.heading`); the steps
+after it polish the new heading; ``refine_heading=False`` turns it off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -73,6 +77,7 @@ from gpv_pose_core.geometry import (
     symmetric_y_only,
 )
 from gpv_pose_core.model.checkpoints import (
+    CheckpointError,
     load_network,
     read_metadata,
     resolve_checkpoint,
@@ -83,12 +88,14 @@ from gpv_pose_core.model.hardware import (
     keep_freed_heap_memory,
     numpy_blas_on_calling_thread,
 )
+from gpv_pose_core.model.heading_net import HeadingNet, load_heading_net, packaged_heading_path
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.outputs import PoseOutput
 from gpv_pose_core.refinement.axis import AxisRefinement, centre_on_axis, refine_axis
 from gpv_pose_core.refinement.box import BoxRefinement, refine_box
 from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
 from gpv_pose_core.refinement.handle import HandleRefinement, refine_handle
+from gpv_pose_core.refinement.heading import HeadingRefinement, heading_input, refine_heading
 from gpv_pose_core.refinement.laptop import LaptopRefinement, refine_laptop
 from gpv_pose_core.sampling import (
     CATEGORY_BAND_FLOOR_M,
@@ -155,8 +162,12 @@ _ROTATION_STEP: dict[int, _RotationStep] = {
 }
 
 
+#: The categories whose rotation the heading check may turn first, by id: the settings field
+#: naming a network file for it (cameras: the packaged one when None; mugs: only with a file).
+_HEADING_WEIGHTS_FIELD = {_CAMERA_ID: "camera_weights", _MUG_ID: "mug_weights"}
+
 _Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement, LaptopRefinement,
-                    AxisRefinement)
+                    AxisRefinement, HeadingRefinement)
 
 
 def _settings(argument: str, value: object, kind: type[_Settings]) -> _Settings | None:
@@ -339,18 +350,24 @@ class PoseEstimator:
             default :class:`~gpv_pose_core.refinement.axis.AxisRefinement`; an
             ``AxisRefinement``: with those settings; False: the network's bottle and can
             rotations unchanged.
+        refine_heading: True (default): :meth:`estimate_frame` first turns each camera and mug
+            about its predicted up axis where the packaged heading network is confident of a
+            large turn (module docstring), with the default
+            :class:`~gpv_pose_core.refinement.heading.HeadingRefinement`; a
+            ``HeadingRefinement``: with those settings (and network files); False: off.
     """
 
     #: The attributes holding the settings of the steps after the network (None = off), in
     #: the order they run: each may be set to None or to new settings between frames.
-    REFINEMENT_ATTRIBUTES = ("handle_refinement", "face_refinement", "laptop_refinement",
-                             "axis_refinement", "box_refinement")
+    REFINEMENT_ATTRIBUTES = ("heading_refinement", "handle_refinement", "face_refinement",
+                             "laptop_refinement", "axis_refinement", "box_refinement")
     #: What :meth:`refinements_text` calls each of them, in the order it names them.
     REFINEMENT_LABELS = {"box_refinement": "box refinement",
                          "handle_refinement": "mug handle refinement",
                          "face_refinement": "camera face refinement",
                          "laptop_refinement": "laptop refinement",
-                         "axis_refinement": "bottle and can axis refinement"}
+                         "axis_refinement": "bottle and can axis refinement",
+                         "heading_refinement": "camera and mug heading check"}
 
     def __init__(
         self,
@@ -372,6 +389,7 @@ class PoseEstimator:
         refine_faces: bool | FaceRefinement = True,
         refine_laptop: bool | LaptopRefinement = True,
         refine_axis: bool | AxisRefinement = True,
+        refine_heading: bool | HeadingRefinement = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -427,6 +445,11 @@ class PoseEstimator:
         self.face_refinement = _settings("refine_faces", refine_faces, FaceRefinement)
         self.laptop_refinement = _settings("refine_laptop", refine_laptop, LaptopRefinement)
         self.axis_refinement = _settings("refine_axis", refine_axis, AxisRefinement)
+        self.heading_refinement = _settings("refine_heading", refine_heading, HeadingRefinement)
+        self._heading_networks: dict[str, HeadingNet] = {}
+        if self.heading_refinement is not None:
+            for category_id in _HEADING_WEIGHTS_FIELD:  # a missing or bad file fails here
+                self._heading_network(category_id)
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -634,7 +657,9 @@ class PoseEstimator:
         for the box refinement's ``cloud_points`` and, for a mug, the handle refinement's, for a
         camera, the face refinement's, for a laptop, the laptop refinement's, for a bottle or a
         can, the axis refinement's."""
-        steps = [self.box_refinement]
+        steps: list[Any] = [self.box_refinement]
+        if self._heading_checks(category_id):
+            steps.append(self.heading_refinement)
         if category_id in _ROTATION_STEP:
             steps.append(getattr(self, _ROTATION_STEP[category_id].attribute))
         wanted = max((step.cloud_points for step in steps if step is not None), default=0)
@@ -656,11 +681,15 @@ class PoseEstimator:
     ) -> tuple[np.ndarray, np.ndarray, Any]:
         """(rotation, translation, the step's result) after the category's rotation step
         (``_ROTATION_STEP``: a mug's handle, which also centres it on its body, a camera's faces,
-        a laptop's planes, a bottle's or can's axis of revolution); unchanged, and None for the
-        result, for other categories, when that step is off, or when the network's pose is
-        unusable (non-finite, or a size not positive)."""
+        a laptop's planes, a bottle's or can's axis of revolution), for a camera or a mug after
+        the heading check before it; unchanged, and None for the result, for other categories,
+        when the steps are off, or when the network's pose is unusable (non-finite, or a size
+        not positive)."""
         if category_id not in _ROTATION_STEP or not _usable(rotation, translation_m, size_m):
             return rotation, translation_m, None
+        if self._heading_checks(category_id):
+            rotation = self._checked_heading(category_id, points_cam_m, rotation,
+                                             translation_m, size_m)
         step = _ROTATION_STEP[category_id]
         settings = getattr(self, step.attribute)
         if settings is None:
@@ -668,6 +697,60 @@ class PoseEstimator:
         refined = step.refine(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
                               settings)
         return refined.rotation, getattr(refined, "translation_m", translation_m), refined
+
+    def _checked_heading(
+        self,
+        category_id: int,
+        points_cam_m: np.ndarray,
+        rotation: np.ndarray,
+        translation_m: np.ndarray,
+        size_m: np.ndarray,
+    ) -> np.ndarray:
+        """A camera's or mug's rotation after the heading check
+        (:mod:`gpv_pose_core.refinement.heading`): its network on the first
+        ``heading_refinement.points`` points, fp32 on the CPU."""
+        settings = self.heading_refinement
+        assert settings is not None
+        points = points_cam_m.reshape(-1, 3)[: settings.points]
+        inputs = torch.from_numpy(heading_input(points, rotation, translation_m, size_m))
+        network = self._heading_network(category_id)
+        assert network is not None
+        with torch.inference_mode():
+            logits = network(inputs[None])
+        probabilities = torch.softmax(logits[0].double(), dim=-1).numpy()
+        return refine_heading(rotation, probabilities, settings).rotation
+
+    def _heading_checks(self, category_id: int) -> bool:
+        """Whether the heading check runs for this category: on, and a network for it (a
+        camera's packaged one, or a file the settings name)."""
+        settings = self.heading_refinement
+        if settings is None or category_id not in _HEADING_WEIGHTS_FIELD:
+            return False
+        return category_id == _CAMERA_ID or bool(
+            getattr(settings, _HEADING_WEIGHTS_FIELD[category_id]))
+
+    def _heading_network(self, category_id: int) -> HeadingNet | None:
+        """The heading network of a camera or mug: the file ``heading_refinement`` names for
+        it, else the packaged one (cameras; None for a mug without a file); loaded once per
+        file.
+
+        Raises:
+            CheckpointError: the file is missing or cannot be used.
+        """
+        if not self._heading_checks(category_id):
+            return None
+        assert self.heading_refinement is not None
+        category = _CATEGORY_BY_ID[category_id].name
+        chosen = getattr(self.heading_refinement, _HEADING_WEIGHTS_FIELD[category_id])
+        path = str(chosen) if chosen else str(packaged_heading_path(category))
+        if not chosen and not os.path.isfile(path):
+            raise CheckpointError(
+                f"the packaged heading network for {category}s is not in this install (looked "
+                f"for {path}); pass refine_heading=False, or a file of gpv-pose train-heading "
+                f"as HeadingRefinement({category}_weights=FILE)")
+        if path not in self._heading_networks:
+            self._heading_networks[path] = load_heading_net(path, category)
+        return self._heading_networks[path]
 
     def _refined_box(
         self,

@@ -1,5 +1,5 @@
-"""Rotation-matrix <-> quaternion conversions, and the least rotation between two directions, in
-numpy.
+"""Rotation-matrix <-> quaternion conversions, the least rotation between two directions and
+turns about the y axis, in numpy.
 
 Conventions: rotation matrices act on column vectors (``p_cam = R @ p_obj + t``); quaternions are
 ``(x, y, z, w)`` with the real part last, as in ROS ``geometry_msgs/Quaternion``, and are returned
@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["matrix_to_quaternion_xyzw", "quaternion_xyzw_to_matrix", "rotation_between"]
+__all__ = ["matrix_to_quaternion_xyzw", "quaternion_xyzw_to_matrix", "rotation_between",
+           "rotation_about_y"]
 
 
 def matrix_to_quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
@@ -108,3 +109,10 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     k = axis / sine
     skew = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + sine * skew + (1.0 - cosine) * skew @ skew
+
+
+def rotation_about_y(angle_rad: float) -> np.ndarray:
+    """``(3, 3)`` the right-handed rotation by ``angle_rad`` radians about the y axis (z toward
+    x): ``R @ rotation_about_y(a)`` turns frame ``R`` about its own y axis."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])

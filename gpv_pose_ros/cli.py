@@ -27,6 +27,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "gpv_pose_core.training.prune",
         "narrower pose heads without training (least-squares reconstruction)",
     ),
+    "train-heading": (
+        "gpv_pose_core.training.heading",
+        "train the heading check's network of one category (cameras, mugs)",
+    ),
     "eval": (
         "gpv_pose_core.evaluation.evaluate",
         "NOCS metrics of a result pickle or of a model on data",

@@ -150,6 +150,7 @@ class BenchReport:
     face_refinement: bool = True
     laptop_refinement: bool = True
     axis_refinement: bool = True
+    heading_refinement: bool = True
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -329,6 +330,7 @@ def run_bench(
     refine_faces: bool = True,
     refine_laptop: bool = True,
     refine_axis: bool = True,
+    refine_heading: bool = True,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -349,9 +351,9 @@ def run_bench(
             for random weights and the authors' models).
         samples: point draws per object, their poses averaged (every variant, the reference
             too, so the differences compare like with like); objects/s counts objects.
-        refine_box, refine_handle, refine_faces, refine_laptop, refine_axis: time the box /
-            mug handle / camera face / laptop / bottle and can axis refinement too (as the
-            estimator's default); the accuracy
+        refine_box, refine_handle, refine_faces, refine_laptop, refine_axis, refine_heading:
+            time the box / mug handle / camera face / laptop / bottle and can axis refinement
+            and the camera and mug heading check too (as the estimator's default); the accuracy
             columns are on the network's poses either way.
 
     Raises:
@@ -413,6 +415,7 @@ def run_bench(
         face_refinement=refine_faces,
         laptop_refinement=refine_laptop,
         axis_refinement=refine_axis,
+        heading_refinement=refine_heading,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -442,6 +445,7 @@ def run_bench(
                 refine_faces=refine_faces,
                 refine_laptop=refine_laptop,
                 refine_axis=refine_axis,
+                refine_heading=refine_heading,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)

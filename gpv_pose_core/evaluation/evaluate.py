@@ -391,6 +391,7 @@ def evaluate_dataset(
     refine_faces: bool = True,
     refine_laptop: bool = True,
     refine_axis: bool = True,
+    refine_heading: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -414,6 +415,8 @@ def evaluate_dataset(
             (``gpv_pose_core.refinement.laptop``).
         refine_axis: likewise for the bottles' and cans' axis refinement
             (``gpv_pose_core.refinement.axis``).
+        refine_heading: likewise for the cameras' and mugs' heading check
+            (``gpv_pose_core.refinement.heading``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -427,6 +430,7 @@ def evaluate_dataset(
             checkpoint, device=device, precision=precision, seed=seed, samples=samples,
             refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
             refine_laptop=refine_laptop, refine_axis=refine_axis,
+            refine_heading=refine_heading,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress

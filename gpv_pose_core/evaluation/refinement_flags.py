@@ -1,8 +1,9 @@
 """The command-line switches of the estimator's steps after the network, shared by
 ``gpv-pose eval``, ``bench`` and ``replay``: ``--no-refine-box``, ``--no-refine-handle``,
-``--no-refine-faces``, ``--no-refine-laptop`` and ``--no-refine-axis`` set ``PoseEstimator``'s
-``refine_box``, ``refine_handle``, ``refine_faces``, ``refine_laptop`` and ``refine_axis`` (and,
-with ``bench --node``, the node parameters of the same names)."""
+``--no-refine-faces``, ``--no-refine-laptop``, ``--no-refine-axis`` and ``--no-refine-heading``
+set ``PoseEstimator``'s ``refine_box``, ``refine_handle``, ``refine_faces``, ``refine_laptop``,
+``refine_axis`` and ``refine_heading`` (and, with ``bench --node``, the node parameters of the
+same names)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ class RefinementOptions(TypedDict):
     refine_faces: bool
     refine_laptop: bool
     refine_axis: bool
+    refine_heading: bool
 
 #: (estimator argument / node parameter, flag, what turning it off leaves as regressed)
 REFINEMENTS: tuple[tuple[str, str, str], ...] = (
@@ -39,6 +41,9 @@ REFINEMENTS: tuple[tuple[str, str, str], ...] = (
     ("refine_axis", "--no-refine-axis",
      "the network's bottle and can up axes, without turning them onto the axis of revolution "
      "the points show (gpv_pose_core.refinement.axis)"),
+    ("refine_heading", "--no-refine-heading",
+     "the network's camera and mug headings, without the heading check's turns about their up "
+     "axes (gpv_pose_core.refinement.heading)"),
 )
 
 

@@ -1,8 +1,11 @@
-"""The estimator's steps after the network, numpy only: each reads what an object's own depth
-points say about its pose and corrects the network's prediction where they are clear.
+"""The estimator's steps after the network: each reads what an object's own depth points say
+about its pose and corrects the network's prediction where they are clear. All numpy but
+``heading``, which asks a small torch network of its own (``gpv_pose_core.model.heading_net``).
 
 In the order :class:`~gpv_pose_core.PoseEstimator` runs them (``REFINEMENT_ATTRIBUTES``):
 
+- ``heading`` (cameras, mugs): turn about the up axis where the heading network is confident
+  of a large turn (the handle and face steps then polish it);
 - ``handle`` (mugs): turn about the up axis toward the handle, centre on the body's axis;
 - ``faces`` (cameras): snap the rotation to the flat faces;
 - ``laptop`` (laptops): turn the rotation onto the base's and the lid's planes;
@@ -10,6 +13,6 @@ In the order :class:`~gpv_pose_core.PoseEstimator` runs them (``REFINEMENT_ATTRI
 - ``box`` (every object): move the box's centre and size toward the points' extent.
 
 ``planes`` holds the plane fit and RANSAC search of ``faces`` and ``laptop``, ``checks`` the
-input and settings checks all five share. None of this is part of GPV-Pose; each step is on by
+input and settings checks all of them share. None of this is part of GPV-Pose; each step is on by
 default and has its own ``refine_*`` switch.
 """

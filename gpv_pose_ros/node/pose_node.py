@@ -298,6 +298,7 @@ class _PoseServing(_NodeBase):
             refine_faces=p.refine_faces,
             refine_laptop=p.refine_laptop,
             refine_axis=p.refine_axis,
+            refine_heading=p.refine_heading,
         )
 
     def _model_description(self) -> str:

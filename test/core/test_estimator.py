@@ -34,6 +34,7 @@ from gpv_pose_core.refinement.axis import AxisRefinement  # noqa: E402
 from gpv_pose_core.refinement.box import BoxRefinement, refine_box  # noqa: E402
 from gpv_pose_core.refinement.faces import FaceRefinement  # noqa: E402
 from gpv_pose_core.refinement.handle import HandleRefinement  # noqa: E402
+from gpv_pose_core.refinement.heading import HeadingRefinement  # noqa: E402
 from gpv_pose_core.refinement.laptop import LaptopRefinement  # noqa: E402
 from gpv_pose_core.sampling import (  # noqa: E402
     category_outlier_band_m,
@@ -469,9 +470,10 @@ def test_samples_average_the_estimates_of_independent_draws(random_net: GPVNet, 
     # the can, symmetric about y, by its mean y axis) and numpy.
     from scipy.spatial.transform import Rotation
 
-    # the network's boxes (refine_box=False): the comparison is with estimate_points
+    # the network's boxes (refine_box=False) and headings (refine_heading=False): the
+    # comparison is with estimate_points
     est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, samples=3,
-                        refine_box=False)
+                        refine_box=False, refine_heading=False)
     result = est.estimate_frame(scene.depth_m, scene.labels, K)
     assert [p.instance_label for p in result.poses] == [3001, 4002, 5001]
     groups = label_pixel_groups(scene.labels)
@@ -539,13 +541,14 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
     # points, then more from the same generator up to cloud_points.
     settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0, max_change=1.0,
                              cloud_points=cloud_points)
-    # (the camera's face, the laptop's and the bottle's and can's axis refinements off: their
-    # rotations stay the network's, their draws the box's)
+    # (the camera's face, the laptop's and the bottle's and can's axis refinements and the
+    # heading check off: their rotations stay the network's, their draws the box's)
     on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
                        refine_box=settings, refine_faces=False, refine_laptop=False,
-                       refine_axis=False)
+                       refine_axis=False, refine_heading=False)
     off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False,
-                        refine_faces=False, refine_laptop=False, refine_axis=False)
+                        refine_faces=False, refine_laptop=False, refine_axis=False,
+                        refine_heading=False)
     assert off.box_refinement is None and on.box_refinement == settings
     groups = label_pixel_groups(scene.labels)
     raw = off.estimate(scene.depth_m, scene.labels, K)
@@ -783,7 +786,8 @@ def test_a_bottle_centre_off_its_axis_is_put_on_it(refine_box: bool) -> None:
 
 
 def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
-    est = PoseEstimator(random_net, num_points=256, refine_box=False, refine_faces=False)
+    est = PoseEstimator(random_net, num_points=256, refine_box=False, refine_faces=False,
+                        refine_heading=False)
     # the handle step's 4,096 points: 16 draws of 256, the network's one and 15 more
     assert HandleRefinement().cloud_points == 4096
     assert est._extra_sets(6) == 15 and est._extra_sets(3) == 0
@@ -793,18 +797,24 @@ def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GP
     assert est._extra_sets(1) == est._extra_sets(4) == 3
     est.handle_refinement = None
     assert est._extra_sets(6) == 0
+    # the heading check's 1,024 points, for cameras (and mugs given a network of their own)
+    est.heading_refinement = HeadingRefinement()
+    assert est._extra_sets(3) == 3 and est._extra_sets(6) == est._extra_sets(2) == 0
+    est.heading_refinement = HeadingRefinement(mug_weights="mug.safetensors")
+    assert est._extra_sets(6) == 3
     both = PoseEstimator(random_net, num_points=256)
     assert both._extra_sets(2) == both._refine_sets == 3 and both._extra_sets(6) == 15
     default = PoseEstimator(random_net, num_points=1028)
     assert default._extra_sets(6) == 3 and default._extra_sets(1) == 0
     # cameras: the face refinement's points, with the box refinement on or off
-    faces = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False)
+    faces = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False,
+                          refine_heading=False)
     assert faces._extra_sets(3) == 3 and faces._extra_sets(6) == 0
     faces.face_refinement = None
     assert faces._extra_sets(3) == 0
     # laptops: the laptop refinement's
     laptops = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False,
-                            refine_faces=False)
+                            refine_faces=False, refine_heading=False)
     assert laptops._extra_sets(5) == 3 and laptops._extra_sets(3) == 0
     laptops.laptop_refinement = LaptopRefinement(cloud_points=2048)
     assert laptops._extra_sets(5) == 7
@@ -825,3 +835,82 @@ def test_an_unusable_network_box_is_left_to_the_caller_unrefined(random_net: GPV
         for category_id in (6, 3, 5, 1, 4):  # mug, camera, laptop, bottle, can
             out_r, out_t, result = est._refined_rotation(category_id, points, rotation, t, s)
             assert out_r is rotation and out_t is t and result is None
+
+
+def _forced_heading_file(path: Path, category: str, turn_bin: int) -> Path:
+    """A heading network file (36 bins) that answers ``turn_bin`` for every input, surely."""
+    from gpv_pose_core.model.heading_net import HEADING_MODEL, HeadingNet
+
+    net = HeadingNet(bins=36, widths=(8,), hidden=8).eval()
+    with torch.no_grad():
+        last = net.head[-1]
+        last.weight.zero_()
+        last.bias.zero_()
+        last.bias[turn_bin] = 12.0
+    return save_checkpoint(path, net, {"model": HEADING_MODEL, "category": category,
+                                       **net.config()})
+
+
+@pytest.mark.parametrize("label", [3001, 6001])
+def test_a_camera_or_mug_is_turned_where_the_heading_check_is_sure(label: int,
+                                                                  tmp_path: Path) -> None:
+    # The heading networks answer "a quarter turn" (camera, mug) or "no turn" for anything:
+    # the object's rotation turns a quarter round its own up axis (z toward x), or stays; the
+    # face and handle steps off to see the check alone; refine_heading=False keeps the
+    # network's.
+    truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
+    size = np.asarray(category_by_id(label // 1000).mean_size_m)
+    one, net = _box_seen_off(label, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
+    quarter_turn = HeadingRefinement(camera_weights=str(_forced_heading_file(
+        tmp_path / "camera.safetensors", "camera", 9)), mug_weights=str(_forced_heading_file(
+            tmp_path / "mug.safetensors", "mug", 9)))
+    still = HeadingRefinement(camera_weights=str(_forced_heading_file(
+        tmp_path / "camera0.safetensors", "camera", 0)), mug_weights=str(_forced_heading_file(
+            tmp_path / "mug0.safetensors", "mug", 0)))
+    common = dict(precision="fp32", seed=0, refine_box=False, refine_faces=False,
+                  refine_handle=False)
+    [raw] = PoseEstimator(net, refine_heading=False, **common).estimate(one.depth_m,
+                                                                         one.labels, K)
+    [turned] = PoseEstimator(net, refine_heading=quarter_turn, **common).estimate(one.depth_m,
+                                                                          one.labels, K)
+    [kept] = PoseEstimator(net, refine_heading=still, **common).estimate(one.depth_m,
+                                                                         one.labels, K)
+    quarter = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # R_y(90°)
+    np.testing.assert_allclose(turned.rotation, raw.rotation @ quarter, atol=1e-6)
+    np.testing.assert_array_equal(kept.rotation, raw.rotation)
+    np.testing.assert_array_equal(turned.translation, raw.translation)
+    # other categories are never asked: the same box as a bottle keeps the network's rotation
+    bottle, bottle_net = _box_seen_off(1001, truth_r, np.array([0.02, -0.01, 0.6]), size,
+                                       truth_r)
+    [b_raw] = PoseEstimator(bottle_net, refine_heading=False, refine_axis=False,
+                            **common).estimate(bottle.depth_m, bottle.labels, K)
+    [b_half] = PoseEstimator(bottle_net, refine_heading=quarter_turn, refine_axis=False,
+                             **common).estimate(bottle.depth_m, bottle.labels, K)
+    np.testing.assert_array_equal(b_half.rotation, b_raw.rotation)
+
+
+def test_the_heading_check_loads_its_networks_up_front(tmp_path: Path) -> None:
+    net = GPVNet(64).eval()
+    with pytest.raises(CheckpointError, match="does not exist"):
+        PoseEstimator(net, refine_heading=HeadingRefinement(
+            camera_weights=str(tmp_path / "missing.safetensors")))
+    mug = _forced_heading_file(tmp_path / "mug.safetensors", "mug", 0)
+    with pytest.raises(CheckpointError, match="of mugs, not of cameras"):
+        PoseEstimator(net, refine_heading=HeadingRefinement(camera_weights=str(mug)))
+    from gpv_pose_core.model import heading_net
+
+    with pytest.MonkeyPatch.context() as patch:  # an install without the packaged files
+        patch.setattr(estimator_module, "packaged_heading_path",
+                      lambda category: tmp_path / f"no_{category}.safetensors")
+        with pytest.raises(CheckpointError, match="not in this install.*refine_heading=False"):
+            PoseEstimator(net)
+    assert heading_net.packaged_heading_path("camera").name == "heading_camera.safetensors"
+    # the packaged network checks cameras; mugs only with a network of one's own
+    packaged = PoseEstimator(net)
+    assert packaged._heading_checks(3) and not packaged._heading_checks(6)
+    assert packaged._heading_network(6) is None
+    est = PoseEstimator(net, refine_heading=False)
+    assert est.heading_refinement is None
+    assert "camera and mug heading check off" in est.refinements_text()
+    with pytest.raises(EstimatorInputError, match="refine_heading"):
+        PoseEstimator(net, refine_heading="on")  # type: ignore[arg-type]

@@ -57,6 +57,7 @@ def node(checkpoint, tmp_path_factory):
             "refine_faces": False,
             "refine_laptop": False,
             "refine_axis": False,
+            "refine_heading": False,
             **rh.RELIABLE_PARAMS,
         },
         log_path=tmp_path_factory.mktemp("log") / "node.log",
