@@ -20,7 +20,7 @@
     refine_faces: true         # snap cameras' rotations to the flat faces their points show
     refine_laptop: true        # turn laptops' rotations onto their base and lid planes
     refine_axis: true          # turn bottles' and cans' up axes onto their axis of revolution
-    refine_heading: true       # turn cameras and mugs about their up axis where the heading check is sure
+    refine_heading: true       # turn cameras about their up axis where the heading check is sure
     # Remap the segmenter's category ids to NOCS ids (1 bottle, 2 bowl, 3 camera, 4 can,
     # 5 laptop, 6 mug) as "from:to" strings; "to" = 0 ignores that category. Example:
     # category_id_map: ["7:1", "9:6", "3:0"]

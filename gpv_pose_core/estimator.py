@@ -39,11 +39,12 @@ it off. Laptops (``refine_laptop``, on by default): a laptop's rotation is turne
 of its base and lid (:mod:`gpv_pose_core.refinement.laptop`); ``refine_laptop=False`` turns it
 off. Bottles and cans (``refine_axis``, on by default): the up axis is turned onto the axis of
 revolution their points' normals meet, and after the box refinement the centre is put on that
-axis (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False`` turns it off. Cameras and
-mugs (``refine_heading``, on by default): before their face / handle step, a small network of
-our own reads from the points which turn about the predicted up axis the predicted frame needs,
-and a confident large turn is applied (:mod:`gpv_pose_core.refinement.heading`); the steps
-after it polish the new heading; ``refine_heading=False`` turns it off.
+axis (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False`` turns it off. Cameras
+(``refine_heading``, on by default): before the face step, a small network of our own reads
+from the points which turn about the predicted up axis the predicted frame needs, and a
+confident large turn is applied (:mod:`gpv_pose_core.refinement.heading`; mugs too, before the
+handle step, given a mug network of one's own); the face step polishes the new heading;
+``refine_heading=False`` turns it off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -350,11 +351,12 @@ class PoseEstimator:
             default :class:`~gpv_pose_core.refinement.axis.AxisRefinement`; an
             ``AxisRefinement``: with those settings; False: the network's bottle and can
             rotations unchanged.
-        refine_heading: True (default): :meth:`estimate_frame` first turns each camera and mug
-            about its predicted up axis where the packaged heading network is confident of a
-            large turn (module docstring), with the default
+        refine_heading: True (default): :meth:`estimate_frame` first turns each camera about
+            its predicted up axis where the packaged heading network is confident of a large
+            turn (module docstring), with the default
             :class:`~gpv_pose_core.refinement.heading.HeadingRefinement`; a
-            ``HeadingRefinement``: with those settings (and network files); False: off.
+            ``HeadingRefinement``: with those settings (and network files: a mug network
+            checks mugs too); False: off.
     """
 
     #: The attributes holding the settings of the steps after the network (None = off), in
@@ -367,7 +369,7 @@ class PoseEstimator:
                          "face_refinement": "camera face refinement",
                          "laptop_refinement": "laptop refinement",
                          "axis_refinement": "bottle and can axis refinement",
-                         "heading_refinement": "camera and mug heading check"}
+                         "heading_refinement": "camera heading check"}
 
     def __init__(
         self,

@@ -353,7 +353,7 @@ def run_bench(
             too, so the differences compare like with like); objects/s counts objects.
         refine_box, refine_handle, refine_faces, refine_laptop, refine_axis, refine_heading:
             time the box / mug handle / camera face / laptop / bottle and can axis refinement
-            and the camera and mug heading check too (as the estimator's default); the accuracy
+            and the camera heading check too (as the estimator's default); the accuracy
             columns are on the network's poses either way.
 
     Raises:

@@ -415,7 +415,7 @@ def evaluate_dataset(
             (``gpv_pose_core.refinement.laptop``).
         refine_axis: likewise for the bottles' and cans' axis refinement
             (``gpv_pose_core.refinement.axis``).
-        refine_heading: likewise for the cameras' and mugs' heading check
+        refine_heading: likewise for the cameras' heading check
             (``gpv_pose_core.refinement.heading``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 

@@ -42,7 +42,7 @@ REFINEMENTS: tuple[tuple[str, str, str], ...] = (
      "the network's bottle and can up axes, without turning them onto the axis of revolution "
      "the points show (gpv_pose_core.refinement.axis)"),
     ("refine_heading", "--no-refine-heading",
-     "the network's camera and mug headings, without the heading check's turns about their up "
+     "the network's camera headings, without the heading check's turns about their up "
      "axes (gpv_pose_core.refinement.heading)"),
 )
 

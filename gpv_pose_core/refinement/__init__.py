@@ -4,8 +4,8 @@ about its pose and corrects the network's prediction where they are clear. All n
 
 In the order :class:`~gpv_pose_core.PoseEstimator` runs them (``REFINEMENT_ATTRIBUTES``):
 
-- ``heading`` (cameras, mugs): turn about the up axis where the heading network is confident
-  of a large turn (the handle and face steps then polish it);
+- ``heading`` (cameras; mugs given a network of one's own): turn about the up axis where the
+  heading network is confident of a large turn (the face and handle steps then polish it);
 - ``handle`` (mugs): turn about the up axis toward the handle, centre on the body's axis;
 - ``faces`` (cameras): snap the rotation to the flat faces;
 - ``laptop`` (laptops): turn the rotation onto the base's and the lid's planes;

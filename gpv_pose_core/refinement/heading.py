@@ -1,6 +1,6 @@
 """Turn a camera's or mug's predicted frame about its up axis where a heading network says so.
 
-The network's cameras and mugs are sometimes far off about their up axis (a lens taken for
+The network's cameras (and mugs) are sometimes far off about their up axis (a lens taken for
 the back, a handle put on the other side: tens of degrees to a half turn), beyond what the
 face and handle steps, which search near the prediction, can reach. This step asks the
 category's :class:`~gpv_pose_core.model.heading_net.HeadingNet` (a small PointNet trained on
@@ -19,7 +19,8 @@ about the predicted y axis takes the predicted frame onto the true one:
 
 The translation and size are left as they are (the box step after it re-fits them along the
 new axes). It is not part of GPV-Pose; on by default in :class:`~gpv_pose_core.PoseEstimator`
-(``refine_heading=False`` turns it off), for cameras and mugs, before their face / handle step.
+(``refine_heading=False`` turns it off), for cameras before their face step (and for mugs,
+before their handle step, given a mug network of one's own: ``HeadingRefinement.mug_weights``).
 """
 
 from __future__ import annotations

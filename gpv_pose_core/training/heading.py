@@ -224,8 +224,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training objects: one or more dataset roots in the NOCS layout "
                         "(e.g. `gpv-pose synth DIR --train N --test 0 --categories 3 6`)")
     parser.add_argument("--category", required=True,
-                        help=f"the category to train it for ({names}; the estimator uses "
-                        "camera and mug)")
+                        help=f"the category to train it for ({names}; the estimator checks "
+                        "cameras, and mugs given a mug network: HeadingRefinement(mug_weights=)")
     parser.add_argument("--out", required=True, help="the network file (.safetensors)")
     parser.add_argument("--split", default="train", help="split list of --data (default train)")
     defaults = HeadingTrainConfig()

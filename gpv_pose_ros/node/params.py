@@ -151,9 +151,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "refine_axis": "turn each bottle's and can's up axis onto the axis of revolution its depth "
                    "points show (before refine_box); false = the network's bottle and can "
                    "rotations as regressed",
-    "refine_heading": "turn each camera and mug about its up axis where the heading check's "
-                      "network, reading its depth points, is confident of a large turn (before "
-                      "refine_faces / refine_handle); false = the network's headings",
+    "refine_heading": "turn each camera about its up axis where the heading check's network, "
+                      "reading its depth points, is confident of a large turn (before "
+                      "refine_faces); false = the network's camera headings",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
                        "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "

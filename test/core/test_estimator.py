@@ -911,6 +911,6 @@ def test_the_heading_check_loads_its_networks_up_front(tmp_path: Path) -> None:
     assert packaged._heading_network(6) is None
     est = PoseEstimator(net, refine_heading=False)
     assert est.heading_refinement is None
-    assert "camera and mug heading check off" in est.refinements_text()
+    assert "camera heading check off" in est.refinements_text()
     with pytest.raises(EstimatorInputError, match="refine_heading"):
         PoseEstimator(net, refine_heading="on")  # type: ignore[arg-type]
