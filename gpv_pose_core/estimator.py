@@ -189,6 +189,25 @@ def _usable(rotation: np.ndarray, translation_m: np.ndarray, size_m: np.ndarray)
                 and np.isfinite(translation_m).all() and np.isfinite(rotation).all())
 
 
+def _checked_heading(
+    network: HeadingNet,
+    settings: HeadingRefinement,
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+) -> np.ndarray:
+    """A camera's (or mug's) rotation after the heading check
+    (:mod:`gpv_pose_core.refinement.heading`): ``network`` on the first ``settings.points`` of
+    its points, fp32 on the CPU."""
+    points = points_cam_m.reshape(-1, 3)[: settings.points]
+    inputs = torch.from_numpy(heading_input(points, rotation, translation_m, size_m))
+    with torch.inference_mode():
+        logits = network(inputs[None])
+    probabilities = torch.softmax(logits[0].double(), dim=-1).numpy()
+    return refine_heading(rotation, probabilities, settings).rotation
+
+
 class EstimatorInputError(ValueError):
     """Frame-level input the estimator cannot use (shapes, types, intrinsics)."""
 
@@ -689,9 +708,10 @@ class PoseEstimator:
         not positive)."""
         if category_id not in _ROTATION_STEP or not _usable(rotation, translation_m, size_m):
             return rotation, translation_m, None
-        if self._heading_checks(category_id):
-            rotation = self._checked_heading(category_id, points_cam_m, rotation,
-                                             translation_m, size_m)
+        network = self._heading_network(category_id)
+        if network is not None and self.heading_refinement is not None:
+            rotation = _checked_heading(network, self.heading_refinement, points_cam_m,
+                                        rotation, translation_m, size_m)
         step = _ROTATION_STEP[category_id]
         settings = getattr(self, step.attribute)
         if settings is None:
@@ -699,28 +719,6 @@ class PoseEstimator:
         refined = step.refine(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
                               settings)
         return refined.rotation, getattr(refined, "translation_m", translation_m), refined
-
-    def _checked_heading(
-        self,
-        category_id: int,
-        points_cam_m: np.ndarray,
-        rotation: np.ndarray,
-        translation_m: np.ndarray,
-        size_m: np.ndarray,
-    ) -> np.ndarray:
-        """A camera's or mug's rotation after the heading check
-        (:mod:`gpv_pose_core.refinement.heading`): its network on the first
-        ``heading_refinement.points`` points, fp32 on the CPU."""
-        settings = self.heading_refinement
-        assert settings is not None
-        points = points_cam_m.reshape(-1, 3)[: settings.points]
-        inputs = torch.from_numpy(heading_input(points, rotation, translation_m, size_m))
-        network = self._heading_network(category_id)
-        assert network is not None
-        with torch.inference_mode():
-            logits = network(inputs[None])
-        probabilities = torch.softmax(logits[0].double(), dim=-1).numpy()
-        return refine_heading(rotation, probabilities, settings).rotation
 
     def _heading_checks(self, category_id: int) -> bool:
         """Whether the heading check runs for this category: on, and a network for it (a
@@ -739,11 +737,11 @@ class PoseEstimator:
         Raises:
             CheckpointError: the file is missing or cannot be used.
         """
-        if not self._heading_checks(category_id):
+        settings = self.heading_refinement
+        if settings is None or not self._heading_checks(category_id):
             return None
-        assert self.heading_refinement is not None
         category = _CATEGORY_BY_ID[category_id].name
-        chosen = getattr(self.heading_refinement, _HEADING_WEIGHTS_FIELD[category_id])
+        chosen = getattr(settings, _HEADING_WEIGHTS_FIELD[category_id])
         path = str(chosen) if chosen else str(packaged_heading_path(category))
         if not chosen and not os.path.isfile(path):
             raise CheckpointError(
