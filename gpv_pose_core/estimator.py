@@ -44,7 +44,10 @@ axis (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False`` turns it off.
 from the points which turn about the predicted up axis the predicted frame needs, and a
 confident large turn is applied (:mod:`gpv_pose_core.refinement.heading`; mugs too, before the
 handle step, given a mug network of one's own); the face step polishes the new heading;
-``refine_heading=False`` turns it off.
+``refine_heading=False`` turns it off. Cameras (``refine_up``, on by default): after the heading
+check, another small network of ours reads where the true up axis lies in the predicted frame,
+and the frame is tilted onto it (:mod:`gpv_pose_core.refinement.up`; bowls and mugs too, given
+networks of one's own); ``refine_up=False`` turns it off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -65,6 +68,7 @@ import os
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple, TypeVar
 
 import numpy as np
@@ -92,12 +96,14 @@ from gpv_pose_core.model.hardware import (
 from gpv_pose_core.model.heading_net import HeadingNet, load_heading_net, packaged_heading_path
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.outputs import PoseOutput
+from gpv_pose_core.model.up_net import UP_CATEGORIES, UpNet, load_up_net, packaged_up_path
 from gpv_pose_core.refinement.axis import AxisRefinement, centre_on_axis, refine_axis
 from gpv_pose_core.refinement.box import BoxRefinement, refine_box
 from gpv_pose_core.refinement.faces import FaceRefinement, refine_faces
 from gpv_pose_core.refinement.handle import HandleRefinement, refine_handle
 from gpv_pose_core.refinement.heading import HeadingRefinement, heading_input, refine_heading
 from gpv_pose_core.refinement.laptop import LaptopRefinement, refine_laptop
+from gpv_pose_core.refinement.up import UpRefinement, refine_up
 from gpv_pose_core.sampling import (
     CATEGORY_BAND_FLOOR_M,
     DEFAULT_MAX_DEPTH_M,
@@ -139,6 +145,7 @@ _CAMERA_ID = next(c.id for c in CATEGORIES if c.name == "camera")
 _LAPTOP_ID = next(c.id for c in CATEGORIES if c.name == "laptop")
 _BOTTLE_ID = next(c.id for c in CATEGORIES if c.name == "bottle")
 _CAN_ID = next(c.id for c in CATEGORIES if c.name == "can")
+_BOWL_ID = next(c.id for c in CATEGORIES if c.name == "bowl")
 
 
 class _RotationStep(NamedTuple):
@@ -166,9 +173,13 @@ _ROTATION_STEP: dict[int, _RotationStep] = {
 #: The categories whose rotation the heading check may turn first, by id: the settings field
 #: naming a network file for it (cameras: the packaged one when None; mugs: only with a file).
 _HEADING_WEIGHTS_FIELD = {_CAMERA_ID: "camera_weights", _MUG_ID: "mug_weights"}
+#: The categories the up check may tilt, by id: the settings field naming a network file for
+#: it (None: the packaged one where one ships, ``UP_CATEGORIES``; else not checked).
+_UP_WEIGHTS_FIELD = {_CAMERA_ID: "camera_weights", _BOWL_ID: "bowl_weights",
+                     _MUG_ID: "mug_weights"}
 
 _Settings = TypeVar("_Settings", BoxRefinement, HandleRefinement, FaceRefinement, LaptopRefinement,
-                    AxisRefinement, HeadingRefinement)
+                    AxisRefinement, HeadingRefinement, UpRefinement)
 
 
 def _settings(argument: str, value: object, kind: type[_Settings]) -> _Settings | None:
@@ -189,6 +200,24 @@ def _usable(rotation: np.ndarray, translation_m: np.ndarray, size_m: np.ndarray)
                 and np.isfinite(translation_m).all() and np.isfinite(rotation).all())
 
 
+def _network_file(chosen: str | None, category: str, packaged: Callable[[str], Path],
+                  check: str) -> str:
+    """The file of a ``check`` ("heading" / "up") network for ``category``: ``chosen`` (a
+    settings field), else the packaged one.
+
+    Raises:
+        CheckpointError: the packaged file is not in this install.
+    """
+    path = str(chosen) if chosen else str(packaged(category))
+    if not chosen and not os.path.isfile(path):
+        settings = "HeadingRefinement" if check == "heading" else "UpRefinement"
+        raise CheckpointError(
+            f"the packaged {check} network for {category}s is not in this install (looked for "
+            f"{path}); pass refine_{check}=False, or a file of gpv-pose train-{check} as "
+            f"{settings}({category}_weights=FILE)")
+    return path
+
+
 def _checked_heading(
     network: HeadingNet,
     settings: HeadingRefinement,
@@ -206,6 +235,24 @@ def _checked_heading(
         logits = network(inputs[None])
     probabilities = torch.softmax(logits[0].double(), dim=-1).numpy()
     return refine_heading(rotation, probabilities, settings).rotation
+
+
+def _checked_up(
+    network: UpNet,
+    settings: UpRefinement,
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+) -> np.ndarray:
+    """A camera's (bowl's, mug's) rotation after the up check
+    (:mod:`gpv_pose_core.refinement.up`): ``network`` on the first ``settings.points`` of its
+    points, fp32 on the CPU."""
+    points = points_cam_m.reshape(-1, 3)[: settings.points]
+    inputs = torch.from_numpy(heading_input(points, rotation, translation_m, size_m))
+    with torch.inference_mode():
+        up = network(inputs[None])[0].double().numpy()
+    return refine_up(rotation, up, settings).rotation
 
 
 class EstimatorInputError(ValueError):
@@ -376,19 +423,26 @@ class PoseEstimator:
             :class:`~gpv_pose_core.refinement.heading.HeadingRefinement`; a
             ``HeadingRefinement``: with those settings (and network files: a mug network
             checks mugs too); False: off.
+        refine_up: True (default): :meth:`estimate_frame` then tilts each camera's frame onto
+            the up axis the packaged up network reads from its points (module docstring), with
+            the default :class:`~gpv_pose_core.refinement.up.UpRefinement`; an
+            ``UpRefinement``: with those settings (and network files: bowl and mug networks
+            check bowls and mugs too); False: off.
     """
 
     #: The attributes holding the settings of the steps after the network (None = off), in
     #: the order they run: each may be set to None or to new settings between frames.
-    REFINEMENT_ATTRIBUTES = ("heading_refinement", "handle_refinement", "face_refinement",
-                             "laptop_refinement", "axis_refinement", "box_refinement")
+    REFINEMENT_ATTRIBUTES = ("heading_refinement", "up_refinement", "handle_refinement",
+                             "face_refinement", "laptop_refinement", "axis_refinement",
+                             "box_refinement")
     #: What :meth:`refinements_text` calls each of them, in the order it names them.
     REFINEMENT_LABELS = {"box_refinement": "box refinement",
                          "handle_refinement": "mug handle refinement",
                          "face_refinement": "camera face refinement",
                          "laptop_refinement": "laptop refinement",
                          "axis_refinement": "bottle and can axis refinement",
-                         "heading_refinement": "camera heading check"}
+                         "heading_refinement": "camera heading check",
+                         "up_refinement": "camera up check"}
 
     def __init__(
         self,
@@ -411,6 +465,7 @@ class PoseEstimator:
         refine_laptop: bool | LaptopRefinement = True,
         refine_axis: bool | AxisRefinement = True,
         refine_heading: bool | HeadingRefinement = True,
+        refine_up: bool | UpRefinement = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -471,6 +526,11 @@ class PoseEstimator:
         if self.heading_refinement is not None:
             for category_id in _HEADING_WEIGHTS_FIELD:  # a missing or bad file fails here
                 self._heading_network(category_id)
+        self.up_refinement = _settings("refine_up", refine_up, UpRefinement)
+        self._up_networks: dict[str, UpNet] = {}
+        if self.up_refinement is not None:
+            for category_id in _UP_WEIGHTS_FIELD:
+                self._up_network(category_id)
         self.seed = seed
         self.min_depth_m = float(min_depth_m)
         self.max_depth_m = float(max_depth_m)
@@ -681,6 +741,8 @@ class PoseEstimator:
         steps: list[Any] = [self.box_refinement]
         if self._heading_checks(category_id):
             steps.append(self.heading_refinement)
+        if self._up_checks(category_id):
+            steps.append(self.up_refinement)
         if category_id in _ROTATION_STEP:
             steps.append(getattr(self, _ROTATION_STEP[category_id].attribute))
         wanted = max((step.cloud_points for step in steps if step is not None), default=0)
@@ -702,16 +764,24 @@ class PoseEstimator:
     ) -> tuple[np.ndarray, np.ndarray, Any]:
         """(rotation, translation, the step's result) after the category's rotation step
         (``_ROTATION_STEP``: a mug's handle, which also centres it on its body, a camera's faces,
-        a laptop's planes, a bottle's or can's axis of revolution), for a camera or a mug after
-        the heading check before it; unchanged, and None for the result, for other categories,
-        when the steps are off, or when the network's pose is unusable (non-finite, or a size
-        not positive)."""
-        if category_id not in _ROTATION_STEP or not _usable(rotation, translation_m, size_m):
+        a laptop's planes, a bottle's or can's axis of revolution), after the heading check and
+        the up check before it where they check the category (a bowl has only the up check);
+        unchanged, and None for the result, for other categories, when the steps are off, or
+        when the network's pose is unusable (non-finite, or a size not positive)."""
+        checked = category_id in _HEADING_WEIGHTS_FIELD or category_id in _UP_WEIGHTS_FIELD
+        if (category_id not in _ROTATION_STEP and not checked) or not _usable(
+                rotation, translation_m, size_m):
             return rotation, translation_m, None
         network = self._heading_network(category_id)
         if network is not None and self.heading_refinement is not None:
             rotation = _checked_heading(network, self.heading_refinement, points_cam_m,
                                         rotation, translation_m, size_m)
+        up_network = self._up_network(category_id)
+        if up_network is not None and self.up_refinement is not None:
+            rotation = _checked_up(up_network, self.up_refinement, points_cam_m, rotation,
+                                   translation_m, size_m)
+        if category_id not in _ROTATION_STEP:
+            return rotation, translation_m, None
         step = _ROTATION_STEP[category_id]
         settings = getattr(self, step.attribute)
         if settings is None:
@@ -741,16 +811,38 @@ class PoseEstimator:
         if settings is None or not self._heading_checks(category_id):
             return None
         category = _CATEGORY_BY_ID[category_id].name
-        chosen = getattr(settings, _HEADING_WEIGHTS_FIELD[category_id])
-        path = str(chosen) if chosen else str(packaged_heading_path(category))
-        if not chosen and not os.path.isfile(path):
-            raise CheckpointError(
-                f"the packaged heading network for {category}s is not in this install (looked "
-                f"for {path}); pass refine_heading=False, or a file of gpv-pose train-heading "
-                f"as HeadingRefinement({category}_weights=FILE)")
+        path = _network_file(getattr(settings, _HEADING_WEIGHTS_FIELD[category_id]), category,
+                             packaged_heading_path, "heading")
         if path not in self._heading_networks:
             self._heading_networks[path] = load_heading_net(path, category)
         return self._heading_networks[path]
+
+    def _up_checks(self, category_id: int) -> bool:
+        """Whether the up check runs for this category: on, and a network for it (a packaged
+        one, ``UP_CATEGORIES``, or a file the settings name)."""
+        settings = self.up_refinement
+        if settings is None or category_id not in _UP_WEIGHTS_FIELD:
+            return False
+        return _CATEGORY_BY_ID[category_id].name in UP_CATEGORIES or bool(
+            getattr(settings, _UP_WEIGHTS_FIELD[category_id]))
+
+    def _up_network(self, category_id: int) -> UpNet | None:
+        """The up network of a camera, bowl or mug: the file ``up_refinement`` names for it,
+        else the packaged one; None when the up check is off, for other categories and for one
+        with neither; loaded once per file.
+
+        Raises:
+            CheckpointError: the file is missing or cannot be used.
+        """
+        settings = self.up_refinement
+        if settings is None or not self._up_checks(category_id):
+            return None
+        category = _CATEGORY_BY_ID[category_id].name
+        path = _network_file(getattr(settings, _UP_WEIGHTS_FIELD[category_id]), category,
+                             packaged_up_path, "up")
+        if path not in self._up_networks:
+            self._up_networks[path] = load_up_net(path, category)
+        return self._up_networks[path]
 
     def _refined_box(
         self,

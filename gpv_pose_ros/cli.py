@@ -31,6 +31,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "gpv_pose_core.training.heading",
         "train the heading check's network of one category (cameras, mugs)",
     ),
+    "train-up": (
+        "gpv_pose_core.training.up",
+        "train the up check's network of one category (cameras)",
+    ),
     "eval": (
         "gpv_pose_core.evaluation.evaluate",
         "NOCS metrics of a result pickle or of a model on data",

@@ -151,6 +151,7 @@ class BenchReport:
     laptop_refinement: bool = True
     axis_refinement: bool = True
     heading_refinement: bool = True
+    up_refinement: bool = True
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -331,6 +332,7 @@ def run_bench(
     refine_laptop: bool = True,
     refine_axis: bool = True,
     refine_heading: bool = True,
+    refine_up: bool = True,
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -351,10 +353,10 @@ def run_bench(
             for random weights and the authors' models).
         samples: point draws per object, their poses averaged (every variant, the reference
             too, so the differences compare like with like); objects/s counts objects.
-        refine_box, refine_handle, refine_faces, refine_laptop, refine_axis, refine_heading:
-            time the box / mug handle / camera face / laptop / bottle and can axis refinement
-            and the camera heading check too (as the estimator's default); the accuracy
-            columns are on the network's poses either way.
+        refine_box, refine_handle, refine_faces, refine_laptop, refine_axis, refine_heading,
+        refine_up: time the box / mug handle / camera face / laptop / bottle and can axis
+            refinement and the camera heading and up checks too (as the estimator's default);
+            the accuracy columns are on the network's poses either way.
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -416,6 +418,7 @@ def run_bench(
         laptop_refinement=refine_laptop,
         axis_refinement=refine_axis,
         heading_refinement=refine_heading,
+        up_refinement=refine_up,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -446,6 +449,7 @@ def run_bench(
                 refine_laptop=refine_laptop,
                 refine_axis=refine_axis,
                 refine_heading=refine_heading,
+                refine_up=refine_up,
             )
             warm = min(warmup, 1) if name == "full_forward" else warmup
             wall, parts, poses = _time_variant(estimator, scene, iters, warm)

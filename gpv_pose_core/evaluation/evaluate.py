@@ -392,6 +392,7 @@ def evaluate_dataset(
     refine_laptop: bool = True,
     refine_axis: bool = True,
     refine_heading: bool = True,
+    refine_up: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -417,6 +418,7 @@ def evaluate_dataset(
             (``gpv_pose_core.refinement.axis``).
         refine_heading: likewise for the cameras' heading check
             (``gpv_pose_core.refinement.heading``).
+        refine_up: likewise for the cameras' up check (``gpv_pose_core.refinement.up``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -430,7 +432,7 @@ def evaluate_dataset(
             checkpoint, device=device, precision=precision, seed=seed, samples=samples,
             refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
             refine_laptop=refine_laptop, refine_axis=refine_axis,
-            refine_heading=refine_heading,
+            refine_heading=refine_heading, refine_up=refine_up,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress

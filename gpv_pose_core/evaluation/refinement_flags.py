@@ -1,9 +1,9 @@
 """The command-line switches of the estimator's steps after the network, shared by
 ``gpv-pose eval``, ``bench`` and ``replay``: ``--no-refine-box``, ``--no-refine-handle``,
-``--no-refine-faces``, ``--no-refine-laptop``, ``--no-refine-axis`` and ``--no-refine-heading``
-set ``PoseEstimator``'s ``refine_box``, ``refine_handle``, ``refine_faces``, ``refine_laptop``,
-``refine_axis`` and ``refine_heading`` (and, with ``bench --node``, the node parameters of the
-same names)."""
+``--no-refine-faces``, ``--no-refine-laptop``, ``--no-refine-axis``, ``--no-refine-heading`` and
+``--no-refine-up`` set ``PoseEstimator``'s ``refine_box``, ``refine_handle``, ``refine_faces``,
+``refine_laptop``, ``refine_axis``, ``refine_heading`` and ``refine_up`` (and, with ``bench
+--node``, the node parameters of the same names)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ class RefinementOptions(TypedDict):
     refine_laptop: bool
     refine_axis: bool
     refine_heading: bool
+    refine_up: bool
 
 #: (estimator argument / node parameter, flag, what turning it off leaves as regressed)
 REFINEMENTS: tuple[tuple[str, str, str], ...] = (
@@ -44,6 +45,9 @@ REFINEMENTS: tuple[tuple[str, str, str], ...] = (
     ("refine_heading", "--no-refine-heading",
      "the network's camera headings, without the heading check's turns about their up "
      "axes (gpv_pose_core.refinement.heading)"),
+    ("refine_up", "--no-refine-up",
+     "the network's camera up axes, without the up check's tilts onto the up axis its network "
+     "reads (gpv_pose_core.refinement.up)"),
 )
 
 

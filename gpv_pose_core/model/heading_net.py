@@ -34,7 +34,7 @@ from gpv_pose_core.model.checkpoints import (
 )
 
 __all__ = ["HeadingNet", "HEADING_MODEL", "HEADING_CATEGORIES", "packaged_heading_path",
-           "load_heading_net"]
+           "load_heading_net", "pointnet_layers", "check_network_metadata"]
 
 #: The ``model`` value of a heading network's checkpoint metadata.
 HEADING_MODEL = "heading"
@@ -62,14 +62,9 @@ class HeadingNet(nn.Module):
         self.bins = int(bins)
         self.widths = tuple(int(w) for w in widths)
         self.hidden = int(hidden)
-        layers: list[nn.Module] = []
-        channels = 3
-        for width in self.widths:
-            layers += [nn.Conv1d(channels, width, 1), nn.BatchNorm1d(width), nn.ReLU()]
-            channels = width
-        self.points = nn.Sequential(*layers)
+        self.points = pointnet_layers(self.widths)
         self.head = nn.Sequential(
-            nn.Linear(channels, self.hidden), nn.BatchNorm1d(self.hidden), nn.ReLU(),
+            nn.Linear(self.widths[-1], self.hidden), nn.BatchNorm1d(self.hidden), nn.ReLU(),
             nn.Dropout(0.2), nn.Linear(self.hidden, self.bins))
 
     def forward(self, points_obj: Tensor) -> Tensor:
@@ -81,6 +76,40 @@ class HeadingNet(nn.Module):
     def config(self) -> dict[str, Any]:
         """The constructor's arguments (stored in a checkpoint's metadata)."""
         return {"bins": self.bins, "widths": list(self.widths), "hidden": self.hidden}
+
+
+def pointnet_layers(widths: tuple[int, ...]) -> nn.Sequential:
+    """A PointNet's shared per-point layers over ``(B, 3, N)`` points: a 1x1 convolution,
+    batch norm and ReLU per width (the heading and up networks' trunk)."""
+    layers: list[nn.Module] = []
+    channels = 3
+    for width in widths:
+        layers += [nn.Conv1d(channels, width, 1), nn.BatchNorm1d(width), nn.ReLU()]
+        channels = width
+    return nn.Sequential(*layers)
+
+
+def check_network_metadata(path: Path, model: str, category: str | None, what: str,
+                           command: str) -> dict[str, Any]:
+    """The metadata of a check network's file (``what``: "a heading network"), checked: its
+    ``model`` is ``model``, it names a known category, ``category`` when given.
+
+    Raises:
+        CheckpointError: the file cannot be read or is not such a network (``command`` names
+            the tool that writes one).
+    """
+    meta = read_metadata(path)
+    if meta.get("model") != model:
+        raise CheckpointError(
+            f"{path} is not {what} (its metadata's model is {meta.get('model')!r}, "
+            f"not {model!r}): pass a file written by {command}")
+    names = {c.name for c in CATEGORIES}
+    if meta.get("category") not in names:
+        raise CheckpointError(f"{path} names no known category ({meta.get('category')!r})")
+    if category is not None and meta["category"] != category:
+        raise CheckpointError(
+            f"{path} is the {what.split(' ', 1)[1]} of {meta['category']}s, not of {category}s")
+    return meta
 
 
 def packaged_heading_path(category: str) -> Path:
@@ -108,17 +137,8 @@ def load_heading_net(path: str | os.PathLike[str], category: str | None = None) 
             category or does not match its own configuration.
     """
     path = Path(path)
-    meta = read_metadata(path)
-    if meta.get("model") != HEADING_MODEL:
-        raise CheckpointError(
-            f"{path} is not a heading network (its metadata's model is {meta.get('model')!r}, "
-            f"not {HEADING_MODEL!r}): pass a file written by gpv-pose train-heading")
-    names = {c.name for c in CATEGORIES}
-    if meta.get("category") not in names:
-        raise CheckpointError(f"{path} names no known category ({meta.get('category')!r})")
-    if category is not None and meta["category"] != category:
-        raise CheckpointError(
-            f"{path} is the heading network of {meta['category']}s, not of {category}s")
+    meta = check_network_metadata(path, HEADING_MODEL, category, "a heading network",
+                                  "gpv-pose train-heading")
     try:
         network = HeadingNet(int(meta["bins"]), tuple(int(w) for w in meta["widths"]),
                              int(meta["hidden"]))

@@ -1,11 +1,13 @@
 """The estimator's steps after the network: each reads what an object's own depth points say
-about its pose and corrects the network's prediction where they are clear. All numpy but
-``heading``, which asks a small torch network of its own (``gpv_pose_core.model.heading_net``).
+about its pose and corrects the network's prediction where they are clear. All numpy; ``heading``
+and ``up`` read the answers of small torch networks of their own
+(``gpv_pose_core.model.heading_net``, ``gpv_pose_core.model.up_net``), which the estimator runs.
 
 In the order :class:`~gpv_pose_core.PoseEstimator` runs them (``REFINEMENT_ATTRIBUTES``):
 
 - ``heading`` (cameras; mugs given a network of one's own): turn about the up axis where the
   heading network is confident of a large turn (the face and handle steps then polish it);
+- ``up`` (cameras): tilt the frame onto the up axis the up network reads;
 - ``handle`` (mugs): turn about the up axis toward the handle, centre on the body's axis;
 - ``faces`` (cameras): snap the rotation to the flat faces;
 - ``laptop`` (laptops): turn the rotation onto the base's and the lid's planes;

@@ -299,6 +299,7 @@ class _PoseServing(_NodeBase):
             refine_laptop=p.refine_laptop,
             refine_axis=p.refine_axis,
             refine_heading=p.refine_heading,
+            refine_up=p.refine_up,
         )
 
     def _model_description(self) -> str:

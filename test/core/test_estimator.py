@@ -36,6 +36,7 @@ from gpv_pose_core.refinement.faces import FaceRefinement  # noqa: E402
 from gpv_pose_core.refinement.handle import HandleRefinement  # noqa: E402
 from gpv_pose_core.refinement.heading import HeadingRefinement  # noqa: E402
 from gpv_pose_core.refinement.laptop import LaptopRefinement  # noqa: E402
+from gpv_pose_core.refinement.up import UpRefinement  # noqa: E402
 from gpv_pose_core.sampling import (  # noqa: E402
     category_outlier_band_m,
     label_pixel_groups,
@@ -122,10 +123,11 @@ def _visible_points(depth_m: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def test_end_to_end_recovers_the_fixed_pose(
     fixed_net: GPVNet, scene, depth_kind: str, num_points: int
 ) -> None:
-    # the network's regression alone: the box and laptop refinements have their own tests
-    # (the flat box 5001 is a laptop, which the laptop refinement would turn onto its plane)
+    # the network's regression alone: the box and laptop refinements and the camera's up check
+    # have their own tests (the flat box 5001 is a laptop, which the laptop refinement would
+    # turn onto its plane; the up network reads the camera 3001's points)
     est = PoseEstimator(fixed_net, precision="fp32", seed=0, num_points=num_points,
-                        refine_box=False, refine_laptop=False)
+                        refine_box=False, refine_laptop=False, refine_up=False)
     depth = scene.depth_m if depth_kind == "metres" else scene.depth_mm
     result = est.estimate_frame(depth, scene.labels, K)
     assert isinstance(result, FrameResult)
@@ -166,7 +168,8 @@ def test_symmetric_category_keeps_predicted_y(scene) -> None:
     # Axes 100 degrees apart: the can (symmetric) keeps r_y; the camera splits the correction.
     y = R_FIXED[:, 1]
     x = np.cos(np.radians(100)) * y + np.sin(np.radians(100)) * R_FIXED[:, 0]
-    est = PoseEstimator(_fixed_network(y, x), precision="fp32", seed=0, num_points=128)
+    est = PoseEstimator(_fixed_network(y, x), precision="fp32", seed=0, num_points=128,
+                        refine_up=False)
     poses = {p.instance_label: p for p in est.estimate(scene.depth_m, scene.labels, K)}
     np.testing.assert_allclose(poses[4002].rotation[:, 1], y, atol=1e-5)
     angle = np.degrees(np.arccos(np.clip(poses[3001].rotation[:, 1] @ y, -1, 1)))
@@ -353,7 +356,8 @@ def test_precision_auto_follows_the_hardware(monkeypatch) -> None:
 
 def test_from_checkpoint(tmp_path: Path, fixed_net: GPVNet, scene, monkeypatch) -> None:
     path = save_checkpoint(tmp_path / "m.safetensors", fixed_net, {"trained_on": "nothing"})
-    est = PoseEstimator.from_checkpoint(path, precision="fp32", seed=0, num_points=128)
+    est = PoseEstimator.from_checkpoint(path, precision="fp32", seed=0, num_points=128,
+                                        refine_up=False)  # (the first pose is a camera's)
     assert est.checkpoint_metadata["trained_on"] == "nothing"
     (pose, *_) = est.estimate(scene.depth_m, scene.labels, K)
     np.testing.assert_allclose(pose.rotation, R_FIXED, atol=1e-5)
@@ -470,10 +474,10 @@ def test_samples_average_the_estimates_of_independent_draws(random_net: GPVNet, 
     # the can, symmetric about y, by its mean y axis) and numpy.
     from scipy.spatial.transform import Rotation
 
-    # the network's boxes (refine_box=False) and headings (refine_heading=False): the
-    # comparison is with estimate_points
+    # the network's boxes (refine_box=False), headings and up axes (refine_heading=False,
+    # refine_up=False): the comparison is with estimate_points
     est = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, samples=3,
-                        refine_box=False, refine_heading=False)
+                        refine_box=False, refine_heading=False, refine_up=False)
     result = est.estimate_frame(scene.depth_m, scene.labels, K)
     assert [p.instance_label for p in result.poses] == [3001, 4002, 5001]
     groups = label_pixel_groups(scene.labels)
@@ -542,13 +546,13 @@ def test_box_refinement_in_the_frame_is_refine_box_on_the_sampled_points(
     settings = BoxRefinement(outlier_margin=1e6, max_outlier_fraction=1.0, max_change=1.0,
                              cloud_points=cloud_points)
     # (the camera's face, the laptop's and the bottle's and can's axis refinements and the
-    # heading check off: their rotations stay the network's, their draws the box's)
+    # heading and up checks off: their rotations stay the network's, their draws the box's)
     on = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128,
                        refine_box=settings, refine_faces=False, refine_laptop=False,
-                       refine_axis=False, refine_heading=False)
+                       refine_axis=False, refine_heading=False, refine_up=False)
     off = PoseEstimator(random_net, precision="fp32", seed=7, num_points=128, refine_box=False,
                         refine_faces=False, refine_laptop=False, refine_axis=False,
-                        refine_heading=False)
+                        refine_heading=False, refine_up=False)
     assert off.box_refinement is None and on.box_refinement == settings
     groups = label_pixel_groups(scene.labels)
     raw = off.estimate(scene.depth_m, scene.labels, K)
@@ -630,8 +634,10 @@ def test_a_mug_is_turned_to_its_handle_and_the_rest_left_alone() -> None:
     t_bias = truth_t - visible.mean(axis=0) + predicted @ np.array([0.004, 0.0, -0.003])
     size_residual = np.array([0.144, 0.09, 0.1]) - np.asarray(category_by_id(6).mean_size_m)
     net = _fixed_network(predicted[:, 1], predicted[:, 0], t_bias, size_residual)
-    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
-    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_handle=False)
+    # (the up check off: it has its own test)
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_up=False)
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_handle=False,
+                        refine_up=False)
     assert off.handle_refinement is None and on.handle_refinement == HandleRefinement()
     [raw] = off.estimate(mug.depth_m, mug.labels, K)
     [turned] = on.estimate(mug.depth_m, mug.labels, K)
@@ -665,13 +671,15 @@ def _box_seen_off(label: int, truth_r: np.ndarray, truth_t: np.ndarray,
 
 def test_a_camera_is_snapped_to_its_faces() -> None:
     # A camera body (a box) whose rotation the fixed network gets 7° wrong: the face refinement
-    # takes it back to within a degree; refine_faces=False keeps the network's.
+    # takes it back to within a degree; refine_faces=False keeps the network's (the up check
+    # off, to see the face step alone).
     truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
     predicted = truth_r @ rotation_about([0.5, -0.3, 1.0], np.radians(7.0))
     one, net = _box_seen_off(3001, truth_r, np.array([0.02, -0.01, 0.6]),
                              np.asarray(category_by_id(3).mean_size_m), predicted)
-    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
-    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_faces=False)
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_up=False)
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_faces=False,
+                        refine_up=False)
     assert off.face_refinement is None and on.face_refinement == FaceRefinement()
     [raw] = off.estimate(one.depth_m, one.labels, K)
     [snapped] = on.estimate(one.depth_m, one.labels, K)
@@ -690,8 +698,10 @@ def test_a_laptop_is_turned_onto_its_base() -> None:
     truth_t, truth_size = np.array([0.03, 0.02, 0.8]), np.array([0.32, 0.02, 0.23])
     predicted = truth_r @ rotation_about([1.0, 0.0, 0.4], np.radians(7.0))
     one, net = _box_seen_off(5001, truth_r, truth_t, truth_size, predicted)
-    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False)
-    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_laptop=False)
+    # (the up check off: it has its own test, and would tilt the bowl below)
+    on = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_up=False)
+    off = PoseEstimator(net, precision="fp32", seed=0, refine_box=False, refine_laptop=False,
+                        refine_up=False)
     assert off.laptop_refinement is None and on.laptop_refinement == LaptopRefinement()
     [raw] = off.estimate(one.depth_m, one.labels, K)
     [turned] = on.estimate(one.depth_m, one.labels, K)
@@ -787,7 +797,7 @@ def test_a_bottle_centre_off_its_axis_is_put_on_it(refine_box: bool) -> None:
 
 def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GPVNet) -> None:
     est = PoseEstimator(random_net, num_points=256, refine_box=False, refine_faces=False,
-                        refine_heading=False)
+                        refine_heading=False, refine_up=False)
     # the handle step's 4,096 points: 16 draws of 256, the network's one and 15 more
     assert HandleRefinement().cloud_points == 4096
     assert est._extra_sets(6) == 15 and est._extra_sets(3) == 0
@@ -802,19 +812,27 @@ def test_the_handle_refinement_draws_enough_points_for_mugs_alone(random_net: GP
     assert est._extra_sets(3) == 3 and est._extra_sets(6) == est._extra_sets(2) == 0
     est.heading_refinement = HeadingRefinement(mug_weights="mug.safetensors")
     assert est._extra_sets(6) == 3
+    # the up check's 1,024 points, for cameras, bowls and mugs (the packaged networks)
+    est.heading_refinement = None
+    est.up_refinement = UpRefinement()
+    assert est._extra_sets(3) == est._extra_sets(6) == est._extra_sets(2) == 3
+    assert est._extra_sets(1) == 3 and est._extra_sets(4) == 3  # (the axis step's)
+    est.axis_refinement = None
+    assert est._extra_sets(1) == 0
+    est.up_refinement = None
     both = PoseEstimator(random_net, num_points=256)
     assert both._extra_sets(2) == both._refine_sets == 3 and both._extra_sets(6) == 15
     default = PoseEstimator(random_net, num_points=1028)
     assert default._extra_sets(6) == 3 and default._extra_sets(1) == 0
     # cameras: the face refinement's points, with the box refinement on or off
     faces = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False,
-                          refine_heading=False)
+                          refine_heading=False, refine_up=False)
     assert faces._extra_sets(3) == 3 and faces._extra_sets(6) == 0
     faces.face_refinement = None
     assert faces._extra_sets(3) == 0
     # laptops: the laptop refinement's
     laptops = PoseEstimator(random_net, num_points=256, refine_box=False, refine_handle=False,
-                            refine_faces=False, refine_heading=False)
+                            refine_faces=False, refine_heading=False, refine_up=False)
     assert laptops._extra_sets(5) == 3 and laptops._extra_sets(3) == 0
     laptops.laptop_refinement = LaptopRefinement(cloud_points=2048)
     assert laptops._extra_sets(5) == 7
@@ -856,8 +874,8 @@ def test_a_camera_or_mug_is_turned_where_the_heading_check_is_sure(label: int,
                                                                   tmp_path: Path) -> None:
     # The heading networks answer "a quarter turn" (camera, mug) or "no turn" for anything:
     # the object's rotation turns a quarter round its own up axis (z toward x), or stays; the
-    # face and handle steps off to see the check alone; refine_heading=False keeps the
-    # network's.
+    # face and handle steps and the up check off to see the check alone; refine_heading=False
+    # keeps the network's.
     truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
     size = np.asarray(category_by_id(label // 1000).mean_size_m)
     one, net = _box_seen_off(label, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
@@ -868,7 +886,7 @@ def test_a_camera_or_mug_is_turned_where_the_heading_check_is_sure(label: int,
         tmp_path / "camera0.safetensors", "camera", 0)), mug_weights=str(_forced_heading_file(
             tmp_path / "mug0.safetensors", "mug", 0)))
     common = dict(precision="fp32", seed=0, refine_box=False, refine_faces=False,
-                  refine_handle=False)
+                  refine_handle=False, refine_up=False)
     [raw] = PoseEstimator(net, refine_heading=False, **common).estimate(one.depth_m,
                                                                          one.labels, K)
     [turned] = PoseEstimator(net, refine_heading=quarter_turn, **common).estimate(one.depth_m,
@@ -914,3 +932,80 @@ def test_the_heading_check_loads_its_networks_up_front(tmp_path: Path) -> None:
     assert "camera heading check off" in est.refinements_text()
     with pytest.raises(EstimatorInputError, match="refine_heading"):
         PoseEstimator(net, refine_heading="on")  # type: ignore[arg-type]
+
+
+def _forced_up_file(path: Path, up: np.ndarray, category: str = "camera") -> Path:
+    """An up network file (of ``category``) that answers the unit vector ``up`` for every
+    input."""
+    from gpv_pose_core.model.up_net import UP_MODEL, UpNet
+
+    net = UpNet(widths=(8,), hidden=8).eval()
+    with torch.no_grad():
+        last = net.head[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.as_tensor(up, dtype=torch.float32) - torch.tensor([0.0, 1.0, 0.0]))
+    return save_checkpoint(path, net, {"model": UP_MODEL, "category": category, **net.config()})
+
+
+def test_a_camera_is_tilted_onto_the_up_axis_its_up_network_reads(tmp_path: Path) -> None:
+    # The up network answers "the true y lies 8 degrees toward the predicted z" for anything:
+    # the camera's rotation turns so that its new y is that direction (R @ Q, Q e_y = u), the
+    # translation stays; with a 5 degree limit it is refused; a bowl is tilted given a bowl
+    # network; bottles are never asked.
+    truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
+    size = np.asarray(category_by_id(3).mean_size_m)
+    one, net = _box_seen_off(3001, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
+    angle = np.radians(8.0)
+    up = np.array([0.0, np.cos(angle), np.sin(angle)])
+    forced = str(_forced_up_file(tmp_path / "up.safetensors", up))
+    common = dict(precision="fp32", seed=0, refine_box=False, refine_faces=False,
+                  refine_heading=False)
+    [raw] = PoseEstimator(net, refine_up=False, **common).estimate(one.depth_m, one.labels, K)
+    [tilted] = PoseEstimator(net, refine_up=UpRefinement(camera_weights=forced),
+                             **common).estimate(one.depth_m, one.labels, K)
+    [kept] = PoseEstimator(net, refine_up=UpRefinement(camera_weights=forced, max_tilt_deg=5.0),
+                           **common).estimate(one.depth_m, one.labels, K)
+    np.testing.assert_allclose(tilted.rotation[:, 1], raw.rotation @ up, atol=1e-6)
+    # the least such rotation: about the predicted x axis, which stays
+    np.testing.assert_allclose(tilted.rotation[:, 0], raw.rotation[:, 0], atol=1e-6)
+    np.testing.assert_array_equal(tilted.translation, raw.translation)
+    np.testing.assert_array_equal(kept.rotation, raw.rotation)
+    bottle, bottle_net = _box_seen_off(1001, truth_r, np.array([0.02, -0.01, 0.6]), size,
+                                       truth_r)
+    [b_raw] = PoseEstimator(bottle_net, refine_up=False, refine_axis=False,
+                            **common).estimate(bottle.depth_m, bottle.labels, K)
+    [b_up] = PoseEstimator(bottle_net, refine_up=UpRefinement(camera_weights=forced),
+                           refine_axis=False, **common).estimate(bottle.depth_m, bottle.labels, K)
+    np.testing.assert_array_equal(b_up.rotation, b_raw.rotation)
+    bowl, bowl_net = _box_seen_off(2001, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
+    bowl_file = str(_forced_up_file(tmp_path / "bowl.safetensors", up, "bowl"))
+    [w_raw] = PoseEstimator(bowl_net, refine_up=False, **common).estimate(bowl.depth_m,
+                                                                          bowl.labels, K)
+    [w_up] = PoseEstimator(bowl_net, refine_up=UpRefinement(bowl_weights=bowl_file),
+                           **common).estimate(bowl.depth_m, bowl.labels, K)
+    np.testing.assert_allclose(w_up.rotation[:, 1], w_raw.rotation @ up, atol=1e-6)
+
+
+def test_the_up_check_loads_its_network_up_front(tmp_path: Path) -> None:
+    net = GPVNet(64).eval()
+    with pytest.raises(CheckpointError, match="does not exist"):
+        PoseEstimator(net, refine_up=UpRefinement(
+            camera_weights=str(tmp_path / "missing.safetensors")))
+    heading = _forced_heading_file(tmp_path / "heading.safetensors", "camera", 0)
+    with pytest.raises(CheckpointError, match="not an up network"):
+        PoseEstimator(net, refine_up=UpRefinement(camera_weights=str(heading)))
+    with pytest.MonkeyPatch.context() as patch:  # an install without the packaged file
+        patch.setattr(estimator_module, "packaged_up_path",
+                      lambda category: tmp_path / f"no_{category}.safetensors")
+        with pytest.raises(CheckpointError, match="not in this install.*refine_up=False"):
+            PoseEstimator(net)
+    packaged = PoseEstimator(net)
+    assert packaged._up_network(3) is not None and packaged._up_network(1) is None
+    mug = _forced_up_file(tmp_path / "mug_up.safetensors", np.array([0.0, 1.0, 0.0]), "mug")
+    with pytest.raises(CheckpointError, match="of mugs, not of bowls"):
+        PoseEstimator(net, refine_up=UpRefinement(bowl_weights=str(mug)))
+    est = PoseEstimator(net, refine_up=False)
+    assert est.up_refinement is None and est._up_network(3) is None
+    assert "camera up check off" in est.refinements_text()
+    with pytest.raises(EstimatorInputError, match="refine_up"):
+        PoseEstimator(net, refine_up="on")  # type: ignore[arg-type]

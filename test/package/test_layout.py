@@ -155,4 +155,4 @@ def test_top_level_holds_only_the_first_imports() -> None:
     assert rooms == ["data", "evaluation", "model", "refinement", "training"]
     steps = sorted(p.stem for p in (REPO / "gpv_pose_core" / "refinement").glob("*.py"))
     assert steps == ["__init__", "axis", "box", "checks", "faces", "handle", "heading", "laptop",
-                     "planes"]
+                     "planes", "up"]

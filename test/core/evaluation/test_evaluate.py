@@ -338,13 +338,15 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
     plain = predict_dataset(root, PoseEstimator.from_checkpoint(
         ckpt, precision="fp32", seed=0, refine_box=False), max_frames=1, progress=False)[0]
     np.testing.assert_array_equal(entry3["pred_scales"], plain["pred_scales"])
-    # --no-refine-handle / -faces / -laptop / -axis / -heading: the network's mug / camera /
-    # laptop / bottle and can rotations, and headings (refine_handle / ... = False)
+    # --no-refine-handle / -faces / -laptop / -axis / -heading / -up: the network's mug /
+    # camera / laptop / bottle and can rotations, headings and up axes (refine_handle / ... =
+    # False)
     for flag, argument in (("--no-refine-handle", "refine_handle"),
                            ("--no-refine-faces", "refine_faces"),
                            ("--no-refine-laptop", "refine_laptop"),
                            ("--no-refine-axis", "refine_axis"),
-                           ("--no-refine-heading", "refine_heading")):
+                           ("--no-refine-heading", "refine_heading"),
+                           ("--no-refine-up", "refine_up")):
         out_flag = tmp_path / f"pred_{argument}.pkl"
         assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out",
                          str(out_flag), "--max-frames", "1", "--precision", "fp32",

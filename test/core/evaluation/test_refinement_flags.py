@@ -23,16 +23,18 @@ def test_the_switches_set_the_estimators_arguments() -> None:
     on = _parser().parse_args([])
     assert refinement_options(on) == {"refine_box": True, "refine_handle": True,
                                       "refine_faces": True, "refine_laptop": True,
-                                      "refine_axis": True, "refine_heading": True}
+                                      "refine_axis": True, "refine_heading": True,
+                                      "refine_up": True}
     assert refinement_flags_off(on) == []
     off = _parser().parse_args(["--no-refine-heading", "--no-refine-axis", "--no-refine-laptop",
-                                "--no-refine-faces", "--no-refine-box"])
+                                "--no-refine-faces", "--no-refine-box", "--no-refine-up"])
     assert refinement_options(off) == {"refine_box": False, "refine_handle": True,
                                        "refine_faces": False, "refine_laptop": False,
-                                       "refine_axis": False, "refine_heading": False}
+                                       "refine_axis": False, "refine_heading": False,
+                                       "refine_up": False}
     assert refinement_flags_off(off) == ["--no-refine-box", "--no-refine-faces",
                                          "--no-refine-laptop", "--no-refine-axis",
-                                         "--no-refine-heading"]
+                                         "--no-refine-heading", "--no-refine-up"]
     # a namespace without them (a caller's own): the estimator's defaults
     assert all(refinement_options(argparse.Namespace()).values())
     assert "with --data: " in _parser().format_help()
@@ -47,7 +49,8 @@ def test_every_switch_is_an_estimator_argument_with_its_settings_attribute() -> 
     assert sorted(PoseEstimator.REFINEMENT_ATTRIBUTES) == sorted(
         {"refine_box": "box_refinement", "refine_handle": "handle_refinement",
          "refine_faces": "face_refinement", "refine_laptop": "laptop_refinement",
-         "refine_axis": "axis_refinement", "refine_heading": "heading_refinement"}[name]
+         "refine_axis": "axis_refinement", "refine_heading": "heading_refinement",
+         "refine_up": "up_refinement"}[name]
         for name, _, _ in REFINEMENTS)
 
 
@@ -58,6 +61,7 @@ def test_the_estimator_names_every_step_and_whether_it_is_on() -> None:
     est = PoseEstimator(GPVNet().eval(), refine_faces=False)
     assert est.refinements_text() == ("box refinement on, mug handle refinement on, camera face "
                                       "refinement off, laptop refinement on, bottle and can "
-                                      "axis refinement on, camera heading check on")
+                                      "axis refinement on, camera heading check on, camera up "
+                                      "check on")
     est.box_refinement = None
     assert est.refinements_text().startswith("box refinement off, ")

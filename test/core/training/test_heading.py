@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +16,9 @@ from gpv_pose_core.data.synth import cli as synth_cli
 from gpv_pose_core.model.checkpoints import read_metadata
 from gpv_pose_core.model.heading_net import load_heading_net
 from gpv_pose_core.refinement.heading import heading_input, read_turn
-from gpv_pose_core.rotations import quaternion_xyzw_to_matrix, rotation_about_y
+from gpv_pose_core.rotations import rotation_about_y
 from gpv_pose_core.training import heading as heading_cli
-from gpv_pose_core.training.data import ObjectSamples, TrainDataError
+from gpv_pose_core.training.data import TrainDataError
 from gpv_pose_core.training.heading import (
     HeadingTrainConfig,
     heading_samples,
@@ -25,6 +27,9 @@ from gpv_pose_core.training.heading import (
     turn_targets,
 )
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import toy_objects  # noqa: E402
+
 
 def _run(module, argv: list[str]) -> int:
     parser = argparse.ArgumentParser()
@@ -32,31 +37,8 @@ def _run(module, argv: list[str]) -> int:
     return module.run(parser.parse_args(argv))
 
 
-def _toy_samples(count: int, points: int, seed: int = 0) -> ObjectSamples:
-    """Cameras (index 2) and mugs (index 5) made of a box with a block sticking out toward the
-    object's +z (so their heading shows), at random poses; every other mug's handle hidden."""
-    rng = np.random.default_rng(seed)
-    body = rng.uniform([-0.04, -0.03, -0.05], [0.04, 0.03, 0.0], size=(count, points // 2, 3))
-    lens = rng.uniform([-0.015, -0.015, 0.0], [0.015, 0.015, 0.05],
-                       size=(count, points - points // 2, 3))
-    local = np.concatenate([body, lens], axis=1)
-    quats = rng.normal(size=(count, 4))
-    rotation = np.stack([quaternion_xyzw_to_matrix(q / np.linalg.norm(q)) for q in quats])
-    translation = rng.uniform([-0.1, -0.1, 0.5], [0.1, 0.1, 0.9], size=(count, 3))
-    cam = np.einsum("mij,mnj->mni", rotation, local) + translation[:, None]
-    category = np.where(np.arange(count) % 2 == 0, 2, 5)
-    return ObjectSamples(
-        points=cam.astype(np.float32), rotation=rotation.astype(np.float32),
-        translation=translation.astype(np.float32),
-        size=np.tile([0.08, 0.06, 0.1], (count, 1)).astype(np.float32),
-        category_index=category.astype(np.int64),
-        handle_visible=(np.arange(count) % 4 != 1),
-        frame_index=np.arange(count, dtype=np.int64), object_index=np.zeros(count, np.int64),
-        prefixes=[f"f{i}" for i in range(count)])
-
-
 def test_heading_samples_keep_the_category_and_mugs_with_a_visible_handle() -> None:
-    samples = _toy_samples(8, 20)
+    samples = toy_objects.toy_samples(8, 20)
     cameras = heading_samples(samples, "camera")
     assert cameras["points"].shape == (4, 20, 3)
     torch.testing.assert_close(cameras["rotation"], torch.from_numpy(samples.rotation[0::2]))
@@ -69,7 +51,7 @@ def test_heading_samples_keep_the_category_and_mugs_with_a_visible_handle() -> N
 def test_the_batch_turn_undoes_the_spoiled_heading() -> None:
     # Without the tilt, shift and size noise, turning each input by its target turn gives the
     # points in the true frame (row vectors: (p - t) R_spoiled R_y(turn) = (p - t) R).
-    objects = heading_samples(_toy_samples(6, 64), "camera")
+    objects = heading_samples(toy_objects.toy_samples(6, 64), "camera")
     config = HeadingTrainConfig(batch_size=5, points=32, tilt_deg=0.0, shift_m=0.0,
                                 size_log_sigma=0.0, large_turn_fraction=1.0)
     inputs, turn = spoiled_batch(objects, config, torch.Generator().manual_seed(0))
@@ -98,7 +80,7 @@ def test_targets_are_normals_about_the_turn_wrapped_round() -> None:
 
 
 def test_it_learns_the_heading_of_a_toy_shape() -> None:
-    objects = heading_samples(_toy_samples(64, 256, seed=1), "camera")
+    objects = heading_samples(toy_objects.toy_samples(64, 256, seed=1), "camera")
     config = HeadingTrainConfig(steps=250, batch_size=32, points=96, bins=12, widths=(32, 64),
                                 hidden=32, lr=5e-3, label_sigma_deg=20.0, seed=3)
     result = train_heading(objects, config)

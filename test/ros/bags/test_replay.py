@@ -234,7 +234,7 @@ def live_node(small_bag):
     node = NodeProcess({"checkpoint": str(checkpoint), "precision": "fp32", "refine_box": False,
                         "refine_handle": False, "refine_faces": False,
                         "refine_laptop": False, "refine_axis": False,
-                        "refine_heading": False},
+                        "refine_heading": False, "refine_up": False},
                        log_path=root / "node.log").start()
     yield node
     code = node.stop()

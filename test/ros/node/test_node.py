@@ -58,6 +58,7 @@ def node(checkpoint, tmp_path_factory):
             "refine_laptop": False,
             "refine_axis": False,
             "refine_heading": False,
+            "refine_up": False,
             **rh.RELIABLE_PARAMS,
         },
         log_path=tmp_path_factory.mktemp("log") / "node.log",

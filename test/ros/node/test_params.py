@@ -86,6 +86,7 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         "sync_slop_s": 0.05, "qos_depth": 3, "diagnostics_period_s": 0.5, "samples": 2,
         "refine_box": False, "refine_handle": False, "refine_faces": False,
         "refine_laptop": False, "refine_axis": False, "refine_heading": False,
+        "refine_up": False,
     }}}))
     node = rh.NodeProcess(
         params_file=params_file, namespace="robot1",
@@ -100,13 +101,13 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         got = client.get_parameters(
             ["checkpoint", "num_points", "category_id_map", "sync_slop_s", "qos_reliability",
              "qos_depth", "publish_overlay", "samples", "refine_box", "refine_handle",
-             "refine_faces", "refine_laptop", "refine_axis", "refine_heading"])
+             "refine_faces", "refine_laptop", "refine_axis", "refine_heading", "refine_up"])
         assert got == {
             "checkpoint": str(checkpoint), "num_points": 128, "category_id_map": ["7:1", "6:0"],
             "sync_slop_s": 0.05, "qos_reliability": "best_effort", "qos_depth": 3,
             "publish_overlay": False, "samples": 2, "refine_box": False,
             "refine_handle": False, "refine_faces": False, "refine_laptop": False,
-            "refine_axis": False, "refine_heading": False,
+            "refine_axis": False, "refine_heading": False, "refine_up": False,
         }
         assert "128 points per object (2 draws averaged)" in node.log_text()
         assert "box refinement off" in node.log_text()
@@ -114,6 +115,7 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         assert "laptop refinement off" in node.log_text()
         assert "camera face refinement off" in node.log_text()
         assert "camera heading check off" in node.log_text()
+        assert "camera up check off" in node.log_text()
         assert "bottle and can axis refinement off" in node.log_text()
         # parameters are read once: changing one at run time is refused with a reason
         (result,) = client.set_parameters({"max_objects": 2})

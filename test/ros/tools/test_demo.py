@@ -148,7 +148,8 @@ def test_quick_demo_run(tmp_path):
                             overlays=2, echo=lines.append,
                             node_params={"precision": "fp32", "refine_handle": False,
                                          "refine_faces": False, "refine_laptop": False,
-                                         "refine_axis": False, "refine_heading": False})
+                                         "refine_axis": False, "refine_heading": False,
+                                         "refine_up": False})
     text = "\n".join(lines)
     assert summary["frames_sent"] == 3
     assert 1 <= summary["frames_answered"] <= 3

@@ -121,6 +121,7 @@ def test_short_benchmark_against_the_node(tmp_path):
     args.node_workers, args.samples = 2, 2
     args.refine_box, args.refine_handle, args.refine_faces = False, False, False
     args.refine_laptop, args.refine_axis, args.refine_heading = False, False, False
+    args.refine_up = False
     assert node_bench.run(args) == 0, args.node_log.read_text()
     result = json.loads(args.node_json.read_text())
     # ~3 Hz for 3 s; the publisher sleeps to the schedule, so 8..10 frames are sent
