@@ -44,10 +44,10 @@ axis (:mod:`gpv_pose_core.refinement.axis`); ``refine_axis=False`` turns it off.
 from the points which turn about the predicted up axis the predicted frame needs, and a
 confident large turn is applied (:mod:`gpv_pose_core.refinement.heading`; mugs too, before the
 handle step, given a mug network of one's own); the face step polishes the new heading;
-``refine_heading=False`` turns it off. Cameras (``refine_up``, on by default): after the heading
-check, another small network of ours reads where the true up axis lies in the predicted frame,
-and the frame is tilted onto it (:mod:`gpv_pose_core.refinement.up`; bowls and mugs too, given
-networks of one's own); ``refine_up=False`` turns it off.
+``refine_heading=False`` turns it off. Cameras, bowls and mugs (``refine_up``, on by default):
+after the heading check, another small network of ours per category reads where the true up
+axis lies in the predicted frame, and the frame is tilted onto it
+(:mod:`gpv_pose_core.refinement.up`); ``refine_up=False`` turns it off.
 
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
@@ -423,11 +423,11 @@ class PoseEstimator:
             :class:`~gpv_pose_core.refinement.heading.HeadingRefinement`; a
             ``HeadingRefinement``: with those settings (and network files: a mug network
             checks mugs too); False: off.
-        refine_up: True (default): :meth:`estimate_frame` then tilts each camera's frame onto
-            the up axis the packaged up network reads from its points (module docstring), with
-            the default :class:`~gpv_pose_core.refinement.up.UpRefinement`; an
-            ``UpRefinement``: with those settings (and network files: bowl and mug networks
-            check bowls and mugs too); False: off.
+        refine_up: True (default): :meth:`estimate_frame` then tilts each camera's, bowl's and
+            mug's frame onto the up axis the packaged up network of its category reads from its
+            points (module docstring), with the default
+            :class:`~gpv_pose_core.refinement.up.UpRefinement`; an ``UpRefinement``: with those
+            settings (and network files of one's own); False: off.
     """
 
     #: The attributes holding the settings of the steps after the network (None = off), in
@@ -442,7 +442,7 @@ class PoseEstimator:
                          "laptop_refinement": "laptop refinement",
                          "axis_refinement": "bottle and can axis refinement",
                          "heading_refinement": "camera heading check",
-                         "up_refinement": "camera up check"}
+                         "up_refinement": "up check"}
 
     def __init__(
         self,

@@ -46,8 +46,8 @@ REFINEMENTS: tuple[tuple[str, str, str], ...] = (
      "the network's camera headings, without the heading check's turns about their up "
      "axes (gpv_pose_core.refinement.heading)"),
     ("refine_up", "--no-refine-up",
-     "the network's camera up axes, without the up check's tilts onto the up axis its network "
-     "reads (gpv_pose_core.refinement.up)"),
+     "the network's camera, bowl and mug up axes, without the up check's tilts onto the up axis "
+     "its networks read (gpv_pose_core.refinement.up)"),
 )
 
 

@@ -1,9 +1,8 @@
 """The up check's network: where an object's true up axis lies in its predicted frame.
 
-GPV-Pose's up axis (y) of a camera is a few degrees off more often than any other category's
-on the hard split (median 4.5°, one in ten over 10°), and where the face step finds no face
-(about two cameras in five there: stereo noise, few points) nothing after the network corrects
-it; a tilt over 15° also keeps the face step from matching a face to its axis. :class:`UpNet`
+GPV-Pose's up axis (y) of a camera, bowl or mug is a few degrees off on the hard split
+(cameras: median 4.5°, one in ten over 10°; bowls and mugs ~3°), and nothing after the
+network corrected it (a camera's face step finds no face on two in five there). :class:`UpNet`
 is a small PointNet (the heading network's trunk: shared per-point layers, a max over the
 points, two dense layers) that looks at the object's points in the *predicted* frame (after
 the heading check) and says where the true y axis points in that frame, as a unit vector. It
@@ -34,7 +33,9 @@ __all__ = ["UpNet", "UP_MODEL", "UP_CATEGORIES", "packaged_up_path", "load_up_ne
 
 #: The ``model`` value of an up network's checkpoint metadata.
 UP_MODEL = "up"
-#: The categories whose packaged up networks ship (file ``up_{name}.safetensors``).
+#: The categories whose packaged up networks ship (file ``up_{name}.safetensors``), which the
+#: estimator checks (bottles, cans and laptops have steps of their own that set the up axis
+#: from the points).
 UP_CATEGORIES = ("camera", "bowl", "mug")
 
 

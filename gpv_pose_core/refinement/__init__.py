@@ -7,7 +7,8 @@ In the order :class:`~gpv_pose_core.PoseEstimator` runs them (``REFINEMENT_ATTRI
 
 - ``heading`` (cameras; mugs given a network of one's own): turn about the up axis where the
   heading network is confident of a large turn (the face and handle steps then polish it);
-- ``up`` (cameras): tilt the frame onto the up axis the up network reads;
+- ``up`` (cameras, bowls, mugs): tilt the frame onto the up axis the category's up network
+  reads;
 - ``handle`` (mugs): turn about the up axis toward the handle, centre on the body's axis;
 - ``faces`` (cameras): snap the rotation to the flat faces;
 - ``laptop`` (laptops): turn the rotation onto the base's and the lid's planes;

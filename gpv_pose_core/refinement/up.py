@@ -1,9 +1,10 @@
-"""Tilt a camera's predicted frame onto the up axis its up network reads from the points.
+"""Tilt a camera's, bowl's or mug's predicted frame onto the up axis its up network reads.
 
-The network's camera up axes are a few degrees off (hard split: median 4.5°, one in ten over
-10°), and where the face step that follows finds no face (about two in five hard-split cameras)
-or none of the top or bottom, that error stays; a tilt over 15° also keeps the face step from
-matching faces to their axes. This step asks the category's
+The network's up axes are a few degrees off on the hard split (cameras: median 4.5°, one in ten
+over 10°; bowls and mugs ~3°), and nothing after the network corrected them: a camera's face
+step finds no face on about two in five hard-split cameras (and a tilt over 15° keeps it from
+matching faces to their axes), a bowl has no step, a mug's handle step keeps the up axis. This
+step asks the category's
 :class:`~gpv_pose_core.model.up_net.UpNet` (a small PointNet trained on synthetic objects whose
 frames were tilted at random, ``gpv-pose train-up``) where the true up axis lies in the
 predicted frame:
@@ -19,7 +20,8 @@ predicted frame:
 The translation and size are left as they are (the box step after it re-fits them along the new
 axes). It is not part of GPV-Pose; on by default in :class:`~gpv_pose_core.PoseEstimator`
 (``refine_up=False`` turns it off), for cameras after the heading check and before the face
-step, which polishes the result where it finds faces.
+step (which polishes the result where it finds faces), for mugs before the handle step, and for
+bowls; a packaged network per category (``gpv_pose_core.model.up_net.UP_CATEGORIES``).
 """
 
 from __future__ import annotations

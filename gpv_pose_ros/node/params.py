@@ -155,9 +155,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "refine_heading": "turn each camera about its up axis where the heading check's network, "
                       "reading its depth points, is confident of a large turn (before "
                       "refine_faces); false = the network's camera headings",
-    "refine_up": "tilt each camera's frame onto the up axis the up check's network reads from "
-                 "its depth points (after refine_heading, before refine_faces); false = the "
-                 "network's camera up axes",
+    "refine_up": "tilt each camera's, bowl's and mug's frame onto the up axis the up check's "
+                 "network reads from its depth points (after refine_heading, before "
+                 "refine_faces / refine_handle); false = the network's up axes",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
                        "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "

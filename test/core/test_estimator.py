@@ -1006,6 +1006,6 @@ def test_the_up_check_loads_its_network_up_front(tmp_path: Path) -> None:
         PoseEstimator(net, refine_up=UpRefinement(bowl_weights=str(mug)))
     est = PoseEstimator(net, refine_up=False)
     assert est.up_refinement is None and est._up_network(3) is None
-    assert "camera up check off" in est.refinements_text()
+    assert "up check off" in est.refinements_text()
     with pytest.raises(EstimatorInputError, match="refine_up"):
         PoseEstimator(net, refine_up="on")  # type: ignore[arg-type]

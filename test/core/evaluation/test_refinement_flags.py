@@ -61,7 +61,7 @@ def test_the_estimator_names_every_step_and_whether_it_is_on() -> None:
     est = PoseEstimator(GPVNet().eval(), refine_faces=False)
     assert est.refinements_text() == ("box refinement on, mug handle refinement on, camera face "
                                       "refinement off, laptop refinement on, bottle and can "
-                                      "axis refinement on, camera heading check on, camera up "
-                                      "check on")
+                                      "axis refinement on, camera heading check on, up check "
+                                      "on")
     est.box_refinement = None
     assert est.refinements_text().startswith("box refinement off, ")

@@ -115,7 +115,7 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         assert "laptop refinement off" in node.log_text()
         assert "camera face refinement off" in node.log_text()
         assert "camera heading check off" in node.log_text()
-        assert "camera up check off" in node.log_text()
+        assert "up check off" in node.log_text()
         assert "bottle and can axis refinement off" in node.log_text()
         # parameters are read once: changing one at run time is refused with a reason
         (result,) = client.set_parameters({"max_objects": 2})
