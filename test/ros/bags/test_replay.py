@@ -92,11 +92,11 @@ def test_offline_replay_json_and_output_bag(small_bag, capsys):
     root, bag, checkpoint = small_bag
     out_json, out_bag = root / "poses.jsonl", root / "out_bag"
     # the known network's poses exactly: --no-refine-box / -handle / -faces / -laptop / -axis
-    # / -heading (the refinements have their own tests)
+    # / -heading / -up (the refinements have their own tests)
     args = _parse([bag, "--checkpoint", checkpoint, "--precision", "fp32", "--samples", "2",
                    "--no-refine-box", "--no-refine-handle", "--no-refine-faces",
                    "--no-refine-laptop", "--no-refine-axis", "--no-refine-heading",
-                   "--json", out_json, "--output", out_bag])
+                   "--no-refine-up", "--json", out_json, "--output", out_bag])
     assert replay.run(args) == 0
     printed = capsys.readouterr().out
     assert "2 synchronised frames" in printed
