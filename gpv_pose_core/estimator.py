@@ -32,7 +32,9 @@ regression alone, as :meth:`estimate_points` always does.
 Mug handle (``refine_handle``, on by default): before the box refinement, a mug whose handle its
 points show is turned about its up axis toward the handle and its centre put on its body's axis
 (:mod:`gpv_pose_core.refinement.handle`), from the same points (``HandleRefinement.cloud_points``
-at least, drawn the same way). Not part of GPV-Pose either; ``refine_handle=False`` turns it off.
+at least, drawn the same way), its search weighted by the packaged mug heading network (run here
+on the mug's first ``HandleRefinement.network_points``; where no handle shows, a sure network
+turns the mug). Not part of GPV-Pose either; ``refine_handle=False`` turns it off.
 Camera faces (``refine_faces``, on by default): likewise, a camera's rotation is snapped to the
 flat faces its points show (:mod:`gpv_pose_core.refinement.faces`); ``refine_faces=False`` turns
 it off. Laptops (``refine_laptop``, on by default): a laptop's rotation is turned onto the planes
@@ -201,21 +203,34 @@ def _usable(rotation: np.ndarray, translation_m: np.ndarray, size_m: np.ndarray)
 
 
 def _network_file(chosen: str | None, category: str, packaged: Callable[[str], Path],
-                  check: str) -> str:
+                  check: str, remedy: str) -> str:
     """The file of a ``check`` ("heading" / "up") network for ``category``: ``chosen`` (a
-    settings field), else the packaged one.
+    settings field), else the packaged one; ``remedy`` completes the error's sentence.
 
     Raises:
         CheckpointError: the packaged file is not in this install.
     """
     path = str(chosen) if chosen else str(packaged(category))
     if not chosen and not os.path.isfile(path):
-        settings = "HeadingRefinement" if check == "heading" else "UpRefinement"
         raise CheckpointError(
             f"the packaged {check} network for {category}s is not in this install (looked for "
-            f"{path}); pass refine_{check}=False, or a file of gpv-pose train-{check} as "
-            f"{settings}({category}_weights=FILE)")
+            f"{path}); {remedy}")
     return path
+
+
+def _turn_probabilities(
+    network: HeadingNet,
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+) -> np.ndarray:
+    """``(bins,)`` float64 a heading network's turn distribution for an object's pose, from
+    its points ``(N, 3)`` (camera frame, metres) in the predicted frame; fp32 on the CPU."""
+    inputs = torch.from_numpy(heading_input(points_cam_m, rotation, translation_m, size_m))
+    with torch.inference_mode():
+        logits = network(inputs[None])
+    return torch.softmax(logits[0].double(), dim=-1).numpy()
 
 
 def _checked_heading(
@@ -230,10 +245,7 @@ def _checked_heading(
     (:mod:`gpv_pose_core.refinement.heading`): ``network`` on the first ``settings.points`` of
     its points, fp32 on the CPU."""
     points = points_cam_m.reshape(-1, 3)[: settings.points]
-    inputs = torch.from_numpy(heading_input(points, rotation, translation_m, size_m))
-    with torch.inference_mode():
-        logits = network(inputs[None])
-    probabilities = torch.softmax(logits[0].double(), dim=-1).numpy()
+    probabilities = _turn_probabilities(network, points, rotation, translation_m, size_m)
     return refine_heading(rotation, probabilities, settings).rotation
 
 
@@ -518,11 +530,12 @@ class PoseEstimator:
         # The steps after the network: None = off (REFINEMENT_ATTRIBUTES names them).
         self.box_refinement = _settings("refine_box", refine_box, BoxRefinement)
         self.handle_refinement = _settings("refine_handle", refine_handle, HandleRefinement)
+        self._heading_networks: dict[str, HeadingNet] = {}
+        self._handle_network()  # a missing or bad file fails here
         self.face_refinement = _settings("refine_faces", refine_faces, FaceRefinement)
         self.laptop_refinement = _settings("refine_laptop", refine_laptop, LaptopRefinement)
         self.axis_refinement = _settings("refine_axis", refine_axis, AxisRefinement)
         self.heading_refinement = _settings("refine_heading", refine_heading, HeadingRefinement)
-        self._heading_networks: dict[str, HeadingNet] = {}
         if self.heading_refinement is not None:
             for category_id in _HEADING_WEIGHTS_FIELD:  # a missing or bad file fails here
                 self._heading_network(category_id)
@@ -777,17 +790,27 @@ class PoseEstimator:
             rotation = _checked_heading(network, self.heading_refinement, points_cam_m,
                                         rotation, translation_m, size_m)
         up_network = self._up_network(category_id)
+        up_checked = False
         if up_network is not None and self.up_refinement is not None:
             rotation = _checked_up(up_network, self.up_refinement, points_cam_m, rotation,
                                    translation_m, size_m)
+            up_checked = True
         if category_id not in _ROTATION_STEP:
             return rotation, translation_m, None
         step = _ROTATION_STEP[category_id]
         settings = getattr(self, step.attribute)
         if settings is None:
             return rotation, translation_m, None
-        refined = step.refine(points_cam_m.reshape(-1, 3), rotation, translation_m, size_m,
-                              settings)
+        points = points_cam_m.reshape(-1, 3)
+        extra: dict[str, Any] = {}
+        handle_network = self._handle_network() if category_id == _MUG_ID else None
+        if handle_network is not None:
+            extra["turn_probabilities"] = _turn_probabilities(
+                handle_network, points[: settings.network_points], rotation, translation_m,
+                size_m)
+        if category_id == _CAMERA_ID:
+            extra["up_checked"] = up_checked
+        refined = step.refine(points, rotation, translation_m, size_m, settings, **extra)
         return refined.rotation, getattr(refined, "translation_m", translation_m), refined
 
     def _heading_checks(self, category_id: int) -> bool:
@@ -811,10 +834,30 @@ class PoseEstimator:
         if settings is None or not self._heading_checks(category_id):
             return None
         category = _CATEGORY_BY_ID[category_id].name
-        path = _network_file(getattr(settings, _HEADING_WEIGHTS_FIELD[category_id]), category,
-                             packaged_heading_path, "heading")
+        field = _HEADING_WEIGHTS_FIELD[category_id]
+        path = _network_file(getattr(settings, field), category, packaged_heading_path,
+                             "heading", "pass refine_heading=False, or a file of gpv-pose "
+                             f"train-heading as HeadingRefinement({field}=FILE)")
         if path not in self._heading_networks:
             self._heading_networks[path] = load_heading_net(path, category)
+        return self._heading_networks[path]
+
+    def _handle_network(self) -> HeadingNet | None:
+        """The mug heading network the handle step reads as its prior (step 5 of
+        :mod:`gpv_pose_core.refinement.handle`): the file ``handle_refinement.weights`` names,
+        else the packaged one; None when the step or its network is off; loaded once per file.
+
+        Raises:
+            CheckpointError: the file is missing or cannot be used.
+        """
+        settings = self.handle_refinement
+        if settings is None or not settings.use_network:
+            return None
+        path = _network_file(settings.weights, "mug", packaged_heading_path, "heading",
+                             "pass HandleRefinement(use_network=False), or a file of gpv-pose "
+                             "train-heading --category mug as HandleRefinement(weights=FILE)")
+        if path not in self._heading_networks:
+            self._heading_networks[path] = load_heading_net(path, "mug")
         return self._heading_networks[path]
 
     def _up_checks(self, category_id: int) -> bool:
@@ -838,8 +881,10 @@ class PoseEstimator:
         if settings is None or not self._up_checks(category_id):
             return None
         category = _CATEGORY_BY_ID[category_id].name
-        path = _network_file(getattr(settings, _UP_WEIGHTS_FIELD[category_id]), category,
-                             packaged_up_path, "up")
+        field = _UP_WEIGHTS_FIELD[category_id]
+        path = _network_file(getattr(settings, field), category, packaged_up_path, "up",
+                             "pass refine_up=False, or a file of gpv-pose train-up as "
+                             f"UpRefinement({field}=FILE)")
         if path not in self._up_networks:
             self._up_networks[path] = load_up_net(path, category)
         return self._up_networks[path]

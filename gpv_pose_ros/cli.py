@@ -33,7 +33,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "train-up": (
         "gpv_pose_core.training.up",
-        "train the up check's network of one category (cameras)",
+        "train the up check's network of one category (cameras, bowls, mugs)",
     ),
     "eval": (
         "gpv_pose_core.evaluation.evaluate",

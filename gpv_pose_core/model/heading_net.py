@@ -39,9 +39,10 @@ __all__ = ["HeadingNet", "HEADING_MODEL", "HEADING_CATEGORIES", "packaged_headin
 #: The ``model`` value of a heading network's checkpoint metadata.
 HEADING_MODEL = "heading"
 #: The categories whose packaged heading networks ship (file ``heading_{name}.safetensors``):
-#: cameras. (A mug network trained the same way measured no better than the handle step alone
-#: on the validation splits, so none ships; ``gpv-pose train-heading --category mug`` makes one.)
-HEADING_CATEGORIES = ("camera",)
+#: the camera's, for the heading check; the mug's, read by the mug handle step as its prior
+#: (:mod:`gpv_pose_core.refinement.handle`, step 5; the heading check turns mugs only with a file
+#: of one's own, ``HeadingRefinement.mug_weights``).
+HEADING_CATEGORIES = ("camera", "mug")
 
 
 class HeadingNet(nn.Module):

@@ -21,6 +21,13 @@ much. This module finds them and turns the rotation onto them:
 4. **Rotation.** One face: the least rotation that takes its axis onto the face's normal. More:
    the rotation that best takes their axes onto their normals, weighted by their points
    (Wahba's problem, solved with an SVD). The new rotation is ``R @ Q``.
+5. **After the up check** (``up_checked``: the estimator's up check read this camera's up axis
+   just before): a correction that tilts the y axis by more than ``max_up_tilt_deg`` is
+   refused. The up network reads the up axis to a few degrees; a face that disagrees by more
+   was more often a wrong one (chosen on dumps of ``default``'s and ``fast``'s poses on the
+   four validation splits, 469 cameras each, within 10°5cm / 5°5cm: no limit 458 / 343 and 461
+   / 327; 5° 466 / 339 and 464 / 329; 8° 464 / 346 and 463 / 328; 10° 463 / 346 and 464 /
+   329).
 
 The RANSAC draws from its own generator (``seed``), so the result is a function of the points.
 The settings were explored with the ``default`` model on the validation splits (``--seed
@@ -60,6 +67,7 @@ class FaceRefinement:
     min_face_offset: float = 0.3
     seed: int = 0
     cloud_points: int = 1024
+    max_up_tilt_deg: float = 8.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -68,6 +76,7 @@ class FaceRefinement:
             ("max_angle_deg", self.max_angle_deg, 0.0, 45.0),
             ("min_flatness", self.min_flatness, 0.0, 1.0),
             ("min_face_offset", self.min_face_offset, 0.0, 0.5),
+            ("max_up_tilt_deg", self.max_up_tilt_deg, 0.0, 180.0),
         )
         check_settings(self, checks, ("max_planes", "hypotheses", "score_points",
                                       "cloud_points"), least_int=1)
@@ -94,6 +103,7 @@ def refine_faces(
     translation_m: np.ndarray,
     size_m: np.ndarray,
     settings: FaceRefinement = FaceRefinement(),
+    up_checked: bool = False,
 ) -> RefinedFaces:
     """A camera's rotation snapped to the faces its points show (module docstring).
 
@@ -103,9 +113,13 @@ def refine_faces(
         translation_m: ``(3,)`` box centre in the camera frame, metres.
         size_m: ``(3,)`` full box extents along x, y, z, metres (all > 0).
         settings: :class:`FaceRefinement`.
+        up_checked: the up axis of ``rotation`` was read by the up check (step 5 of the
+            module docstring: a correction tilting it by more than
+            ``settings.max_up_tilt_deg`` is refused).
 
     Returns:
-        :class:`RefinedFaces` (a new array; an unchanged copy where no face was found).
+        :class:`RefinedFaces` (a new array; an unchanged copy where no face was found or the
+        correction was refused).
 
     Raises:
         ValueError: wrong shapes, non-finite values or a non-positive size.
@@ -141,4 +155,8 @@ def refine_faces(
         fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
         correction = u @ fix @ vt
     turn = float(np.degrees(np.arccos(np.clip((np.trace(correction) - 1.0) / 2.0, -1.0, 1.0))))
+    # (the y axis's tilt: the angle between Q e_y and e_y)
+    tilt_deg = float(np.degrees(np.arccos(np.clip(correction[1, 1], -1.0, 1.0))))
+    if up_checked and tilt_deg > settings.max_up_tilt_deg:
+        return RefinedFaces(rot.copy(), False, axes, turn)
     return RefinedFaces(rot @ correction, True, axes, turn)

@@ -20,7 +20,8 @@ about the predicted y axis takes the predicted frame onto the true one:
 The translation and size are left as they are (the box step after it re-fits them along the
 new axes). It is not part of GPV-Pose; on by default in :class:`~gpv_pose_core.PoseEstimator`
 (``refine_heading=False`` turns it off), for cameras before their face step (and for mugs,
-before their handle step, given a mug network of one's own: ``HeadingRefinement.mug_weights``).
+before their handle step, given a mug network of one's own: ``HeadingRefinement.mug_weights``;
+the packaged mug network is read by the handle step itself, as the prior of its search).
 """
 
 from __future__ import annotations
@@ -44,8 +45,9 @@ class HeadingRefinement:
 
     ``camera_weights``: a camera heading network file of ``gpv-pose train-heading`` instead of
     the packaged one (None: the packaged one); ``mug_weights``: a mug heading network file, to
-    check mugs too (None: mugs are not checked; no mug network is packaged: the one trained
-    like the camera's measured no better than the handle step alone)."""
+    check mugs too (None: mugs are not checked here: applied before the handle step, the
+    packaged mug network measured no better than the handle step alone; the handle step reads
+    it as its prior instead, :class:`~gpv_pose_core.refinement.handle.HandleRefinement`)."""
 
     min_confidence: float = 0.3
     min_turn_deg: float = 10.0

@@ -142,8 +142,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
                   "they fit the network's box (the rotation is kept); false = the network's "
                   "boxes as regressed",
     "refine_handle": "turn each mug about its up axis toward the handle its depth points show "
-                     "and centre it on its body's axis (before refine_box); false = the "
-                     "network's mug rotations as regressed",
+                     "(searched where the packaged mug heading network expects it; that "
+                     "network's turn where no handle shows) and centre it on its body's axis "
+                     "(before refine_box); false = the network's mug rotations as regressed",
     "refine_faces": "snap each camera's rotation to the flat faces its depth points show "
                     "(before refine_box); false = the network's camera rotations as regressed",
     "refine_laptop": "turn each laptop's rotation onto the planes of its base and lid that its "

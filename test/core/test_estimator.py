@@ -921,7 +921,7 @@ def test_the_heading_check_loads_its_networks_up_front(tmp_path: Path) -> None:
         patch.setattr(estimator_module, "packaged_heading_path",
                       lambda category: tmp_path / f"no_{category}.safetensors")
         with pytest.raises(CheckpointError, match="not in this install.*refine_heading=False"):
-            PoseEstimator(net)
+            PoseEstimator(net, refine_handle=HandleRefinement(use_network=False))
     assert heading_net.packaged_heading_path("camera").name == "heading_camera.safetensors"
     # the packaged network checks cameras; mugs only with a network of one's own
     packaged = PoseEstimator(net)
@@ -1009,3 +1009,64 @@ def test_the_up_check_loads_its_network_up_front(tmp_path: Path) -> None:
     assert "up check off" in est.refinements_text()
     with pytest.raises(EstimatorInputError, match="refine_up"):
         PoseEstimator(net, refine_up="on")  # type: ignore[arg-type]
+
+
+def test_the_handle_step_reads_the_mug_heading_network(tmp_path: Path) -> None:
+    # Where the handle step sees no handle (here: none could hold a million points), it takes
+    # the mug network's turn where it is sure ("a quarter turn": the rotation turns a quarter
+    # round its own up axis), and keeps the rotation where the network is off
+    # (use_network=False); loaded up front, a missing file fails at construction.
+    truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
+    size = np.asarray(category_by_id(6).mean_size_m)
+    one, net = _box_seen_off(6001, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
+    quarter_file = str(_forced_heading_file(tmp_path / "mug.safetensors", "mug", 9))
+    common = dict(precision="fp32", seed=0, refine_box=False, refine_heading=False,
+                  refine_up=False)
+    [raw] = PoseEstimator(net, refine_handle=False, **common).estimate(one.depth_m, one.labels,
+                                                                       K)
+    unseen = 10**6
+    [alone] = PoseEstimator(net, refine_handle=HandleRefinement(
+        use_network=False, min_handle_points=unseen), **common).estimate(one.depth_m,
+                                                                         one.labels, K)
+    [turned] = PoseEstimator(net, refine_handle=HandleRefinement(
+        weights=quarter_file, min_handle_points=unseen), **common).estimate(one.depth_m,
+                                                                            one.labels, K)
+    np.testing.assert_array_equal(alone.rotation, raw.rotation)
+    quarter = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # R_y(90°)
+    np.testing.assert_allclose(turned.rotation, raw.rotation @ quarter, atol=1e-6)
+    # the packaged mug network is loaded with the handle step, and only then
+    assert PoseEstimator(net)._handle_network() is not None
+    assert PoseEstimator(net, refine_handle=False)._handle_network() is None
+    with pytest.raises(CheckpointError, match="does not exist"):
+        PoseEstimator(net, refine_handle=HandleRefinement(
+            weights=str(tmp_path / "missing.safetensors")))
+    camera = _forced_heading_file(tmp_path / "camera.safetensors", "camera", 0)
+    with pytest.raises(CheckpointError, match="of cameras, not of mugs"):
+        PoseEstimator(net, refine_handle=HandleRefinement(weights=str(camera)))
+    with pytest.MonkeyPatch.context() as patch:  # an install without the packaged file
+        patch.setattr(estimator_module, "packaged_heading_path",
+                      lambda category: tmp_path / f"no_{category}.safetensors")
+        with pytest.raises(CheckpointError,
+                           match="not in this install.*HandleRefinement.use_network=False"):
+            PoseEstimator(net, refine_heading=False)
+
+
+@pytest.mark.parametrize("up", [True, False])
+def test_the_face_step_hears_whether_the_up_check_ran(up: bool) -> None:
+    # refine_faces refuses a large tilt of the up axis only after the up check (its step 5):
+    # the estimator says so for each camera
+    truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
+    size = np.asarray(category_by_id(3).mean_size_m)
+    one, net = _box_seen_off(3001, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
+    heard: list[dict[str, object]] = []
+    step = estimator_module._ROTATION_STEP[3]
+
+    def spy(*args: object, **kwargs: object) -> object:
+        heard.append(kwargs)
+        return step.refine(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(estimator_module._ROTATION_STEP, 3, step._replace(refine=spy))
+        PoseEstimator(net, precision="fp32", seed=0, refine_up=up).estimate(one.depth_m,
+                                                                            one.labels, K)
+    assert heard == [{"up_checked": up}]

@@ -96,6 +96,24 @@ def test_the_result_is_a_function_of_the_points_and_follows_a_rigid_motion() -> 
     np.testing.assert_allclose(c.rotation, motion @ a.rotation, atol=1e-6)
 
 
+def test_after_the_up_check_a_large_tilt_of_the_up_axis_is_refused() -> None:
+    points = _camera(_faces(noise_m=0.0005))
+    # 12° about x tilts the y axis by 12°: taken back alone, refused after the up check (8°)
+    tilted = R_TRUE @ rotation_about_deg([1, 0, 0], 12.0)
+    alone = refine_faces(points, tilted, T_TRUE, SIZE)
+    assert alone.applied and rotation_angle_deg(alone.rotation, R_TRUE) < 0.3
+    checked = refine_faces(points, tilted, T_TRUE, SIZE, up_checked=True)
+    assert not checked.applied and checked.turn_deg == pytest.approx(12.0, abs=0.3)
+    np.testing.assert_array_equal(checked.rotation, tilted)
+    wider = refine_faces(points, tilted, T_TRUE, SIZE, FaceRefinement(max_up_tilt_deg=13.0),
+                         up_checked=True)
+    assert wider.applied and rotation_angle_deg(wider.rotation, R_TRUE) < 0.3
+    # 12° about y leaves the y axis where it is: the correction is taken
+    turned = R_TRUE @ rotation_about_deg([0, 1, 0], 12.0)
+    kept = refine_faces(points, turned, T_TRUE, SIZE, up_checked=True)
+    assert kept.applied and rotation_angle_deg(kept.rotation, R_TRUE) < 0.3
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
@@ -107,6 +125,7 @@ def test_the_result_is_a_function_of_the_points_and_follows_a_rigid_motion() -> 
         ({"max_planes": 1.5}, "max_planes"),
         ({"seed": -1}, "seed"),
         ({"score_points": 2}, "score_points"),
+        ({"max_up_tilt_deg": -1.0}, "max_up_tilt_deg"),
     ],
 )
 def test_bad_settings_are_named(kwargs: dict[str, float], match: str) -> None:

@@ -12,7 +12,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # test/core: analy
 
 from analytic_scene import rotation_about, rotation_angle_deg  # noqa: E402
 
-from gpv_pose_core.refinement.handle import HandleRefinement, fit_circle, refine_handle  # noqa: E402
+from gpv_pose_core.refinement.handle import (  # noqa: E402
+    HandleRefinement,
+    direction_prior,
+    fit_circle,
+    refine_handle,
+)
 
 RADIUS, HEIGHT, REACH = 0.05, 0.09, 0.072  # body radius, height; handle reach from the axis
 SIZE = np.array([2 * REACH, HEIGHT, 2 * RADIUS])
@@ -187,6 +192,9 @@ def test_inputs_are_not_modified() -> None:
         ({"min_handle_points": 2.5}, "min_handle_points"),
         ({"cloud_points": True}, "cloud_points"),
         ({"min_fit_points": 2}, "min_fit_points"),
+        ({"prior_floor": -0.1}, "prior_floor"),
+        ({"fallback_confidence": 1.5}, "fallback_confidence"),
+        ({"network_points": 0}, "network_points"),
     ],
 )
 def test_bad_settings_are_named(kwargs: dict[str, float], match: str) -> None:
@@ -204,3 +212,81 @@ def test_degenerate_clouds_change_nothing(count: int) -> None:
         assert not out.rotation_applied and not out.centre_applied
         np.testing.assert_array_equal(out.rotation, predicted)
         np.testing.assert_array_equal(out.translation_m, T_TRUE)
+
+
+def _turns_at(turn_deg: float, sigma_deg: float = 10.0, bins: int = 36) -> np.ndarray:
+    """(bins,) a heading network's turn distribution peaked at ``turn_deg`` (wrapped normal)."""
+    apart = (np.arange(bins) * 360.0 / bins - turn_deg + 180.0) % 360.0 - 180.0
+    weights = np.exp(-0.5 * (apart / sigma_deg) ** 2)
+    return weights / weights.sum()
+
+
+def test_the_direction_prior_reads_the_turn_that_brings_x_there() -> None:
+    # bin 9 alone (a turn of +90°, which takes x to azimuth -90°): at -90° the 9 samples' mean
+    # of the triangle 1 - |offset| / 10° at offsets -4..4° step 2: (0.6 + 0.8 + 1 + 0.8 + 0.6) / 5
+    one_bin = np.zeros(36)
+    one_bin[9] = 1.0
+    directions = np.array([-90.0, -80.0, 90.0, 270.0 - 360.0 * 2])
+    prior = direction_prior(one_bin, directions)
+    assert prior[0] == pytest.approx(0.76)
+    # at -80°: turns 84..76°, positions 8.4..7.6 bins: (0.4 + 0.2 + 0 + 0 + 0) / 5
+    assert prior[1] == pytest.approx(0.12)
+    assert prior[2] == 0.0 and prior[3] == pytest.approx(0.76)  # -450° is -90°
+    # a uniform distribution is flat; a linear one between bins is read exactly
+    np.testing.assert_allclose(direction_prior(np.full(36, 1 / 36), np.arange(-180, 180, 7.0)),
+                               1 / 36)
+    smooth = _turns_at(40.0, sigma_deg=30.0)
+    dense = np.arange(-180.0, 180.0, 2.0)
+    assert abs(dense[np.argmax(direction_prior(smooth, dense))] + 40.0) <= 2.0
+
+
+def test_with_the_network_the_handle_is_searched_all_round() -> None:
+    # the handle 80° from the predicted x (beyond max_turn_deg) and strays 50° from it: where
+    # the network says "turn -80°", the handle wins; with the points alone the strays do
+    strays = _ring(40, 5, (-12.0, 12.0)) @ rotation_about([0, 1, 0], np.radians(30.0)).T
+    points = _camera(np.concatenate([_mug_points(), strays]))
+    predicted = R_TRUE @ rotation_about([0, 1, 0], np.radians(80.0))
+    alone = refine_handle(points, predicted, T_TRUE, SIZE)
+    assert abs(alone.turn_deg + 50.0) < 5.0
+    told = refine_handle(points, predicted, T_TRUE, SIZE, turn_probabilities=_turns_at(-80.0))
+    assert told.rotation_applied and not told.by_network
+    assert rotation_angle_deg(told.rotation, R_TRUE) < 3.0, rotation_angle_deg(told.rotation,
+                                                                               R_TRUE)
+    # a network that says "turn -50°" (toward the strays) takes the strays
+    wrong = refine_handle(points, predicted, T_TRUE, SIZE, turn_probabilities=_turns_at(-50.0))
+    assert abs(wrong.turn_deg + 50.0) < 5.0
+    # an undecided network (uniform): the densest window anywhere, the handle's
+    flat = refine_handle(points, predicted, T_TRUE, SIZE,
+                         turn_probabilities=np.full(36, 1 / 36))
+    assert rotation_angle_deg(flat.rotation, R_TRUE) < 3.0
+
+
+def test_where_no_handle_is_seen_a_sure_network_turns_the_mug() -> None:
+    predicted = R_TRUE @ rotation_about([0, 1, 0], 0.4)
+    points = _camera(_mug_points(handle=False))
+    sure = refine_handle(points, predicted, T_TRUE, SIZE, turn_probabilities=_turns_at(-30.0))
+    assert sure.rotation_applied and sure.by_network and sure.centre_applied
+    assert sure.turn_deg == pytest.approx(-30.0, abs=0.5)
+    turn = np.radians(sure.turn_deg)
+    np.testing.assert_allclose(sure.rotation, predicted @ rotation_about([0, 1, 0], turn),
+                               atol=1e-9)
+    # an unsure one (confidence: the three most probable bins' share) changes nothing
+    unsure = refine_handle(points, predicted, T_TRUE, SIZE,
+                           turn_probabilities=_turns_at(-30.0, sigma_deg=60.0))
+    assert not unsure.rotation_applied and not unsure.by_network
+    np.testing.assert_array_equal(unsure.rotation, predicted)
+    never = refine_handle(points, predicted, T_TRUE, SIZE, HandleRefinement(
+        fallback_confidence=1.0), turn_probabilities=_turns_at(-30.0))
+    assert not never.rotation_applied
+    # no body circle at all (points on a line): the network's turn still applies
+    line = np.stack([np.linspace(-0.05, 0.05, 200), np.zeros(200), np.zeros(200)], axis=1)
+    lined = refine_handle(_camera(line), predicted, T_TRUE, SIZE,
+                          turn_probabilities=_turns_at(-30.0))
+    assert lined.by_network and not lined.centre_applied
+    np.testing.assert_array_equal(lined.translation_m, T_TRUE)
+
+
+@pytest.mark.parametrize("bad", [np.full(3, 1 / 3), np.array([0.5, np.nan, 0.25, 0.25])])
+def test_bad_turn_probabilities_are_refused(bad: np.ndarray) -> None:
+    with pytest.raises(ValueError, match="turn_probabilities"):
+        refine_handle(_camera(_mug_points()), R_TRUE, T_TRUE, SIZE, turn_probabilities=bad)
