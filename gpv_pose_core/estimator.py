@@ -838,6 +838,11 @@ class PoseEstimator:
         path = _network_file(getattr(settings, field), category, packaged_heading_path,
                              "heading", "pass refine_heading=False, or a file of gpv-pose "
                              f"train-heading as HeadingRefinement({field}=FILE)")
+        return self._loaded_heading_network(path, category)
+
+    def _loaded_heading_network(self, path: str, category: str) -> HeadingNet:
+        """The heading network in ``path`` (of ``category``), loaded once per file for the
+        heading check and the handle step alike."""
         if path not in self._heading_networks:
             self._heading_networks[path] = load_heading_net(path, category)
         return self._heading_networks[path]
@@ -856,9 +861,7 @@ class PoseEstimator:
         path = _network_file(settings.weights, "mug", packaged_heading_path, "heading",
                              "pass HandleRefinement(use_network=False), or a file of gpv-pose "
                              "train-heading --category mug as HandleRefinement(weights=FILE)")
-        if path not in self._heading_networks:
-            self._heading_networks[path] = load_heading_net(path, "mug")
-        return self._heading_networks[path]
+        return self._loaded_heading_network(path, "mug")
 
     def _up_checks(self, category_id: int) -> bool:
         """Whether the up check runs for this category: on, and a network for it (a packaged
