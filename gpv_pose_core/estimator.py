@@ -54,10 +54,12 @@ axis lies in the predicted frame, and the frame is tilted onto it
 Precision: ``"fp32"``; ``"bf16"`` (``GPVNet.forward_pose(..., precision="bf16")``, its large
 products in bfloat16; a network without that argument runs under ``torch.autocast``; on a CPU
 without AMX it still works, only slower); ``"int8"`` (the heads' per-point layers in int8 on
-the native kernels, ``GPVNet`` only); ``"auto"`` = bf16 on CUDA devices that support it and on
-CPUs where ``gpv_pose_core.model.hardware.cpu_supports_amx_bf16()`` is true, int8 on AVX2 /
-AVX-512 CPUs without AMX that have the native kernels, fp32 otherwise (the fastest precision
-whose NOCS metrics stay within 1.0 of fp32 on each, measured in docs/performance.md).
+the native kernels, ``GPVNet`` only; the heading and up checks' networks then run their
+per-point layers in int8 too, ``gpv_pose_core.model.check_path``); ``"auto"`` = bf16 on CUDA
+devices that support it and on CPUs where
+``gpv_pose_core.model.hardware.cpu_supports_amx_bf16()`` is true, int8 on AVX2 / AVX-512 CPUs
+without AMX that have the native kernels, fp32 otherwise (the fastest precision whose NOCS
+metrics stay within 1.0 of fp32 on each, measured in docs/performance.md).
 Importing this module changes no global torch setting; ``num_threads`` sets
 ``torch.set_num_threads`` only when given.
 """
@@ -83,6 +85,7 @@ from gpv_pose_core.geometry import (
     recover_pose,
     symmetric_y_only,
 )
+from gpv_pose_core.model.check_path import CheckPrecision, check_forward
 from gpv_pose_core.model.checkpoints import (
     CheckpointError,
     load_network,
@@ -224,12 +227,13 @@ def _turn_probabilities(
     rotation: np.ndarray,
     translation_m: np.ndarray,
     size_m: np.ndarray,
+    precision: CheckPrecision = "fp32",
 ) -> np.ndarray:
     """``(bins,)`` float64 a heading network's turn distribution for an object's pose, from
-    its points ``(N, 3)`` (camera frame, metres) in the predicted frame; fp32 on the CPU."""
+    its points ``(N, 3)`` (camera frame, metres) in the predicted frame; on the CPU in
+    ``precision`` (``model.check_path.check_forward``)."""
     inputs = torch.from_numpy(heading_input(points_cam_m, rotation, translation_m, size_m))
-    with torch.inference_mode():
-        logits = network(inputs[None])
+    logits = check_forward(network, inputs[None], precision)
     return torch.softmax(logits[0].double(), dim=-1).numpy()
 
 
@@ -240,12 +244,14 @@ def _checked_heading(
     rotation: np.ndarray,
     translation_m: np.ndarray,
     size_m: np.ndarray,
+    precision: CheckPrecision = "fp32",
 ) -> np.ndarray:
     """A camera's (or mug's) rotation after the heading check
     (:mod:`gpv_pose_core.refinement.heading`): ``network`` on the first ``settings.points`` of
-    its points, fp32 on the CPU."""
+    its points, on the CPU in ``precision``."""
     points = points_cam_m.reshape(-1, 3)[: settings.points]
-    probabilities = _turn_probabilities(network, points, rotation, translation_m, size_m)
+    probabilities = _turn_probabilities(network, points, rotation, translation_m, size_m,
+                                        precision)
     return refine_heading(rotation, probabilities, settings).rotation
 
 
@@ -256,14 +262,14 @@ def _checked_up(
     rotation: np.ndarray,
     translation_m: np.ndarray,
     size_m: np.ndarray,
+    precision: CheckPrecision = "fp32",
 ) -> np.ndarray:
     """A camera's (bowl's, mug's) rotation after the up check
     (:mod:`gpv_pose_core.refinement.up`): ``network`` on the first ``settings.points`` of its
-    points, fp32 on the CPU."""
+    points, on the CPU in ``precision``."""
     points = points_cam_m.reshape(-1, 3)[: settings.points]
     inputs = torch.from_numpy(heading_input(points, rotation, translation_m, size_m))
-    with torch.inference_mode():
-        up = network(inputs[None])[0].double().numpy()
+    up = check_forward(network, inputs[None], precision)[0].double().numpy()
     return refine_up(rotation, up, settings).rotation
 
 
@@ -484,6 +490,9 @@ class PoseEstimator:
         except (RuntimeError, TypeError) as err:
             raise EstimatorInputError(f"bad device {device!r}: {err}") from None
         self.precision = resolve_precision(precision, self.device)
+        #: The check networks' precision (``model.check_path``): int8 with an int8 estimator,
+        #: else fp32 (bf16 gains nothing on their small products).
+        self.check_precision: CheckPrecision = "int8" if self.precision == "int8" else "fp32"
         if num_points < 1:
             raise EstimatorInputError(f"num_points must be >= 1, got {num_points}")
         if min_points < 1:
@@ -788,12 +797,13 @@ class PoseEstimator:
         network = self._heading_network(category_id)
         if network is not None and self.heading_refinement is not None:
             rotation = _checked_heading(network, self.heading_refinement, points_cam_m,
-                                        rotation, translation_m, size_m)
+                                        rotation, translation_m, size_m,
+                                        self.check_precision)
         up_network = self._up_network(category_id)
         up_checked = False
         if up_network is not None and self.up_refinement is not None:
             rotation = _checked_up(up_network, self.up_refinement, points_cam_m, rotation,
-                                   translation_m, size_m)
+                                   translation_m, size_m, self.check_precision)
             up_checked = True
         if category_id not in _ROTATION_STEP:
             return rotation, translation_m, None
@@ -807,7 +817,7 @@ class PoseEstimator:
         if handle_network is not None:
             extra["turn_probabilities"] = _turn_probabilities(
                 handle_network, points[: settings.network_points], rotation, translation_m,
-                size_m)
+                size_m, self.check_precision)
         if category_id == _CAMERA_ID:
             extra["up_checked"] = up_checked
         refined = step.refine(points, rotation, translation_m, size_m, settings, **extra)

@@ -1070,3 +1070,29 @@ def test_the_face_step_hears_whether_the_up_check_ran(up: bool) -> None:
         PoseEstimator(net, precision="fp32", seed=0, refine_up=up).estimate(one.depth_m,
                                                                             one.labels, K)
     assert heard == [{"up_checked": up}]
+
+
+@pytest.mark.parametrize("precision", ["fp32", "int8"])
+def test_the_check_networks_run_in_the_estimators_precision(precision: str) -> None:
+    # a camera's heading and up networks and a mug's up and handle networks: int8 with an
+    # int8 estimator (model.check_path), fp32 otherwise
+    truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
+    heard: list[tuple[str, str]] = []
+    real = estimator_module.check_forward
+
+    def spy(network, points, check_precision="fp32"):
+        heard.append((type(network).__name__, check_precision))
+        return real(network, points, check_precision)
+
+    for label in (3001, 6001):
+        size = np.asarray(category_by_id(label // 1000).mean_size_m)
+        one, net = _box_seen_off(label, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
+        estimator = PoseEstimator(net, precision=precision, seed=0)
+        assert estimator.check_precision == precision
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(estimator_module, "check_forward", spy)
+            [pose] = estimator.estimate(one.depth_m, one.labels, K)
+        assert np.isfinite(pose.rotation).all()
+    assert heard == [("HeadingNet", precision), ("UpNet", precision), ("UpNet", precision),
+                     ("HeadingNet", precision)]
+    assert PoseEstimator(net, precision="bf16").check_precision == "fp32"
