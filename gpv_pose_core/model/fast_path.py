@@ -186,8 +186,13 @@ def _fold(conv: nn.Conv1d, bn: nn.BatchNorm1d | None) -> tuple[Tensor, Tensor]:
 
 
 def _cache_key(net: nn.Module) -> tuple[object, ...]:
-    tensors = list(net.parameters()) + list(net.buffers())
-    return tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+    """What the cached weights were built from: each parameter's and buffer's storage, version
+    (in-place changes bump it) and dtype, and the device. Walks the modules' own tensor dicts:
+    ``nn.Module.parameters()`` costs ~1 ms a call on GPVNet (once per frame)."""
+    tensors = [t for m in net.modules() for group in (m._parameters, m._buffers)
+               for t in group.values() if t is not None]
+    device = tensors[0].device if tensors else None
+    return (device, *((t.data_ptr(), t._version, t.dtype) for t in tensors))
 
 
 def _build_fast_weights(
