@@ -26,6 +26,12 @@ and more runnable threads than cores, torch's parallel regions can be 5-10x slow
 ``gpv-pose`` tools default to a bounded spin (``GOMP_SPINCOUNT=30000``, see ``gpv_pose_ros``),
 and ``OMP_WAIT_POLICY=PASSIVE`` or ``--threads 1`` avoid spinning altogether.
 
+``--cost-of STEP ...`` also times, frame by frame in turn with each variant's frames, an
+estimator without those steps (``heading``, ``up``, ``handle-network``: the small networks of
+the heading and up checks and the mug handle step's prior; any of ``box``, ``handle``,
+``faces``, ``laptop``, ``axis``): each row then says what they cost, the median of the paired
+frames' differences, which a shared host's drift between separate runs cannot hide.
+
 ``gpv-pose bench --node`` runs the ROS node benchmark instead (``gpv_pose_ros.tools.bench``).
 """
 
@@ -74,6 +80,15 @@ BF16_TOLERANCE = (0.5, 2.0)
 INT8_TOLERANCE = (1.5, 3.0)
 
 
+#: ``--cost-of`` names: the estimator argument each turns off (``handle-network``: the mug
+#: handle step without its network prior, ``HandleRefinement(use_network=False)``).
+COST_STEPS: dict[str, str] = {
+    "box": "refine_box", "handle": "refine_handle", "faces": "refine_faces",
+    "laptop": "refine_laptop", "axis": "refine_axis", "heading": "refine_heading",
+    "up": "refine_up", "handle-network": "refine_handle",
+}
+
+
 class BenchError(RuntimeError):
     """The benchmark cannot run (bad option, missing module, unusable checkpoint)."""
 
@@ -115,6 +130,10 @@ class VariantResult:
     within_tolerance: bool | None = None
     tolerance_deg_mm: tuple[float, float] | None = None
     isa: str = ""  # instruction-set level of the native kernels this row ran
+    # --cost-of: the steps left out of the interleaved estimator, and what they cost
+    cost_of: tuple[str, ...] = ()
+    without_ms_median: float | None = None
+    cost_ms_median: float | None = None
 
 
 @dataclass
@@ -283,17 +302,30 @@ def _pose_differences(ref: list[Any], other: list[Any]) -> tuple[float, float, f
 
 
 def _time_variant(
-    estimator: Any, scene: Any, iterations: int, warmup: int
-) -> tuple[list[float], list[dict[str, float]], list[Any]]:
+    estimator: Any, scene: Any, iterations: int, warmup: int, without: Any = None
+) -> tuple[list[float], list[dict[str, float]], list[Any], list[float]]:
+    """Frame times (ms) of ``estimator`` and its frames' timings and last poses; with
+    ``without`` (an estimator lacking some steps), its frame times too, one frame each in
+    turn (which goes first alternates)."""
     for _ in range(warmup):
         estimator.estimate_frame(scene.depth_mm, scene.instances, scene.K)
-    wall, parts, poses = [], [], []
-    for _ in range(iterations):
+        if without is not None:
+            without.estimate_frame(scene.depth_mm, scene.instances, scene.K)
+    wall, parts, poses, wall_without = [], [], [], []
+    for i in range(iterations):
+        if without is not None and i % 2:
+            start = time.perf_counter()
+            without.estimate_frame(scene.depth_mm, scene.instances, scene.K)
+            wall_without.append((time.perf_counter() - start) * 1e3)
         start = time.perf_counter()
         result = estimator.estimate_frame(scene.depth_mm, scene.instances, scene.K)
         wall.append((time.perf_counter() - start) * 1e3)
         parts.append(result.timings_ms)
         poses = result.poses
+        if without is not None and not i % 2:
+            start = time.perf_counter()
+            without.estimate_frame(scene.depth_mm, scene.instances, scene.K)
+            wall_without.append((time.perf_counter() - start) * 1e3)
     settings = {name: getattr(estimator, name, None)
                 for name in getattr(estimator, "REFINEMENT_ATTRIBUTES", ())}
     if any(value is not None for value in settings.values()):
@@ -306,7 +338,7 @@ def _time_variant(
         finally:
             for name, value in settings.items():
                 setattr(estimator, name, value)
-    return wall, parts, poses
+    return wall, parts, poses, wall_without
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -333,6 +365,7 @@ def run_bench(
     refine_axis: bool = True,
     refine_heading: bool = True,
     refine_up: bool = True,
+    cost_of: tuple[str, ...] = (),
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
 
@@ -357,6 +390,8 @@ def run_bench(
         refine_up: time the box / mug handle / camera face / laptop / bottle and can axis
             refinement and the camera heading and up checks too (as the estimator's default);
             the accuracy columns are on the network's poses either way.
+        cost_of: names of ``COST_STEPS`` (each on): every fast variant also times an
+            estimator without them, frame by frame in turn, and reports their cost.
 
     Raises:
         BenchError: bad options, a missing estimator module or an unusable checkpoint.
@@ -373,6 +408,26 @@ def run_bench(
         raise BenchError(f"samples must be 1..{MAX_SAMPLES}, got {samples}")
     if precision not in ("all", "fp32", "bf16", "int8", "auto"):
         raise BenchError(f"precision must be all, fp32, bf16, int8 or auto, got {precision!r}")
+    steps: dict[str, Any] = dict(
+        refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
+        refine_laptop=refine_laptop, refine_axis=refine_axis, refine_heading=refine_heading,
+        refine_up=refine_up)
+    cost_of = tuple(dict.fromkeys(cost_of))
+    for step in cost_of:
+        if step not in COST_STEPS:
+            raise BenchError(f"--cost-of takes {', '.join(COST_STEPS)}; got {step!r}")
+        if not steps[COST_STEPS[step]]:
+            raise BenchError(f"--cost-of {step}: that step is off (its --no-refine-* flag), "
+                             "so there is nothing to compare; drop one of the two")
+    without_steps: dict[str, Any] = dict(steps)
+    for step in cost_of:
+        if step == "handle-network":
+            if without_steps["refine_handle"] is not False:
+                from gpv_pose_core.refinement.handle import HandleRefinement
+
+                without_steps["refine_handle"] = HandleRefinement(use_network=False)
+        else:
+            without_steps[COST_STEPS[step]] = False
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
@@ -436,23 +491,20 @@ def run_bench(
         variants += [(f"fast_{p}", net, p, iterations) for p in fast]
         reference_poses = None
         for name, model, prec, iters in variants:
-            estimator = PoseEstimator(
-                model,
+            common: dict[str, Any] = dict(
                 device=device,
-                precision=prec,  # type: ignore[arg-type]  # one of fp32 / bf16 / int8
+                precision=prec,  # one of fp32 / bf16 / int8
                 seed=seed,
                 num_points=points_per_object,
                 samples=samples,
-                refine_box=refine_box,
-                refine_handle=refine_handle,
-                refine_faces=refine_faces,
-                refine_laptop=refine_laptop,
-                refine_axis=refine_axis,
-                refine_heading=refine_heading,
-                refine_up=refine_up,
             )
+            estimator = PoseEstimator(model, **common, **steps)
+            without = None
+            if cost_of and name != "full_forward":
+                without = PoseEstimator(model, **common, **without_steps)
             warm = min(warmup, 1) if name == "full_forward" else warmup
-            wall, parts, poses = _time_variant(estimator, scene, iters, warm)
+            wall, parts, poses, wall_without = _time_variant(estimator, scene, iters, warm,
+                                                             without)
             median = statistics.median(wall)
             result = VariantResult(
                 isa=_row_isa(estimator.device, prec),
@@ -467,6 +519,11 @@ def run_bench(
                 sampling_ms_median=statistics.median(p.get("sampling", 0.0) for p in parts),
                 network_ms_median=statistics.median(p.get("network", 0.0) for p in parts),
             )
+            if wall_without:
+                result.cost_of = cost_of
+                result.without_ms_median = statistics.median(wall_without)
+                result.cost_ms_median = statistics.median(
+                    a - b for a, b in zip(wall, wall_without, strict=True))
             if name == "full_forward":
                 reference_poses = poses
             elif reference_poses is not None:
@@ -495,11 +552,16 @@ def _format_row(scene: SceneResult, v: VariantResult) -> str:
         if v.tolerance_deg_mm is not None:
             verdict = "within" if v.within_tolerance else "OUTSIDE"
             acc += f" ({verdict} {v.tolerance_deg_mm[0]:g} deg / {v.tolerance_deg_mm[1]:g} mm)"
+    cost = ""
+    if v.cost_ms_median is not None:
+        cost = (f"; {'+'.join(v.cost_of)}: {v.cost_ms_median:.1f} ms a frame "
+                f"({v.without_ms_median:.1f} ms median without, frames in turn)")
     return (
         f"{scene.objects:>3} obj  {v.variant:<13} {'[' + v.isa + '/' + v.precision + ']':<18}"
         f"{v.ms_median:9.1f} ms median "
         f"{v.ms_p95:9.1f} ms p95  {v.objects_per_s:7.1f} obj/s "
-        f"(sampling {v.sampling_ms_median:.1f} ms, network {v.network_ms_median:.1f} ms){acc}"
+        f"(sampling {v.sampling_ms_median:.1f} ms, network {v.network_ms_median:.1f} ms)"
+        f"{cost}{acc}"
     )
 
 
@@ -591,6 +653,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "default 1)",
     )
     add_refinement_flags(parser, "time ")
+    parser.add_argument(
+        "--cost-of", nargs="+", default=[], choices=tuple(COST_STEPS), metavar="STEP",
+        help="also time each frame without these steps, in turn with the rows' frames, and "
+        "print their cost (median of the paired differences): "
+        f"{', '.join(COST_STEPS)} (handle-network: the mug handle step without its network "
+        "prior); e.g. --cost-of heading up handle-network for the check networks")
     parser.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
 
 
@@ -615,6 +683,7 @@ def run(args: argparse.Namespace) -> int:
             log=sys.stdout,
             num_points=getattr(args, "num_points", None),
             samples=getattr(args, "samples", 1),
+            cost_of=tuple(getattr(args, "cost_of", ())),
             **refinement_options(args),
         )
     except BenchError as err:

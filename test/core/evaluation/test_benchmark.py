@@ -131,3 +131,66 @@ def test_bench_runs_a_checkpoint_at_its_training_point_count(tmp_path: Path) -> 
     # its rounding differences are not checked here
     assert fast.max_translation_diff_mm < 0.01 and fast.max_size_diff_mm < 0.01
     assert fast.objects_per_s == pytest.approx(report.scenes[0].objects / (fast.ms_median / 1e3))
+
+
+class _Recorder:
+    """A stand-in estimator that records which estimator ran each frame."""
+
+    REFINEMENT_ATTRIBUTES = ()
+
+    def __init__(self, name: str, calls: list[str]) -> None:
+        self.name, self.calls = name, calls
+
+    def estimate_frame(self, depth, instances, K):
+        from gpv_pose_core.estimator import FrameResult
+
+        self.calls.append(self.name)
+        return FrameResult(poses=[], skipped=[], timings_ms={"network": 0.0})
+
+
+def test_cost_of_times_the_estimator_without_the_steps_frame_by_frame_in_turn() -> None:
+    calls: list[str] = []
+    scene = argparse.Namespace(depth_mm=None, instances=None, K=None)
+    wall, _, _, without = bench._time_variant(_Recorder("with", calls), scene, 4, 1,
+                                              _Recorder("without", calls))
+    assert len(wall) == len(without) == 4
+    # warm-up, then pairs whose first frame alternates
+    assert calls == ["with", "without", "with", "without", "without", "with", "with",
+                     "without", "without", "with"]
+
+
+def test_cost_of_reports_the_median_of_the_paired_differences(monkeypatch, capsys) -> None:
+    seen: list[object] = []
+
+    def fake(estimator, scene, iterations, warmup, without=None):
+        seen.append(without)
+        return [10.0, 12.0, 20.0], [{"network": 1.0}] * 3, [], [7.0, 10.0, 15.0]
+
+    monkeypatch.setattr(bench, "_time_variant", fake)
+    args = _parse(["--objects", "1", "--iterations", "3", "--precision", "fp32",
+                   "--no-reference", "--cost-of", "heading", "up", "handle-network", "up"])
+    assert args.cost_of == ["heading", "up", "handle-network", "up"]
+    assert bench.run(args) == 0
+    printed = capsys.readouterr().out
+    # differences 3, 2, 5: median 3; without: median 10
+    assert "heading+up+handle-network: 3.0 ms a frame (10.0 ms median without" in printed
+    [without] = seen
+    assert without.heading_refinement is None and without.up_refinement is None
+    assert without.handle_refinement.use_network is False
+    assert without.box_refinement is not None and without.face_refinement is not None
+    report = bench.run_bench([1], iterations=3, precision="fp32", include_reference=False,
+                             cost_of=("faces",))
+    [variant] = report.scenes[0].variants
+    assert variant.cost_of == ("faces",) and variant.cost_ms_median == 3.0
+    assert seen[-1].face_refinement is None and seen[-1].heading_refinement is not None
+
+
+def test_cost_of_refuses_unknown_or_switched_off_steps() -> None:
+    with pytest.raises(bench.BenchError, match="--cost-of takes"):
+        bench.run_bench([1], iterations=1, cost_of=("lens",))
+    with pytest.raises(bench.BenchError, match="that step is off"):
+        bench.run_bench([1], iterations=1, cost_of=("up",), refine_up=False)
+    with pytest.raises(bench.BenchError, match="that step is off"):
+        bench.run_bench([1], iterations=1, cost_of=("handle-network",), refine_handle=False)
+    with pytest.raises(SystemExit):
+        _parse(["--cost-of", "lens"])
