@@ -22,6 +22,7 @@
     refine_axis: true          # turn bottles' and cans' up axes onto their axis of revolution
     refine_heading: true       # turn cameras about their up axis where the heading check is sure
     refine_up: true            # tilt cameras, bowls, mugs onto the up axis the up check reads
+    handle_network: true       # the mug handle step reads the mug heading network as its prior
     # Remap the segmenter's category ids to NOCS ids (1 bottle, 2 bowl, 3 camera, 4 can,
     # 5 laptop, 6 mug) as "from:to" strings; "to" = 0 ignores that category. Example:
     # category_id_map: ["7:1", "9:6", "3:0"]

@@ -71,7 +71,7 @@ import inspect
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple, TypeVar
 
@@ -446,6 +446,10 @@ class PoseEstimator:
             points (module docstring), with the default
             :class:`~gpv_pose_core.refinement.up.UpRefinement`; an ``UpRefinement``: with those
             settings (and network files of one's own); False: off.
+        handle_network: True (default): the mug handle step reads the packaged mug heading
+            network (or ``HandleRefinement.weights``) as its prior; False: the step from the
+            points alone (``HandleRefinement(use_network=False)``, whatever ``refine_handle``
+            holds), which saves the network's ~1.5-2.6 ms a mug (Zen 1, int8).
     """
 
     #: The attributes holding the settings of the steps after the network (None = off), in
@@ -484,6 +488,7 @@ class PoseEstimator:
         refine_axis: bool | AxisRefinement = True,
         refine_heading: bool | HeadingRefinement = True,
         refine_up: bool | UpRefinement = True,
+        handle_network: bool = True,
     ) -> None:
         try:
             self.device = torch.device(device)
@@ -539,6 +544,11 @@ class PoseEstimator:
         # The steps after the network: None = off (REFINEMENT_ATTRIBUTES names them).
         self.box_refinement = _settings("refine_box", refine_box, BoxRefinement)
         self.handle_refinement = _settings("refine_handle", refine_handle, HandleRefinement)
+        if not isinstance(handle_network, bool):
+            raise EstimatorInputError(f"handle_network must be True or False, got "
+                                      f"{handle_network!r}")
+        if not handle_network and self.handle_refinement is not None:
+            self.handle_refinement = replace(self.handle_refinement, use_network=False)
         self._heading_networks: dict[str, HeadingNet] = {}
         self._handle_network()  # a missing or bad file fails here
         self.face_refinement = _settings("refine_faces", refine_faces, FaceRefinement)
@@ -773,8 +783,12 @@ class PoseEstimator:
     def refinements_text(self) -> str:
         """Which steps after the network are on, for logs: ``"box refinement on, mug handle
         refinement on, camera face refinement off, laptop refinement on"``."""
-        return ", ".join(f"{label} {'off' if getattr(self, name) is None else 'on'}"
+        text = ", ".join(f"{label} {'off' if getattr(self, name) is None else 'on'}"
                          for name, label in self.REFINEMENT_LABELS.items())
+        if self.handle_refinement is not None and not self.handle_refinement.use_network:
+            text = text.replace("mug handle refinement on",
+                                "mug handle refinement on (without its network)")
+        return text
 
     def _refined_rotation(
         self,

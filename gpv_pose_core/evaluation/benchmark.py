@@ -81,11 +81,11 @@ INT8_TOLERANCE = (1.5, 3.0)
 
 
 #: ``--cost-of`` names: the estimator argument each turns off (``handle-network``: the mug
-#: handle step without its network prior, ``HandleRefinement(use_network=False)``).
+#: handle step without its network prior, ``handle_network=False``).
 COST_STEPS: dict[str, str] = {
     "box": "refine_box", "handle": "refine_handle", "faces": "refine_faces",
     "laptop": "refine_laptop", "axis": "refine_axis", "heading": "refine_heading",
-    "up": "refine_up", "handle-network": "refine_handle",
+    "up": "refine_up", "handle-network": "handle_network",
 }
 
 
@@ -171,6 +171,7 @@ class BenchReport:
     axis_refinement: bool = True
     heading_refinement: bool = True
     up_refinement: bool = True
+    handle_network: bool = True
     load_average_start: float | None = None
     load_average_end: float | None = None
     scenes: list[SceneResult] = field(default_factory=list)
@@ -365,6 +366,7 @@ def run_bench(
     refine_axis: bool = True,
     refine_heading: bool = True,
     refine_up: bool = True,
+    handle_network: bool = True,
     cost_of: tuple[str, ...] = (),
 ) -> BenchReport:
     """Measure the variants (module docstring) at each object count.
@@ -390,6 +392,7 @@ def run_bench(
         refine_up: time the box / mug handle / camera face / laptop / bottle and can axis
             refinement and the camera heading and up checks too (as the estimator's default);
             the accuracy columns are on the network's poses either way.
+        handle_network: False: the mug handle step without its network prior.
         cost_of: names of ``COST_STEPS`` (each on): every fast variant also times an
             estimator without them, frame by frame in turn, and reports their cost.
 
@@ -411,23 +414,19 @@ def run_bench(
     steps: dict[str, Any] = dict(
         refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
         refine_laptop=refine_laptop, refine_axis=refine_axis, refine_heading=refine_heading,
-        refine_up=refine_up)
+        refine_up=refine_up, handle_network=handle_network)
     cost_of = tuple(dict.fromkeys(cost_of))
     for step in cost_of:
         if step not in COST_STEPS:
             raise BenchError(f"--cost-of takes {', '.join(COST_STEPS)}; got {step!r}")
-        if not steps[COST_STEPS[step]]:
-            raise BenchError(f"--cost-of {step}: that step is off (its --no-refine-* flag), "
-                             "so there is nothing to compare; drop one of the two")
+        if not steps[COST_STEPS[step]] or (step == "handle-network"
+                                           and not steps["refine_handle"]):
+            raise BenchError(f"--cost-of {step}: that step is off (its --no-refine-* or "
+                             "--no-handle-network flag), so there is nothing to compare; drop "
+                             "one of the two")
     without_steps: dict[str, Any] = dict(steps)
     for step in cost_of:
-        if step == "handle-network":
-            if without_steps["refine_handle"] is not False:
-                from gpv_pose_core.refinement.handle import HandleRefinement
-
-                without_steps["refine_handle"] = HandleRefinement(use_network=False)
-        else:
-            without_steps[COST_STEPS[step]] = False
+        without_steps[COST_STEPS[step]] = False
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
@@ -474,6 +473,7 @@ def run_bench(
         axis_refinement=refine_axis,
         heading_refinement=refine_heading,
         up_refinement=refine_up,
+        handle_network=handle_network,
         bf16_supported=bf16_ok,
         native_kernels=_native_status(dev),
         isa=isa_text(),
@@ -576,6 +576,7 @@ def format_report(report: BenchReport) -> str:
         + (f" x {report.samples} draws averaged" if report.samples > 1 else "")
         + "".join(f"; {label}: {'on' if getattr(report, name) else 'off'}"
                   for name, label in PoseEstimator.REFINEMENT_LABELS.items())
+        + ("" if report.handle_network else "; mug handle network: off")
         + f"; bf16 supported: {report.bf16_supported}; "
         f"native kernels: {report.native_kernels}",
         f"instruction sets: {report.isa}",

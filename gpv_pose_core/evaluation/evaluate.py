@@ -393,6 +393,7 @@ def evaluate_dataset(
     refine_axis: bool = True,
     refine_heading: bool = True,
     refine_up: bool = True,
+    handle_network: bool = True,
 ) -> Any:
     """Run a model over a NOCS-layout dataset and score it with the NOCS protocol.
 
@@ -419,6 +420,8 @@ def evaluate_dataset(
         refine_heading: likewise for the cameras' heading check
             (``gpv_pose_core.refinement.heading``).
         refine_up: likewise for the cameras' up check (``gpv_pose_core.refinement.up``).
+        handle_network: False: the mug handle step without its network prior
+            (``PoseEstimator(handle_network=False)``).
         return_evaluation: also return the full :class:`NocsEvaluation` (AP arrays).
 
     Returns:
@@ -432,7 +435,7 @@ def evaluate_dataset(
             checkpoint, device=device, precision=precision, seed=seed, samples=samples,
             refine_box=refine_box, refine_handle=refine_handle, refine_faces=refine_faces,
             refine_laptop=refine_laptop, refine_axis=refine_axis,
-            refine_heading=refine_heading, refine_up=refine_up,
+            refine_heading=refine_heading, refine_up=refine_up, handle_network=handle_network,
         )
     results = predict_dataset(
         data_root, estimator, split=split, masks=masks, max_frames=max_frames, progress=progress

@@ -2,15 +2,17 @@
 ``gpv-pose eval``, ``bench`` and ``replay``: ``--no-refine-box``, ``--no-refine-handle``,
 ``--no-refine-faces``, ``--no-refine-laptop``, ``--no-refine-axis``, ``--no-refine-heading`` and
 ``--no-refine-up`` set ``PoseEstimator``'s ``refine_box``, ``refine_handle``, ``refine_faces``,
-``refine_laptop``, ``refine_axis``, ``refine_heading`` and ``refine_up`` (and, with ``bench
---node``, the node parameters of the same names)."""
+``refine_laptop``, ``refine_axis``, ``refine_heading`` and ``refine_up``, and
+``--no-handle-network`` sets ``handle_network`` (the mug handle step without its network prior)
+(and, with ``bench --node``, the node parameters of the same names)."""
 
 from __future__ import annotations
 
 import argparse
 from typing import TypedDict, cast
 
-__all__ = ["REFINEMENTS", "RefinementOptions", "add_refinement_flags", "refinement_options",
+__all__ = ["REFINEMENTS", "HANDLE_NETWORK", "RefinementOptions", "add_refinement_flags",
+           "refinement_options",
            "refinement_flags_off"]
 
 
@@ -24,6 +26,7 @@ class RefinementOptions(TypedDict):
     refine_axis: bool
     refine_heading: bool
     refine_up: bool
+    handle_network: bool
 
 #: (estimator argument / node parameter, flag, what turning it off leaves as regressed)
 REFINEMENTS: tuple[tuple[str, str, str], ...] = (
@@ -51,10 +54,17 @@ REFINEMENTS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+#: (estimator argument / node parameter, flag, what turning it off leaves): the switch of a
+#: part of a step, not a step of its own (``PoseEstimator(handle_network=False)``).
+HANDLE_NETWORK = ("handle_network", "--no-handle-network",
+                  "the mug handle step from the points alone, without the mug heading network "
+                  "as its prior (saves that network's time a mug)")
+
+
 def add_refinement_flags(parser: argparse.ArgumentParser, prefix: str = "") -> None:
-    """Add the ``--no-refine-*`` switches of ``REFINEMENTS``; ``prefix`` starts each help
-    text (e.g. ``"with --data: "``)."""
-    for name, flag, left in REFINEMENTS:
+    """Add the ``--no-refine-*`` switches of ``REFINEMENTS`` and ``--no-handle-network``;
+    ``prefix`` starts each help text (e.g. ``"with --data: "``)."""
+    for name, flag, left in (*REFINEMENTS, HANDLE_NETWORK):
         parser.add_argument(flag, dest=name, action="store_false",
                             help=f"{prefix}{left}; default: on, as the estimator runs")
 
@@ -62,10 +72,12 @@ def add_refinement_flags(parser: argparse.ArgumentParser, prefix: str = "") -> N
 def refinement_options(args: argparse.Namespace) -> RefinementOptions:
     """The estimator's ``refine_*`` switches of ``REFINEMENTS`` from parsed arguments (True
     where a namespace lacks one, as the estimator's default)."""
-    return cast(RefinementOptions,
-                {name: bool(getattr(args, name, True)) for name, _, _ in REFINEMENTS})
+    return cast(RefinementOptions, {name: bool(getattr(args, name, True))
+                                    for name, _, _ in (*REFINEMENTS, HANDLE_NETWORK)})
 
 
 def refinement_flags_off(args: argparse.Namespace) -> list[str]:
-    """The ``--no-refine-*`` switches given, in the order of ``REFINEMENTS``."""
-    return [flag for name, flag, _ in REFINEMENTS if not getattr(args, name, True)]
+    """The ``--no-refine-*`` switches given, in the order of ``REFINEMENTS``, then
+    ``--no-handle-network``."""
+    return [flag for name, flag, _ in (*REFINEMENTS, HANDLE_NETWORK)
+            if not getattr(args, name, True)]

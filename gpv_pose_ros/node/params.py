@@ -50,6 +50,7 @@ class NodeParams:
     refine_axis: bool = True
     refine_heading: bool = True
     refine_up: bool = True
+    handle_network: bool = True
     category_id_map: tuple[str, ...] = ()
     label_8bit_mode: str = "category"
     sync_slop_s: float = 0.02
@@ -159,6 +160,9 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
     "refine_up": "tilt each camera's, bowl's and mug's frame onto the up axis the up check's "
                  "network reads from its depth points (after refine_heading, before "
                  "refine_faces / refine_handle); false = the network's up axes",
+    "handle_network": "the mug handle step (refine_handle) reads the mug heading network as "
+                      "the prior of its search; false = the step from the depth points alone "
+                      "(saves that network's time, ~1.5-2.6 ms a mug on an AVX2 CPU)",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
                        "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "

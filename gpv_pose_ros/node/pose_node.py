@@ -300,6 +300,7 @@ class _PoseServing(_NodeBase):
             refine_axis=p.refine_axis,
             refine_heading=p.refine_heading,
             refine_up=p.refine_up,
+            handle_network=p.handle_network,
         )
 
     def _model_description(self) -> str:

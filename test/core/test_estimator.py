@@ -1096,3 +1096,31 @@ def test_the_check_networks_run_in_the_estimators_precision(precision: str) -> N
     assert heard == [("HeadingNet", precision), ("UpNet", precision), ("UpNet", precision),
                      ("HeadingNet", precision)]
     assert PoseEstimator(net, precision="bf16").check_precision == "fp32"
+
+
+def test_handle_network_false_runs_the_handle_step_from_the_points_alone(tmp_path: Path) -> None:
+    # handle_network=False: HandleRefinement(use_network=False) whatever refine_handle holds
+    # (the same poses as that), no mug network loaded, and the logs say so
+    truth_r = rotation_about([0.3, 1.0, -0.2], 0.7)
+    size = np.asarray(category_by_id(6).mean_size_m)
+    one, net = _box_seen_off(6001, truth_r, np.array([0.02, -0.01, 0.6]), size, truth_r)
+    quarter_file = str(_forced_heading_file(tmp_path / "mug.safetensors", "mug", 9))
+    unseen = 10**6
+    common = dict(precision="fp32", seed=0, refine_box=False, refine_heading=False,
+                  refine_up=False)
+    off = PoseEstimator(net, refine_handle=HandleRefinement(
+        weights=quarter_file, min_handle_points=unseen), handle_network=False, **common)
+    assert off.handle_refinement == HandleRefinement(
+        weights=quarter_file, min_handle_points=unseen, use_network=False)
+    assert off._handle_network() is None
+    [alone] = PoseEstimator(net, refine_handle=HandleRefinement(
+        use_network=False, min_handle_points=unseen), **common).estimate(one.depth_m,
+                                                                         one.labels, K)
+    [got] = off.estimate(one.depth_m, one.labels, K)
+    np.testing.assert_array_equal(got.rotation, alone.rotation)
+    assert "mug handle refinement on (without its network)" in off.refinements_text()
+    assert "(without its network)" not in PoseEstimator(net).refinements_text()
+    # with the step off there is nothing to change
+    assert PoseEstimator(net, refine_handle=False, handle_network=False).handle_refinement is None
+    with pytest.raises(EstimatorInputError, match="handle_network"):
+        PoseEstimator(net, handle_network="no")  # type: ignore[arg-type]

@@ -346,7 +346,8 @@ def test_cli_data_mode_with_a_real_checkpoint(tmp_path, capsys):
                            ("--no-refine-laptop", "refine_laptop"),
                            ("--no-refine-axis", "refine_axis"),
                            ("--no-refine-heading", "refine_heading"),
-                           ("--no-refine-up", "refine_up")):
+                           ("--no-refine-up", "refine_up"),
+                           ("--no-handle-network", "handle_network")):
         out_flag = tmp_path / f"pred_{argument}.pkl"
         assert cli_main(["eval", "--data", str(root), "--checkpoint", str(ckpt), "--out",
                          str(out_flag), "--max-frames", "1", "--precision", "fp32",

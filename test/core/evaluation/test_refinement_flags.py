@@ -6,6 +6,7 @@ import argparse
 
 from gpv_pose_core.estimator import PoseEstimator
 from gpv_pose_core.evaluation.refinement_flags import (
+    HANDLE_NETWORK,
     REFINEMENTS,
     add_refinement_flags,
     refinement_flags_off,
@@ -24,17 +25,19 @@ def test_the_switches_set_the_estimators_arguments() -> None:
     assert refinement_options(on) == {"refine_box": True, "refine_handle": True,
                                       "refine_faces": True, "refine_laptop": True,
                                       "refine_axis": True, "refine_heading": True,
-                                      "refine_up": True}
+                                      "refine_up": True, "handle_network": True}
     assert refinement_flags_off(on) == []
     off = _parser().parse_args(["--no-refine-heading", "--no-refine-axis", "--no-refine-laptop",
-                                "--no-refine-faces", "--no-refine-box", "--no-refine-up"])
+                                "--no-refine-faces", "--no-refine-box", "--no-refine-up",
+                                "--no-handle-network"])
     assert refinement_options(off) == {"refine_box": False, "refine_handle": True,
                                        "refine_faces": False, "refine_laptop": False,
                                        "refine_axis": False, "refine_heading": False,
-                                       "refine_up": False}
+                                       "refine_up": False, "handle_network": False}
     assert refinement_flags_off(off) == ["--no-refine-box", "--no-refine-faces",
                                          "--no-refine-laptop", "--no-refine-axis",
-                                         "--no-refine-heading", "--no-refine-up"]
+                                         "--no-refine-heading", "--no-refine-up",
+                                         "--no-handle-network"]
     # a namespace without them (a caller's own): the estimator's defaults
     assert all(refinement_options(argparse.Namespace()).values())
     assert "with --data: " in _parser().format_help()
@@ -46,6 +49,7 @@ def test_every_switch_is_an_estimator_argument_with_its_settings_attribute() -> 
     parameters = inspect.signature(PoseEstimator.__init__).parameters
     assert [name for name, _, _ in REFINEMENTS] == [
         p for p in parameters if p.startswith("refine_")]
+    assert HANDLE_NETWORK[0] in parameters  # a part of the handle step, not a step
     assert sorted(PoseEstimator.REFINEMENT_ATTRIBUTES) == sorted(
         {"refine_box": "box_refinement", "refine_handle": "handle_refinement",
          "refine_faces": "face_refinement", "refine_laptop": "laptop_refinement",

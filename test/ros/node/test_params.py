@@ -86,7 +86,7 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         "sync_slop_s": 0.05, "qos_depth": 3, "diagnostics_period_s": 0.5, "samples": 2,
         "refine_box": False, "refine_handle": False, "refine_faces": False,
         "refine_laptop": False, "refine_axis": False, "refine_heading": False,
-        "refine_up": False,
+        "refine_up": False, "handle_network": False,
     }}}))
     node = rh.NodeProcess(
         params_file=params_file, namespace="robot1",
@@ -101,13 +101,15 @@ def test_node_configured_from_yaml_with_namespace_remaps_and_category_map(tmp_pa
         got = client.get_parameters(
             ["checkpoint", "num_points", "category_id_map", "sync_slop_s", "qos_reliability",
              "qos_depth", "publish_overlay", "samples", "refine_box", "refine_handle",
-             "refine_faces", "refine_laptop", "refine_axis", "refine_heading", "refine_up"])
+             "refine_faces", "refine_laptop", "refine_axis", "refine_heading", "refine_up",
+             "handle_network"])
         assert got == {
             "checkpoint": str(checkpoint), "num_points": 128, "category_id_map": ["7:1", "6:0"],
             "sync_slop_s": 0.05, "qos_reliability": "best_effort", "qos_depth": 3,
             "publish_overlay": False, "samples": 2, "refine_box": False,
             "refine_handle": False, "refine_faces": False, "refine_laptop": False,
             "refine_axis": False, "refine_heading": False, "refine_up": False,
+            "handle_network": False,
         }
         assert "128 points per object (2 draws averaged)" in node.log_text()
         assert "box refinement off" in node.log_text()
