@@ -221,6 +221,21 @@ def _network_file(chosen: str | None, category: str, packaged: Callable[[str], P
     return path
 
 
+def _check_output(
+    network: HeadingNet | UpNet,
+    points_cam_m: np.ndarray,
+    rotation: np.ndarray,
+    translation_m: np.ndarray,
+    size_m: np.ndarray,
+    precision: CheckPrecision = "fp32",
+) -> Tensor:
+    """A check network's output for one object's pose (a heading network's logits, an up
+    network's unit vector), float64, from its points ``(N, 3)`` (camera frame, metres) in the
+    predicted frame; on the CPU in ``precision`` (``model.check_path.check_forward``)."""
+    inputs = torch.from_numpy(heading_input(points_cam_m, rotation, translation_m, size_m))
+    return check_forward(network, inputs[None], precision)[0].double()
+
+
 def _turn_probabilities(
     network: HeadingNet,
     points_cam_m: np.ndarray,
@@ -229,12 +244,9 @@ def _turn_probabilities(
     size_m: np.ndarray,
     precision: CheckPrecision = "fp32",
 ) -> np.ndarray:
-    """``(bins,)`` float64 a heading network's turn distribution for an object's pose, from
-    its points ``(N, 3)`` (camera frame, metres) in the predicted frame; on the CPU in
-    ``precision`` (``model.check_path.check_forward``)."""
-    inputs = torch.from_numpy(heading_input(points_cam_m, rotation, translation_m, size_m))
-    logits = check_forward(network, inputs[None], precision)
-    return torch.softmax(logits[0].double(), dim=-1).numpy()
+    """``(bins,)`` float64 a heading network's turn distribution (``_check_output``)."""
+    logits = _check_output(network, points_cam_m, rotation, translation_m, size_m, precision)
+    return torch.softmax(logits, dim=-1).numpy()
 
 
 def _checked_heading(
@@ -268,8 +280,7 @@ def _checked_up(
     (:mod:`gpv_pose_core.refinement.up`): ``network`` on the first ``settings.points`` of its
     points, on the CPU in ``precision``."""
     points = points_cam_m.reshape(-1, 3)[: settings.points]
-    inputs = torch.from_numpy(heading_input(points, rotation, translation_m, size_m))
-    up = check_forward(network, inputs[None], precision)[0].double().numpy()
+    up = _check_output(network, points, rotation, translation_m, size_m, precision).numpy()
     return refine_up(rotation, up, settings).rotation
 
 

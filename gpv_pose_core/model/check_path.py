@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gpv_pose_core.model.fast_path import _bn_affine, _cache_key, _fold
+from gpv_pose_core.model.fast_path import _cache_key, _fold
 from gpv_pose_core.model.heading_net import HeadingNet
 from gpv_pose_core.model.ops import gcn3d_kernels
 from gpv_pose_core.model.up_net import UpNet
@@ -56,17 +56,6 @@ class _FoldedCheckNet(NamedTuple):
     dense: tuple[Tensor, Tensor]  # the first dense layer with its BN folded, (C, H), (H,)
     out: tuple[Tensor, Tensor]  # the last dense layer, (H, outputs), (outputs,)
     int8: _Int8Trunk | None
-
-
-def _fold_linear(linear: nn.Linear, bn: nn.BatchNorm1d | None) -> tuple[Tensor, Tensor]:
-    """A Linear (+ eval BN) as ``x @ w + b`` with ``w (in, out)``."""
-    weight: Tensor = linear.weight
-    bias: Tensor = linear.bias if linear.bias is not None else weight.new_zeros(weight.shape[0])
-    if bn is not None:
-        scale, shift = _bn_affine(bn)
-        weight = weight * scale[:, None]
-        bias = bias * scale + shift
-    return weight.t().contiguous(), bias.contiguous()
 
 
 def int8_applies(widths: tuple[int, ...]) -> bool:
@@ -102,8 +91,8 @@ def _build(network: HeadingNet | UpNet, key: tuple[object, ...]) -> _FoldedCheck
     if not (isinstance(first, nn.Linear) and isinstance(norm, nn.BatchNorm1d)
             and isinstance(last, nn.Linear)):
         raise TypeError(f"check_forward: unexpected dense layers {network.head}")
-    dense = _fold_linear(first, norm)
-    out = _fold_linear(last, None)
+    dense = _fold(first, norm)
+    out = _fold(last, None)
     folded = tuple(layers)
     return _FoldedCheckNet(
         key=key, layers=folded, dense=dense, out=out,
@@ -172,7 +161,5 @@ def check_forward(network: HeadingNet | UpNet, points_obj: Tensor,
         hidden = torch.addmm(folded.dense[1], pooled, folded.dense[0]).relu_()
         out = torch.addmm(folded.out[1], hidden, folded.out[0])
         if isinstance(network, UpNet):
-            upright = network.upright
-            assert isinstance(upright, Tensor)
-            out = F.normalize(out + upright.to(out), dim=-1)
+            out = F.normalize(out + network.get_buffer("upright").to(out), dim=-1)
         return out

@@ -174,10 +174,10 @@ def _bn_affine(bn: nn.BatchNorm1d) -> tuple[Tensor, Tensor]:
     return scale, shift
 
 
-def _fold(conv: nn.Conv1d, bn: nn.BatchNorm1d | None) -> tuple[Tensor, Tensor]:
-    """A 1x1 Conv1d (+ eval BN) as ``x @ w + b`` with ``w (Cin, Cout)``."""
-    weight = conv.weight[:, :, 0]
-    bias = conv.bias if conv.bias is not None else weight.new_zeros(weight.shape[0])
+def _fold(layer: nn.Conv1d | nn.Linear, bn: nn.BatchNorm1d | None) -> tuple[Tensor, Tensor]:
+    """A 1x1 Conv1d or a Linear (+ eval BN) as ``x @ w + b`` with ``w (Cin, Cout)``."""
+    weight: Tensor = layer.weight if isinstance(layer, nn.Linear) else layer.weight[:, :, 0]
+    bias: Tensor = layer.bias if layer.bias is not None else weight.new_zeros(weight.shape[0])
     if bn is not None:
         scale, shift = _bn_affine(bn)
         weight = weight * scale[:, None]
