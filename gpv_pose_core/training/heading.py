@@ -85,6 +85,9 @@ class CheckTrainConfig:
                              f"{self.large_turn_fraction}")
         if self.lr <= 0 or self.tilt_deg < 0:
             raise ValueError(f"{name}.lr must be positive and tilt_deg not negative")
+        if not self.widths or min(self.widths) < 1 or self.hidden < 1:
+            raise ValueError(f"{name}: widths must be one or more positive channel counts "
+                             f"and hidden positive, got {self.widths}, {self.hidden}")
 
 
 @dataclass(frozen=True)
@@ -341,6 +344,13 @@ def add_object_arguments(parser: argparse.ArgumentParser, what: str,
                         help=f"points per object (default {defaults.points})")
     parser.add_argument("--lr", type=float, default=defaults.lr,
                         help=f"peak learning rate (default {defaults.lr})")
+    widths = " ".join(str(w) for w in defaults.widths)
+    parser.add_argument("--widths", type=int, nargs="+", default=list(defaults.widths),
+                        metavar="C", help="channels of the network's per-point layers "
+                        f"(default {widths}; the estimator's int8 path takes three or more "
+                        "layers, each a multiple of 4 channels and the last of 16)")
+    parser.add_argument("--hidden", type=int, default=defaults.hidden,
+                        help=f"channels of its first dense layer (default {defaults.hidden})")
 
 
 def cache_paths(args: argparse.Namespace) -> list[str | None]:
@@ -388,6 +398,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = HeadingTrainConfig(category=args.category, steps=args.steps,
                                     batch_size=args.batch_size, points=args.points, lr=args.lr,
+                                    widths=tuple(args.widths), hidden=args.hidden,
                                     seed=args.seed)
         cache_paths(args)
     except ValueError as err:

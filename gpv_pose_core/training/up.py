@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = UpTrainConfig(category=args.category, steps=args.steps,
                                batch_size=args.batch_size, points=args.points, lr=args.lr,
-                               tilt_deg=args.tilt_deg, seed=args.seed)
+                               tilt_deg=args.tilt_deg, widths=tuple(args.widths),
+                               hidden=args.hidden, seed=args.seed)
         cache_paths(args)
     except ValueError as err:
         print(f"gpv-pose train-up: {err}", file=sys.stderr)

@@ -120,3 +120,10 @@ def test_the_command_writes_a_heading_network_the_estimator_can_load(tmp_path) -
     assert _run(heading_cli, [*argv[:2], "--category", "laptop", *argv[4:]]) == 1
     assert _run(heading_cli, ["--data", str(root), str(root), *argv[2:]]) == 2
     assert _run(heading_cli, [*argv[:2], "--category", "teapot", *argv[4:]]) == 2
+    assert _run(heading_cli, [*argv, "--hidden", "0"]) == 2
+    narrow = tmp_path / "narrow.safetensors"
+    assert _run(heading_cli, [*argv[:5], str(narrow), *argv[6:], "--widths", "8", "16", "32",
+                              "--hidden", "24"]) == 0
+    net = load_heading_net(narrow, "camera")
+    assert net.widths == (8, 16, 32) and net.hidden == 24
+    assert read_metadata(narrow)["widths"] == [8, 16, 32]

@@ -96,6 +96,14 @@ def test_the_command_writes_an_up_network_the_estimator_can_load(tmp_path) -> No
                  *argv[2:]]) == 2
     assert _run([*argv[:2], "--category", "teapot", *argv[4:]]) == 2
     assert _run([*argv, "--tilt-deg", "-1"]) == 2
+    assert _run([*argv, "--widths", "16", "0", "32"]) == 2
+    # another shape: the file says it and loads as it
+    narrow = tmp_path / "narrow.safetensors"
+    assert _run([*argv[:5], str(narrow), *argv[6:], "--widths", "8", "16", "32",
+                 "--hidden", "24"]) == 0
+    net = load_up_net(narrow, "camera")
+    assert net.widths == (8, 16, 32) and net.hidden == 24
+    assert read_metadata(narrow)["training"]["widths"] == [8, 16, 32]
 
 
 def test_the_help_names_the_command() -> None:
