@@ -794,12 +794,18 @@ class PoseEstimator:
     def refinements_text(self) -> str:
         """Which steps after the network are on, for logs: ``"box refinement on, mug handle
         refinement on, camera face refinement off, laptop refinement on"``."""
-        text = ", ".join(f"{label} {'off' if getattr(self, name) is None else 'on'}"
+        return ", ".join(f"{label} {self._refinement_state(name)}"
                          for name, label in self.REFINEMENT_LABELS.items())
-        if self.handle_refinement is not None and not self.handle_refinement.use_network:
-            text = text.replace("mug handle refinement on",
-                                "mug handle refinement on (without its network)")
-        return text
+
+    def _refinement_state(self, name: str) -> str:
+        """The log word of step ``name``: ``off``, ``on``, or ``on (without its network)`` for
+        the mug handle step without its network prior (``handle_network=False``)."""
+        settings = getattr(self, name)
+        if settings is None:
+            return "off"
+        if isinstance(settings, HandleRefinement) and not settings.use_network:
+            return "on (without its network)"
+        return "on"
 
     def _refined_rotation(
         self,

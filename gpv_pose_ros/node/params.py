@@ -162,7 +162,7 @@ PARAMETER_DESCRIPTIONS: dict[str, str] = {
                  "refine_faces / refine_handle); false = the network's up axes",
     "handle_network": "the mug handle step (refine_handle) reads the mug heading network as "
                       "the prior of its search; false = the step from the depth points alone "
-                      "(saves that network's time, ~1.5-2.6 ms a mug on an AVX2 CPU)",
+                      "(saves that network's time, ~1.5-2.6 ms a mug on a 2-core AMD EPYC Zen 1)",
     "category_id_map": "list of 'from:to' strings remapping label category ids to NOCS ids "
                        "(1 bottle, 2 bowl, 3 camera, 4 can, 5 laptop, 6 mug); to=0 ignores",
     "label_8bit_mode": "8-bit label images: 'category' (value = category id, one instance per "
